@@ -1,0 +1,252 @@
+"""glTF 2.0 container I/O: read .gltf/.glb safely, decode accessors, append data, write one .glb.
+
+Only the container is handled here (JSON + binary buffers). What the nodes mean is `bake.scene`'s job.
+Security (REFERENCES.md, "Ecosystem conventions"): every external URI is resolved and refused when it
+leaves the level's folder, is absolute, or uses a scheme other than `data:`; every accessor's declared
+count is checked against the real size of its buffer view before anything is allocated.
+"""
+from __future__ import annotations
+
+import base64
+import copy
+import json
+import struct
+from dataclasses import dataclass, field
+from pathlib import Path
+from urllib.parse import unquote
+
+import numpy as np
+
+from .files import BakeError
+
+GLB_MAGIC = 0x46546C67
+CHUNK_JSON = 0x4E4F534A
+CHUNK_BIN = 0x004E4942
+ARRAY_BUFFER = 34962
+ELEMENT_ARRAY_BUFFER = 34963
+
+COMPONENT_DTYPES = {
+    5120: np.int8, 5121: np.uint8, 5122: np.int16, 5123: np.uint16, 5125: np.uint32, 5126: np.float32,
+}
+DTYPE_COMPONENTS = {np.dtype(v): k for k, v in COMPONENT_DTYPES.items()}
+TYPE_SIZES = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT2": 4, "MAT3": 9, "MAT4": 16}
+SIZE_TYPES = {1: "SCALAR", 2: "VEC2", 3: "VEC3", 4: "VEC4", 16: "MAT4"}
+
+
+@dataclass
+class Document:
+    """A glTF asset in memory: its JSON and the bytes of each of its buffers (index = buffer index)."""
+
+    json: dict
+    buffers: list[bytes] = field(default_factory=list)
+    path: Path | None = None
+
+
+def _resolve_uri(uri: str, base: Path, what: str) -> bytes:
+    """Bytes behind a glTF URI: a data URI, or a relative path that must stay inside `base`."""
+    if uri.startswith("data:"):
+        head, _, payload = uri.partition(",")
+        if not head.endswith(";base64"):
+            raise BakeError(f"{what}: only base64 data URIs are supported")
+        return base64.b64decode(payload)
+    if ":" in uri.split("/")[0] or uri.startswith("/") or uri.startswith("\\"):
+        raise BakeError(f"{what}: external URI '{uri}' refused (absolute path or scheme)")
+    target = (base / unquote(uri)).resolve()
+    if not target.is_relative_to(base.resolve()):
+        raise BakeError(f"{what}: external URI '{uri}' refused (leaves the level's folder)")
+    if not target.is_file():
+        raise BakeError(f"{what}: external file '{uri}' not found")
+    return target.read_bytes()
+
+
+def read(path: Path) -> Document:
+    """Read a .gltf or .glb file; external buffers are loaded (safely), images are left untouched."""
+    path = Path(path)
+    data = path.read_bytes()
+    bin_chunk = None
+    if data[:4] == b"glTF":
+        if len(data) < 20:
+            raise BakeError(f"{path.name}: truncated GLB header")
+        magic, version, length = struct.unpack_from("<III", data, 0)
+        if version != 2:
+            raise BakeError(f"{path.name}: GLB version {version} is not 2")
+        offset, chunks = 12, []
+        while offset + 8 <= min(length, len(data)):
+            clen, ctype = struct.unpack_from("<II", data, offset)
+            chunks.append((ctype, data[offset + 8: offset + 8 + clen]))
+            offset += 8 + clen
+        if not chunks or chunks[0][0] != CHUNK_JSON:
+            raise BakeError(f"{path.name}: GLB has no JSON chunk")
+        doc_json = json.loads(chunks[0][1].decode("utf-8"))
+        bin_chunk = next((c for t, c in chunks[1:] if t == CHUNK_BIN), None)
+    else:
+        try:
+            doc_json = json.loads(data.decode("utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise BakeError(f"{path.name}: not a glTF file ({e})") from None
+    if str(doc_json.get("asset", {}).get("version", "")).split(".")[0] != "2":
+        raise BakeError(f"{path.name}: not glTF 2.0 (asset.version missing or not 2.x)")
+    buffers = []
+    for i, buf in enumerate(doc_json.get("buffers", [])):
+        if "uri" in buf:
+            content = _resolve_uri(buf["uri"], path.parent, f"{path.name}: buffer {i}")
+        elif i == 0 and bin_chunk is not None:
+            content = bin_chunk
+        else:
+            raise BakeError(f"{path.name}: buffer {i} has no data")
+        if len(content) < buf.get("byteLength", 0):
+            raise BakeError(f"{path.name}: buffer {i} holds {len(content)} bytes, declares {buf['byteLength']}")
+        buffers.append(content)
+    for i, img in enumerate(doc_json.get("images", [])):
+        if "uri" in img and not img["uri"].startswith("data:"):
+            _resolve_uri(img["uri"], path.parent, f"{path.name}: image {i}")
+    return Document(doc_json, buffers, path)
+
+
+def _view_bytes(doc: Document, view_index: int, what: str) -> tuple[bytes, int, int]:
+    """(buffer bytes, start, length) of a buffer view, bounds-checked."""
+    views = doc.json.get("bufferViews", [])
+    if not 0 <= view_index < len(views):
+        raise BakeError(f"{what}: bufferView {view_index} does not exist")
+    view = views[view_index]
+    buf_index = view.get("buffer", -1)
+    if not 0 <= buf_index < len(doc.buffers):
+        raise BakeError(f"{what}: bufferView {view_index} names a missing buffer")
+    start, length = view.get("byteOffset", 0), view["byteLength"]
+    if start < 0 or start + length > len(doc.buffers[buf_index]):
+        raise BakeError(f"{what}: bufferView {view_index} runs past the end of its buffer")
+    return doc.buffers[buf_index], start, length
+
+
+def accessor(doc: Document, index: int, what: str = "accessor") -> np.ndarray:
+    """Decode accessor `index` to an array of shape (count, components) (SCALAR: (count,)).
+
+    Integer data stays integer; `normalized` accessors are converted to float32 in [0, 1] / [-1, 1].
+    Interleaved views (byteStride) and sparse accessors are supported. Sizes are checked first.
+    """
+    accs = doc.json.get("accessors", [])
+    if not 0 <= index < len(accs):
+        raise BakeError(f"{what}: accessor {index} does not exist")
+    acc = accs[index]
+    dtype = np.dtype(COMPONENT_DTYPES.get(acc.get("componentType"), np.void)).newbyteorder("<")
+    if dtype.kind == "V" or acc.get("type") not in TYPE_SIZES:
+        raise BakeError(f"{what}: accessor {index} has an unsupported component type or type")
+    ncomp, count = TYPE_SIZES[acc["type"]], int(acc["count"])
+    if count < 0:
+        raise BakeError(f"{what}: accessor {index} has a negative count")
+    elem = ncomp * dtype.itemsize
+    if "bufferView" in acc:
+        buf, start, length = _view_bytes(doc, acc["bufferView"], what)
+        stride = doc.json["bufferViews"][acc["bufferView"]].get("byteStride", elem)
+        offset = acc.get("byteOffset", 0)
+        if count and offset + stride * (count - 1) + elem > length:
+            raise BakeError(f"{what}: accessor {index} declares {count} elements, its bufferView is too small")
+        raw = np.frombuffer(buf, dtype=np.uint8, count=length, offset=start)[offset:]
+        if stride == elem:
+            out = np.frombuffer(raw[: count * elem].tobytes(), dtype=dtype).reshape(count, ncomp)
+        else:
+            rows = np.lib.stride_tricks.as_strided(raw, shape=(count, elem), strides=(stride, 1))
+            out = np.frombuffer(np.ascontiguousarray(rows).tobytes(), dtype=dtype).reshape(count, ncomp)
+    else:
+        out = np.zeros((count, ncomp), dtype=dtype)
+    if "sparse" in acc:
+        sp = acc["sparse"]
+        idx_acc = {"componentType": sp["indices"]["componentType"], "type": "SCALAR", "count": sp["count"],
+                   "bufferView": sp["indices"]["bufferView"], "byteOffset": sp["indices"].get("byteOffset", 0)}
+        val_acc = {"componentType": acc["componentType"], "type": acc["type"], "count": sp["count"],
+                   "bufferView": sp["values"]["bufferView"], "byteOffset": sp["values"].get("byteOffset", 0)}
+        tmp = Document({"accessors": [idx_acc, val_acc], "bufferViews": doc.json["bufferViews"]}, doc.buffers)
+        idx = accessor(tmp, 0, what).astype(np.int64)
+        if np.any(idx >= count):
+            raise BakeError(f"{what}: accessor {index} has sparse indices out of range")
+        out = out.copy()
+        out[idx] = accessor(tmp, 1, what).reshape(-1, ncomp)
+    if acc.get("normalized") and dtype.kind in "iu":
+        info = np.iinfo(dtype)
+        out = np.maximum(out.astype(np.float32) / info.max, -1.0)
+    return out[:, 0] if ncomp == 1 else out
+
+
+class Writer:
+    """Builds one GLB: starts from a document (its data merged into a single binary buffer) and appends.
+
+    Every bufferView is aligned to 4 bytes, as glTF requires for vertex data.
+    """
+
+    def __init__(self, doc: Document | None = None):
+        self.json = copy.deepcopy(doc.json) if doc else {"asset": {"version": "2.0"}}
+        self.json["asset"] = {**self.json.get("asset", {}), "version": "2.0", "generator": "conviction-bake"}
+        self.chunks: list[bytes] = []
+        self.size = 0
+        if doc:
+            self._merge_buffers(doc)
+
+    def _append(self, data: bytes) -> int:
+        pad = (-self.size) % 4
+        if pad:
+            self.chunks.append(b"\0" * pad)
+            self.size += pad
+        offset = self.size
+        self.chunks.append(data)
+        self.size += len(data)
+        return offset
+
+    def _merge_buffers(self, doc: Document) -> None:
+        bases = [self._append(b) for b in doc.buffers]
+        for view in self.json.get("bufferViews", []):
+            view["byteOffset"] = bases[view.get("buffer", 0)] + view.get("byteOffset", 0)
+            view["buffer"] = 0
+        for img in self.json.get("images", []):
+            if "uri" in img:
+                data = _resolve_uri(img.pop("uri"), doc.path.parent if doc.path else Path("."), "image")
+                img["bufferView"] = self.add_view(data)
+                img.setdefault("mimeType", "image/png" if data[:4] == b"\x89PNG" else "image/jpeg")
+
+    def add_view(self, data: bytes, target: int | None = None, stride: int | None = None) -> int:
+        """Append raw bytes as a new bufferView; returns its index."""
+        view = {"buffer": 0, "byteOffset": self._append(data), "byteLength": len(data)}
+        if target is not None:
+            view["target"] = target
+        if stride is not None:
+            view["byteStride"] = stride
+        views = self.json.setdefault("bufferViews", [])
+        views.append(view)
+        return len(views) - 1
+
+    def add_accessor(self, array: np.ndarray, target: int | None = ARRAY_BUFFER, minmax: bool = False,
+                     normalized: bool = False) -> int:
+        """Append `array` (shape (count,) or (count, k), a glTF component dtype) as a new accessor."""
+        array = np.ascontiguousarray(array)
+        if array.dtype not in DTYPE_COMPONENTS:
+            raise ValueError(f"dtype {array.dtype} is not a glTF component type")
+        ncomp = 1 if array.ndim == 1 else array.shape[1]
+        acc = {"bufferView": self.add_view(array.astype(array.dtype.newbyteorder("<")).tobytes(), target),
+               "componentType": DTYPE_COMPONENTS[array.dtype], "count": int(array.shape[0]),
+               "type": SIZE_TYPES[ncomp]}
+        if normalized:
+            acc["normalized"] = True
+        if minmax and array.shape[0]:
+            flat = array.reshape(array.shape[0], ncomp)
+            cast = float if array.dtype.kind == "f" else int
+            acc["min"] = [cast(v) for v in flat.min(axis=0)]
+            acc["max"] = [cast(v) for v in flat.max(axis=0)]
+        accs = self.json.setdefault("accessors", [])
+        accs.append(acc)
+        return len(accs) - 1
+
+    def glb(self) -> bytes:
+        """The GLB bytes: header, JSON chunk (space-padded), BIN chunk (zero-padded)."""
+        body = b"".join(self.chunks)
+        body += b"\0" * ((-len(body)) % 4)
+        doc = self.json
+        if body:
+            doc["buffers"] = [{"byteLength": len(body)}]
+        else:
+            doc.pop("buffers", None)
+        js = json.dumps(doc, separators=(",", ":"), sort_keys=True).encode()
+        js += b" " * ((-len(js)) % 4)
+        out = [struct.pack("<III", GLB_MAGIC, 2, 12 + 8 + len(js) + (8 + len(body) if body else 0)),
+               struct.pack("<II", len(js), CHUNK_JSON), js]
+        if body:
+            out += [struct.pack("<II", len(body), CHUNK_BIN), body]
+        return b"".join(out)

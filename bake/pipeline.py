@@ -1,0 +1,161 @@
+"""Plan and run a bake: which stages and objects need work (content-hash cache), then run and write.
+
+Data flows one way (DESIGN.md): import -> plan -> stages -> write -> report. A stage whose inputs the
+scene lacks is left out and the plan says why; a task whose cache key (geometry + settings + stage code
+version) has a result in OUT/cache is not re-baked.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from . import __version__, config as config_mod, output, report, settings as settings_mod, vertex_ao
+from .files import BakeError, atomic_write
+from .scene import Level, SceneObject, load_level
+
+#: Why a stage left out by `--only` did not run (its cached results are kept).
+NOT_SELECTED = "not selected (--only)"
+#: The stages in run order. Each has NAME, VERSION, Settings, tasks(level, settings_for) and bake(task, ...).
+STAGES = {vertex_ao.NAME: vertex_ao}
+
+
+@dataclass
+class StagePlan:
+    """One stage's part of the plan: its tasks, which are cached, or why it is left out."""
+
+    name: str
+    settings: object
+    tasks: list = field(default_factory=list)
+    cached: dict[str, bool] = field(default_factory=dict)
+    skipped: str | None = None
+
+
+@dataclass
+class Plan:
+    level: Level
+    config: config_mod.Config
+    out: Path
+    stages: list[StagePlan]
+
+
+def cache_path(out: Path, stage: str, key: str) -> Path:
+    """Where a task's result is kept between bakes."""
+    return out / "cache" / stage / f"{key}.npy"
+
+
+def _settings_for(stage, cfg: config_mod.Config) -> Callable[[SceneObject], object]:
+    base = cfg.stages.get(stage.NAME, {})
+    settings_mod.parse(stage.Settings, base, f"stages.{stage.NAME}")
+
+    def settings_for(obj: SceneObject):
+        own = obj.settings.get(stage.NAME, {})
+        if not isinstance(own, dict):
+            raise BakeError(f"{obj.name}: extras.bake.{stage.NAME} must be a mapping")
+        return settings_mod.parse(stage.Settings, {**base, **own}, f"{obj.name}: extras.bake.{stage.NAME}")
+
+    return settings_for
+
+
+def make_plan(level: Level, cfg: config_mod.Config, out: Path, only: tuple[str, ...] = ()) -> Plan:
+    """Decide the work for `level` into `out`: per stage its tasks, cached or not, or why it is skipped."""
+    unknown = sorted(set(only) - set(STAGES))
+    if unknown:
+        raise BakeError(f"--only: unknown stage(s) {unknown} (known: {sorted(STAGES)})")
+    stages = []
+    for name, stage in STAGES.items():
+        settings_for = _settings_for(stage, cfg)
+        base = settings_mod.parse(stage.Settings, cfg.stages.get(name, {}), f"stages.{name}")
+        sp = StagePlan(name, base)
+        if only and name not in only:
+            sp.skipped = NOT_SELECTED
+        else:
+            sp.tasks = stage.tasks(level, settings_for)
+            if not sp.tasks:
+                sp.skipped = f"no objects tagged {', '.join(base.receivers)}"
+            sp.cached = {t.name: cache_path(out, name, t.key).is_file() for t in sp.tasks}
+        stages.append(sp)
+    return Plan(level, cfg, Path(out), stages)
+
+
+def describe(plan: Plan) -> list[str]:
+    """Human-readable lines: what would run and why."""
+    lines = [f"level {plan.level.path} ({len(plan.level.objects)} objects) -> {plan.out}",
+             f"pipeline: {plan.config.path or 'built-in defaults'}"]
+    for w in plan.level.warnings:
+        lines.append(f"warning: {w}")
+    for sp in plan.stages:
+        if sp.skipped:
+            lines.append(f"{sp.name}: skipped: {sp.skipped}")
+            continue
+        fresh = [t for t in sp.tasks if not sp.cached[t.name]]
+        lines.append(f"{sp.name}: {len(fresh)} to bake, {len(sp.tasks) - len(fresh)} unchanged (cached)")
+        for t in sp.tasks:
+            why = "unchanged: cached" if sp.cached[t.name] else "new or changed"
+            inst = f" x{len(t.objects)} instances" if len(t.objects) > 1 else ""
+            lines.append(f"  {t.name}{inst}: {why}")
+    return lines
+
+
+def _load_cached(path: Path) -> vertex_ao.Result:
+    data = np.load(path)
+    return vertex_ao.Result(data[:, 0].copy(), data[:, 1].copy(), data[:, 2].astype(np.int32),
+                            receivers=int(data.shape[0]), cached=True)
+
+
+def run(plan: Plan, jobs: int = 1, progress: Callable[[str, int], Callable[[int], None]] | None = None) -> dict:
+    """Run the plan's stages, write OUT (cache, level.glb, report, manifest), return the report dict.
+
+    progress(stage, total_rays) returns a callback taking rays done; None runs silently.
+    """
+    start = time.perf_counter()
+    out = plan.out
+    results: dict[str, list[tuple]] = {}
+    for sp in plan.stages:
+        if sp.skipped:
+            continue
+        stage = STAGES[sp.name]
+        fresh = [t for t in sp.tasks if not sp.cached[t.name]]
+        total = sum(stage.estimate_rays(t) for t in fresh)
+        tick = progress(sp.name, total) if progress and fresh else None
+        rows = []
+        for t in sp.tasks:
+            path = cache_path(out, sp.name, t.key)
+            if sp.cached[t.name]:
+                res = _load_cached(path)
+            else:
+                res = stage.bake(t, jobs, tick)
+                atomic_write(path, output.npy_bytes(np.stack([res.ao, res.se, res.samples.astype(np.float32)], 1)))
+            rows.append((t, res))
+        results[sp.name] = rows
+    files = {"level.glb": output.level_glb(plan.level, results.get(vertex_ao.NAME, []))}
+    rep = report.build(plan, results, jobs, time.perf_counter() - start)
+    files["report.json"] = report.json_bytes(rep)
+    files["report.html"] = report.html_bytes(rep).encode()
+    for name, data in files.items():
+        atomic_write(out / name, data)
+    prune_cache(plan)
+    output.write_manifest(plan, results, __version__)
+    return rep
+
+
+def prune_cache(plan: Plan) -> None:
+    """Delete cached results that no task of this plan uses (stages left out by --only keep theirs)."""
+    for sp in plan.stages:
+        if sp.skipped == NOT_SELECTED:
+            continue
+        keep = {cache_path(plan.out, sp.name, t.key) for t in sp.tasks}
+        folder = plan.out / "cache" / sp.name
+        for path in sorted(folder.glob("*.npy")) if folder.is_dir() else []:
+            if path not in keep:
+                path.unlink()
+
+
+def bake_level(level_path: Path, cfg: config_mod.Config, out: Path, only: tuple[str, ...] = (), jobs: int = 1,
+               progress=None) -> dict:
+    """Import, plan, run and write in one call (the library form of `bake level`)."""
+    level = load_level(level_path, cfg.tags)
+    return run(make_plan(level, cfg, out, only), jobs, progress)

@@ -1,0 +1,92 @@
+"""Ray queries against one Embree scene per occluder set, in large batches across threads.
+
+Geometry is rebased to the set's bounding-box centre before it is rounded to float32 (Embree's precision),
+so a level far from the origin keeps its full precision. Ray origins leave the surface by an integer ULP
+offset along the normal (Waechter & Binder, "A Fast and Robust Method for Avoiding Self-Intersection",
+Ray Tracing Gems ch. 6), which scales with the coordinate's magnitude, unlike a constant epsilon.
+`EmbreeScene.run` releases the GIL, so blocks of rays run in parallel Python threads.
+"""
+from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from typing import Callable, Iterable, TypeVar
+
+import numpy as np
+from embreex import rtcore_scene as rtcs
+from embreex.mesh_construction import TriangleMesh
+
+T = TypeVar("T")
+R = TypeVar("R")
+
+# Ray Tracing Gems ch. 6, listing 6-1.
+_ORIGIN = np.float32(1.0 / 32.0)
+_FLOAT_SCALE = np.float32(1.0 / 65536.0)
+_INT_SCALE = np.float32(256.0)
+#: Embree's "no hit" distance, and the largest finite ray length we pass it.
+MISS = np.float32(1e37)
+
+
+@dataclass
+class RayScene:
+    """An Embree scene of world-space triangles, stored relative to `centre` (world units, float64)."""
+
+    embree: rtcs.EmbreeScene
+    centre: np.ndarray
+    triangles: int
+
+    def to_local(self, points: np.ndarray) -> np.ndarray:
+        """World points (n, 3) float64 -> this scene's float32 frame."""
+        return (np.asarray(points, np.float64) - self.centre).astype(np.float32)
+
+
+def build_scene(parts: Iterable[tuple[np.ndarray, np.ndarray]]) -> RayScene:
+    """One Embree scene from (vertices (n, 3) world float64, faces (m, 3) int) pairs, merged."""
+    parts = list(parts)
+    lo = np.min([v.min(axis=0) for v, _ in parts], axis=0)
+    hi = np.max([v.max(axis=0) for v, _ in parts], axis=0)
+    centre = (lo + hi) / 2.0
+    offsets = np.cumsum([0] + [len(v) for v, _ in parts[:-1]])
+    verts = np.concatenate([v for v, _ in parts]) - centre
+    faces = np.concatenate([f + o for (_, f), o in zip(parts, offsets)])
+    scene = rtcs.EmbreeScene()
+    TriangleMesh(scene, verts.astype(np.float32), faces.astype(np.int32))
+    return RayScene(scene, centre, len(faces))
+
+
+def offset_origins(points: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """Move float32 points (n, 3) off their surface along unit normals (n, 3) by 256 ULPs per unit normal.
+
+    Near zero (|p| < 1/32) the ULP is tiny, so a fixed 1/65536 * n is used there instead (Ray Tracing Gems 6-1).
+    """
+    p = np.ascontiguousarray(points, np.float32)
+    n = np.asarray(normals, np.float32)
+    of_i = (_INT_SCALE * n).astype(np.int32)
+    bits = p.view(np.int32)
+    p_i = (bits + np.where(p < 0, -of_i, of_i)).view(np.float32)
+    return np.where(np.abs(p) < _ORIGIN, p + _FLOAT_SCALE * n, p_i).astype(np.float32)
+
+
+def first_hit(scene: RayScene, origins: np.ndarray, dirs: np.ndarray, limit: float) -> np.ndarray:
+    """Distance to the first hit along each ray, capped at `limit` (no hit within it: `limit`).
+
+    origins: (n, 3) float32 in the scene's frame; dirs: (n, 3) unit float32; limit: world units (inf ok).
+    """
+    tfar = np.full(len(origins), min(float(limit), float(MISS)), np.float32)
+    t = scene.embree.run(origins, dirs, dists=tfar, query="DISTANCE")
+    return np.minimum(t, np.float32(min(float(limit), float(MISS))))
+
+
+def occluded(scene: RayScene, origins: np.ndarray, dirs: np.ndarray, limit: float) -> np.ndarray:
+    """Whether each ray hits anything within `limit` world units (Embree OCCLUDED query), bool (n,)."""
+    tfar = np.full(len(origins), min(float(limit), float(MISS)), np.float32)
+    return scene.embree.run(origins, dirs, dists=tfar, query="OCCLUDED") != -1
+
+
+def parallel_map(fn: Callable[[T], R], items: Iterable[T], jobs: int) -> list[R]:
+    """`[fn(x) for x in items]` on `jobs` threads, results in input order (so outputs never depend on jobs)."""
+    items = list(items)
+    if jobs <= 1 or len(items) <= 1:
+        return [fn(x) for x in items]
+    with ThreadPoolExecutor(max_workers=jobs) as pool:
+        return list(pool.map(fn, items))

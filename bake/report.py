@@ -1,0 +1,95 @@
+"""report.json and report.html: per stage and object, time, rays, rays/s, error (mean and p95), skips."""
+from __future__ import annotations
+
+import html
+import json
+
+import numpy as np
+
+
+def _se_stats(se: np.ndarray) -> dict:
+    return {"mean_se": float(se.mean()) if se.size else 0.0,
+            "p95_se": float(np.percentile(se, 95)) if se.size else 0.0}
+
+
+def build(plan, results: dict[str, list[tuple]], jobs: int, seconds: float) -> dict:
+    """The report of one run. Cached tasks cost 0 rays and 0 s this run and say so; their errors still count."""
+    stages = {}
+    for sp in plan.stages:
+        if sp.skipped:
+            stages[sp.name] = {"status": "skipped", "reason": sp.skipped}
+            continue
+        objects = []
+        for task, res in results[sp.name]:
+            objects.append({
+                "name": task.name, "instances": [o.name for o in task.objects],
+                "occluders": "structural" if task.structural else "self",
+                "receivers": res.receivers, "vertices": int(len(res.ao)),
+                "samples": float(res.samples.mean()) if res.samples.size else 0.0,
+                "rays": int(res.rays), "seconds": round(res.seconds, 6),
+                "rays_per_second": res.rays / res.seconds if res.seconds > 0 else 0.0,
+                "mean_ao": float(res.ao.mean()) if res.ao.size else 1.0,
+                "cached": res.cached, **_se_stats(res.se),
+            })
+        rays = sum(o["rays"] for o in objects)
+        secs = sum(o["seconds"] for o in objects)
+        se_all = np.concatenate([r.se for _, r in results[sp.name]]) if results[sp.name] else np.zeros(0)
+        stages[sp.name] = {
+            "status": "ran", "objects": objects,
+            "totals": {"objects": len(objects), "baked": sum(not o["cached"] for o in objects),
+                       "cached": sum(o["cached"] for o in objects), "rays": rays, "seconds": round(secs, 6),
+                       "rays_per_second": rays / secs if secs > 0 else 0.0, **_se_stats(se_all)},
+        }
+    return {"level": plan.level.name, "input": str(plan.level.path), "out": str(plan.out), "jobs": jobs,
+            "seconds": round(seconds, 6), "warnings": list(plan.level.warnings), "stages": stages}
+
+
+def json_bytes(report: dict) -> bytes:
+    return (json.dumps(report, indent=1, sort_keys=True) + "\n").encode()
+
+
+def summary_rows(report: dict) -> list[list[str]]:
+    """The end-of-bake table: per stage objects (baked/cached), rays, time, rays/s, mean/p95 error."""
+    rows = [["stage", "objects", "baked", "cached", "rays", "seconds", "Mrays/s", "mean se", "p95 se"]]
+    for name, st in report["stages"].items():
+        if st["status"] == "skipped":
+            rows.append([name, "-", "-", "-", "-", "-", "-", "-", f"skipped: {st['reason']}"])
+            continue
+        t = st["totals"]
+        rows.append([name, str(t["objects"]), str(t["baked"]), str(t["cached"]), f"{t['rays']:,}",
+                     f"{t['seconds']:.2f}", f"{t['rays_per_second'] / 1e6:.2f}", f"{t['mean_se']:.4f}",
+                     f"{t['p95_se']:.4f}"])
+    return rows
+
+
+def format_table(rows: list[list[str]]) -> str:
+    """Left-aligned columns separated by two spaces."""
+    widths = [max(len(r[i]) if i < len(r) else 0 for r in rows) for i in range(len(rows[0]))]
+    return "\n".join("  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in rows)
+
+
+def html_bytes(report: dict) -> str:
+    """A self-contained HTML page of the report: the summary, then one table per stage."""
+    esc = html.escape
+    parts = [f"<!doctype html><meta charset=utf-8><title>bake report: {esc(report['level'])}</title>",
+             "<style>body{font:14px sans-serif}table{border-collapse:collapse;margin:1em 0}"
+             "td,th{border:1px solid #ccc;padding:2px 6px;text-align:right}td:first-child{text-align:left}</style>",
+             f"<h1>{esc(report['level'])}</h1><p>{report['seconds']:.2f} s, {report['jobs']} job(s)</p>"]
+
+    def table(rows):
+        head = "".join(f"<th>{esc(c)}</th>" for c in rows[0])
+        body = "".join("<tr>" + "".join(f"<td>{esc(str(c))}</td>" for c in r) + "</tr>" for r in rows[1:])
+        return f"<table><tr>{head}</tr>{body}</table>"
+
+    parts.append(table(summary_rows(report)))
+    for w in report["warnings"]:
+        parts.append(f"<p>warning: {esc(w)}</p>")
+    for name, st in report["stages"].items():
+        if st["status"] != "ran":
+            continue
+        cols = ["name", "receivers", "samples", "rays", "seconds", "rays_per_second", "mean_ao", "mean_se",
+                "p95_se", "cached"]
+        rows = [cols] + [[o["name"]] + [f"{o[c]:.4g}" if isinstance(o[c], float) else o[c] for c in cols[1:]]
+                         for o in st["objects"]]
+        parts.append(f"<h2>{esc(name)}</h2>" + table(rows))
+    return "\n".join(parts) + "\n"

@@ -1,0 +1,86 @@
+"""Sample directions: cosine-weighted hemispheres from Owen-scrambled Sobol points, randomized per receiver.
+
+Randomized quasi-Monte Carlo (RQMC) with replicates: a receiver's samples are R independent
+randomizations ("replicates") of one m-point scrambled Sobol net, each shifted on the unit square by a
+per-receiver, per-replicate Cranley-Patterson rotation drawn from a hash of (seed, object, receiver,
+replicate). Each replicate is an unbiased estimate on its own, so the spread of the R replicate means
+gives an honest standard error of their average; the plain sample variance would overstate the error of a
+QMC estimate (REFERENCES.md: QMC beats random at equal count). The shift depends only on the receiver's
+identity, never on threads or chunking, so results are identical whatever the job count.
+"""
+from __future__ import annotations
+
+import hashlib
+
+import numpy as np
+from scipy.stats import qmc
+
+#: Replicates per pass. 16 gives the standard error estimate 15 degrees of freedom (about 18% spread).
+REPLICATES = 16
+
+_M1 = np.uint64(0xBF58476D1CE4E5B9)
+_M2 = np.uint64(0x94D049BB133111EB)
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+
+
+def object_key(seed: int, name: str) -> np.uint64:
+    """64-bit key of (seed, object name): the root of every random number of that object's receivers."""
+    digest = hashlib.blake2b(f"{int(seed)}\0{name}".encode(), digest_size=8).digest()
+    return np.uint64(int.from_bytes(digest, "little"))
+
+
+def _mix(x: np.ndarray) -> np.ndarray:
+    """SplitMix64 finalizer (Steele, Lea & Flood 2014), vectorised over uint64 arrays."""
+    x = (x ^ (x >> np.uint64(30))) * _M1
+    x = (x ^ (x >> np.uint64(27))) * _M2
+    return x ^ (x >> np.uint64(31))
+
+
+def receiver_shifts(key: np.uint64, receivers: np.ndarray, replicates: np.ndarray) -> np.ndarray:
+    """Uniform shifts in [0, 1)^2, shape (len(receivers), len(replicates), 2), from receiver identity only."""
+    r = receivers.astype(np.uint64)[:, None, None]
+    k = replicates.astype(np.uint64)[None, :, None]
+    c = np.arange(2, dtype=np.uint64)[None, None, :]
+    with np.errstate(over="ignore"):
+        x = _mix(_mix(key ^ (r * _GOLDEN)) ^ ((k * np.uint64(2) + c + np.uint64(1)) * _GOLDEN))
+    return (x >> np.uint64(11)).astype(np.float64) * (1.0 / (1 << 53))
+
+
+def sobol_net(m: int, seed: int) -> np.ndarray:
+    """The first m points (m rounded up to a power of two) of a 2D Owen-scrambled Sobol sequence, (m, 2)."""
+    m2 = 1 << max(0, int(np.ceil(np.log2(max(m, 1)))))
+    return qmc.Sobol(d=2, scramble=True, seed=np.random.default_rng(seed)).random(m2)
+
+
+def cosine_hemisphere(u: np.ndarray) -> np.ndarray:
+    """Map points of [0, 1)^2 (..., 2) to unit directions (..., 3) about +Z with density cos(theta)/pi."""
+    r = np.sqrt(u[..., 0])
+    phi = 2.0 * np.pi * u[..., 1]
+    z = np.sqrt(np.maximum(0.0, 1.0 - u[..., 0]))
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=-1)
+
+
+def tangent_frames(normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Orthonormal tangents (t, b) for unit normals (n, 3), continuous except at n.z = -1.
+
+    Duff et al., "Building an Orthonormal Basis, Revisited" (JCGT 2017), branch-free form.
+    """
+    x, y, z = normals[:, 0], normals[:, 1], normals[:, 2]
+    sign = np.where(z >= 0.0, 1.0, -1.0)
+    a = -1.0 / (sign + z)
+    b = x * y * a
+    t = np.stack([1.0 + sign * x * x * a, sign * b, -sign * x], axis=1)
+    bt = np.stack([b, sign + y * y * a, -y], axis=1)
+    return t, bt
+
+
+def hemisphere_directions(normals: np.ndarray, net: np.ndarray, shifts: np.ndarray) -> np.ndarray:
+    """World directions (n, R * m, 3) about each normal: the net shifted per replicate, cosine-mapped.
+
+    normals: (n, 3) unit; net: (m, 2); shifts: (n, R, 2). Ordering: replicate-major within a receiver.
+    """
+    u = np.mod(net[None, None, :, :] + shifts[:, :, None, :], 1.0).reshape(len(normals), -1, 2)
+    local = cosine_hemisphere(u)
+    t, b = tangent_frames(normals)
+    return (local[..., 0:1] * t[:, None, :] + local[..., 1:2] * b[:, None, :]
+            + local[..., 2:3] * normals[:, None, :])

@@ -1,0 +1,324 @@
+"""Level import: glTF/GLB/OBJ -> validated world-space objects with tags and per-object settings.
+
+Stage 1 of DESIGN.md. Every check runs before any work, and bad input raises `BakeError` with one line
+naming the object and the problem (the CLI turns it into exit code 2). Recoverable defects (degenerate
+triangles) are dropped and reported as warnings that name the object and the count.
+"""
+from __future__ import annotations
+
+import fnmatch
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from . import gltf
+from .files import BakeError, sha256_bytes
+
+#: Tags an object may carry (DESIGN.md, "Input: a level").
+KNOWN_TAGS = frozenset({"structural", "rigid", "field", "character", "occluder", "no_occluder"})
+#: Coordinates beyond this magnitude cannot be resolved to a unit in float32 (Embree's precision).
+MAX_COORDINATE = 1e7
+#: A triangle is degenerate when |cross| <= this * (longest edge)^2: a needle thinner than 1e-10 of its length.
+DEGENERATE_RELATIVE_AREA = 1e-10
+
+
+@dataclass
+class Primitive:
+    """Where one glTF primitive's vertices sit inside its object's concatenated arrays."""
+
+    mesh: int
+    primitive: int
+    start: int
+    count: int
+
+
+@dataclass
+class SceneObject:
+    """One node with a mesh, in world space (float64), as the bake stages see it.
+
+    vertices: (n, 3) world positions; normals: (n, 3) unit world normals; faces: (m, 3) int64 into vertices.
+    local_vertices / linear: the mesh's own vertices and the node's world linear part (3x3), so that
+    instanced meshes can be baked once. tags: the object's tags; settings: extras.bake per stage.
+    """
+
+    name: str
+    node: int
+    mesh: int
+    vertices: np.ndarray
+    normals: np.ndarray
+    faces: np.ndarray
+    primitives: list[Primitive]
+    tags: frozenset[str]
+    settings: dict = field(default_factory=dict)
+    linear: np.ndarray = field(default_factory=lambda: np.eye(3))
+    skinned: bool = False
+
+    def geometry_hash(self) -> str:
+        """Content hash of the world-space geometry (positions, normals, faces)."""
+        return sha256_bytes(self.vertices.tobytes() + self.normals.tobytes() + self.faces.tobytes())
+
+
+@dataclass
+class Level:
+    """An imported level: its objects, the source document (for writing output) and what import noticed."""
+
+    path: Path
+    name: str
+    document: gltf.Document
+    objects: list[SceneObject]
+    input_hash: str
+    warnings: list[str] = field(default_factory=list)
+
+
+def _quat_matrix(q) -> np.ndarray:
+    x, y, z, w = q
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def node_matrix(node: dict) -> np.ndarray:
+    """The node's local 4x4 transform (glTF: column-major `matrix`, or T * R * S)."""
+    if "matrix" in node:
+        return np.array(node["matrix"], dtype=np.float64).reshape(4, 4).T
+    m = np.eye(4)
+    m[:3, :3] = _quat_matrix(node.get("rotation", [0, 0, 0, 1])) * np.array(node.get("scale", [1, 1, 1]))
+    m[:3, 3] = node.get("translation", [0, 0, 0])
+    return m
+
+
+def world_matrices(doc_json: dict) -> dict[int, np.ndarray]:
+    """World matrix of every node reachable from the default scene (or scene 0, or all roots)."""
+    nodes = doc_json.get("nodes", [])
+    scenes = doc_json.get("scenes", [])
+    if scenes:
+        roots = scenes[doc_json.get("scene", 0)].get("nodes", [])
+    else:
+        children = {c for n in nodes for c in n.get("children", [])}
+        roots = [i for i in range(len(nodes)) if i not in children]
+    out: dict[int, np.ndarray] = {}
+    stack = [(r, np.eye(4)) for r in reversed(roots)]
+    while stack:
+        i, parent = stack.pop()
+        if i in out or not 0 <= i < len(nodes):
+            raise BakeError(f"node {i}: the node hierarchy has a cycle or a missing node")
+        out[i] = parent @ node_matrix(nodes[i])
+        stack.extend((c, out[i]) for c in reversed(nodes[i].get("children", [])))
+    return out
+
+
+def _triangles(mode: int, idx: np.ndarray) -> np.ndarray:
+    """Triangle list (m, 3) from glTF primitive indices for modes 4 (list), 5 (strip), 6 (fan)."""
+    if mode == 4:
+        return idx[: len(idx) // 3 * 3].reshape(-1, 3)
+    n = max(len(idx) - 2, 0)
+    k = np.arange(n)
+    if mode == 5:
+        even = (k % 2) == 0
+        return np.stack([idx[k], np.where(even, idx[k + 1], idx[k + 2]), np.where(even, idx[k + 2], idx[k + 1])], 1)
+    return np.stack([np.full(n, idx[0]), idx[k + 1], idx[k + 2]], 1)
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Area-weighted vertex normals (n, 3), unit length; vertices in no face get +Z."""
+    face_n = np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]], vertices[faces[:, 2]] - vertices[faces[:, 0]])
+    acc = np.zeros_like(vertices)
+    for c in range(3):
+        np.add.at(acc, faces[:, c], face_n)
+    length = np.linalg.norm(acc, axis=1)
+    acc[length == 0] = (0.0, 0.0, 1.0)
+    return acc / np.where(length == 0, 1.0, length)[:, None]
+
+
+def _skin_matrices(doc: gltf.Document, skin_index: int, worlds: dict[int, np.ndarray], what: str) -> np.ndarray:
+    """Joint matrices (J, 4, 4) = world(joint) @ inverseBindMatrix(joint): skinning at the level's pose."""
+    skin = doc.json["skins"][skin_index]
+    joints = skin["joints"]
+    if "inverseBindMatrices" in skin:
+        ibm = gltf.accessor(doc, skin["inverseBindMatrices"], what).reshape(-1, 4, 4).transpose(0, 2, 1)
+    else:
+        ibm = np.broadcast_to(np.eye(4), (len(joints), 4, 4))
+    return np.stack([worlds.get(j, np.eye(4)) @ ibm[k] for k, j in enumerate(joints)])
+
+
+def _object_name(doc_json: dict, i: int, used: set[str]) -> str:
+    node = doc_json["nodes"][i]
+    name = node.get("name") or doc_json["meshes"][node["mesh"]].get("name") or f"node_{i}"
+    if name in used:
+        name = f"{name}#{i}"
+    used.add(name)
+    return name
+
+
+def _load_object(doc: gltf.Document, i: int, name: str, world: np.ndarray, worlds, warnings: list[str]):
+    """Concatenate a node's triangle primitives into one world-space object, checking everything."""
+    node = doc.json["nodes"][i]
+    mesh_index = node["mesh"]
+    meshes = doc.json.get("meshes", [])
+    if not 0 <= mesh_index < len(meshes):
+        raise BakeError(f"{name}: mesh {mesh_index} does not exist")
+    verts, norms, faces, prims, offset = [], [], [], [], 0
+    for p, prim in enumerate(meshes[mesh_index].get("primitives", [])):
+        mode = prim.get("mode", 4)
+        if mode not in (4, 5, 6) or "POSITION" not in prim.get("attributes", {}):
+            continue
+        what = f"{name}: primitive {p}"
+        pos = gltf.accessor(doc, prim["attributes"]["POSITION"], what).astype(np.float64)
+        if pos.ndim != 2 or pos.shape[1] != 3:
+            raise BakeError(f"{what}: POSITION is not VEC3")
+        if not np.all(np.isfinite(pos)):
+            bad = int(np.count_nonzero(~np.isfinite(pos).all(axis=1)))
+            raise BakeError(f"{name}: {bad} vertex position(s) are NaN or Inf")
+        idx = (gltf.accessor(doc, prim["indices"], what).astype(np.int64).ravel()
+               if "indices" in prim else np.arange(len(pos)))
+        if idx.size and (idx.min() < 0 or idx.max() >= len(pos)):
+            raise BakeError(f"{what}: indices reach past its {len(pos)} vertices")
+        tri = _triangles(mode, idx)
+        nrm = None
+        if "NORMAL" in prim["attributes"]:
+            nrm = gltf.accessor(doc, prim["attributes"]["NORMAL"], what).astype(np.float64)
+            if nrm.shape != pos.shape:
+                raise BakeError(f"{what}: NORMAL count differs from POSITION count")
+        verts.append(pos)
+        norms.append(nrm)
+        faces.append(tri + offset)
+        prims.append(Primitive(mesh_index, p, offset, len(pos)))
+        offset += len(pos)
+    if not prims:
+        raise BakeError(f"{name}: empty mesh (no triangle primitives with positions)")
+    local = np.concatenate(verts)
+    faces_all = np.concatenate(faces)
+    skinned = "skin" in node and all("JOINTS_0" in meshes[mesh_index]["primitives"][q.primitive]["attributes"]
+                                     for q in prims)
+    computed = vertex_normals(local, faces_all) if any(n is None for n in norms) else None
+    local_n = np.concatenate([n if n is not None else computed[q.start:q.start + q.count]
+                              for n, q in zip(norms, prims)])
+    if skinned:
+        mats = _skin_matrices(doc, node["skin"], worlds, name)
+        blend = np.zeros((len(local), 4, 4))
+        for q in prims:
+            attrs = meshes[mesh_index]["primitives"][q.primitive]["attributes"]
+            j = gltf.accessor(doc, attrs["JOINTS_0"], name).astype(np.int64)
+            w = gltf.accessor(doc, attrs["WEIGHTS_0"], name).astype(np.float64)
+            if j.max(initial=0) >= len(mats):
+                raise BakeError(f"{name}: JOINTS_0 names a joint the skin lacks")
+            blend[q.start:q.start + q.count] = np.einsum("vk,vkij->vij", w, mats[j])
+        world_v = np.einsum("vij,vj->vi", blend[:, :3, :3], local) + blend[:, :3, 3]
+        inv_t = np.linalg.inv(blend[:, :3, :3]).transpose(0, 2, 1)
+        world_n = np.einsum("vij,vj->vi", inv_t, local_n)
+        linear = np.eye(3)
+    else:
+        linear = world[:3, :3]
+        world_v = local @ linear.T + world[:3, 3]
+        world_n = local_n @ np.linalg.inv(linear)
+    if not np.all(np.isfinite(world_v)) or np.abs(world_v).max() > MAX_COORDINATE:
+        raise BakeError(f"{name}: absurd size: world coordinates beyond {MAX_COORDINATE:g} units (or non-finite)")
+    length = np.linalg.norm(world_n, axis=1)
+    broken = ~np.isfinite(length) | (length < 1e-20)
+    if broken.any():
+        world_n[broken] = vertex_normals(world_v, faces_all)[broken]
+        length[broken] = 1.0
+    world_n = world_n / length[:, None]
+    e0 = world_v[faces_all[:, 1]] - world_v[faces_all[:, 0]]
+    e1 = world_v[faces_all[:, 2]] - world_v[faces_all[:, 0]]
+    e2 = world_v[faces_all[:, 2]] - world_v[faces_all[:, 1]]
+    longest = np.max([np.einsum("ij,ij->i", e, e) for e in (e0, e1, e2)], axis=0)
+    area2 = np.linalg.norm(np.cross(e0, e1), axis=1)
+    degenerate = area2 <= DEGENERATE_RELATIVE_AREA * longest
+    if degenerate.any():
+        warnings.append(f"{name}: dropped {int(degenerate.sum())} degenerate or zero-area triangle(s)")
+        faces_all = faces_all[~degenerate]
+    if len(faces_all) == 0:
+        raise BakeError(f"{name}: empty mesh (no triangles with area)")
+    return SceneObject(name, i, mesh_index, world_v, world_n, faces_all, prims, frozenset(),
+                       linear=linear, skinned=skinned)
+
+
+def _tags(extras_bake: dict, name: str, rules: dict[str, list[str]]) -> frozenset[str]:
+    """Tags from extras.bake.tags and the pipeline's name-glob rules; untagged props become `rigid`."""
+    tags = set(extras_bake.get("tags", []))
+    tags |= {tag for tag, globs in rules.items() for g in globs if fnmatch.fnmatchcase(name, g)}
+    unknown = tags - KNOWN_TAGS
+    if unknown:
+        raise BakeError(f"{name}: unknown tag(s) {sorted(unknown)} (known: {sorted(KNOWN_TAGS)})")
+    if not tags & {"structural", "character", "rigid"}:
+        tags.add("rigid")
+    return frozenset(tags)
+
+
+def _obj_document(path: Path) -> gltf.Document:
+    """An OBJ as a glTF document: one node per object/group. Missing materials are ignored (AO needs none)."""
+    import trimesh
+
+    try:
+        loaded = trimesh.load(path, force="scene", process=False, split_objects=True, split_groups=True,
+                              group_material=False, skip_materials=True)
+    except Exception as e:  # trimesh raises many types for malformed files
+        raise BakeError(f"{path.name}: cannot read OBJ ({e})") from None
+    writer = gltf.Writer()
+    for name, mesh in loaded.geometry.items():
+        add_mesh(writer, name, np.asarray(mesh.vertices), np.asarray(mesh.faces))
+    return gltf.Document(writer.json, [b"".join(writer.chunks)], path)
+
+
+def add_mesh(writer: gltf.Writer, name: str, vertices: np.ndarray, faces: np.ndarray,
+             normals: np.ndarray | None = None, extras: dict | None = None, matrix: np.ndarray | None = None,
+             attributes: dict[str, int] | None = None) -> int:
+    """Append a node with a one-primitive mesh to a glTF being written; returns the node index.
+
+    vertices: (n, 3) float positions (object space); faces: (m, 3) indices; normals optional (n, 3);
+    extras: node extras (e.g. {"bake": {"tags": [...]}}); matrix: 4x4 node transform (row-major numpy).
+    """
+    js = writer.json
+    attrs = {"POSITION": writer.add_accessor(np.asarray(vertices, np.float32), minmax=True)}
+    if normals is not None:
+        attrs["NORMAL"] = writer.add_accessor(np.asarray(normals, np.float32))
+    attrs.update(attributes or {})
+    ind = writer.add_accessor(np.asarray(faces, np.uint32).ravel(), target=gltf.ELEMENT_ARRAY_BUFFER)
+    js.setdefault("meshes", []).append({"name": name, "primitives": [{"attributes": attrs, "indices": ind}]})
+    node = {"name": name, "mesh": len(js["meshes"]) - 1}
+    if extras:
+        node["extras"] = extras
+    if matrix is not None and not np.allclose(matrix, np.eye(4)):
+        node["matrix"] = [float(v) for v in np.asarray(matrix, np.float64).T.ravel()]
+    js.setdefault("nodes", []).append(node)
+    js.setdefault("scenes", [{"nodes": []}])
+    js.setdefault("scene", 0)
+    js["scenes"][0]["nodes"].append(len(js["nodes"]) - 1)
+    return len(js["nodes"]) - 1
+
+
+def load_level(path: Path, tag_rules: dict[str, list[str]] | None = None) -> Level:
+    """Import a level (.gltf, .glb or .obj) into validated world-space objects. Raises BakeError."""
+    path = Path(path)
+    if not path.is_file():
+        raise BakeError(f"{path}: level file not found")
+    suffix = path.suffix.lower()
+    if suffix in (".gltf", ".glb"):
+        doc = gltf.read(path)
+    elif suffix == ".obj":
+        doc = _obj_document(path)
+    else:
+        raise BakeError(f"{path.name}: unsupported level format '{suffix}' (use .gltf, .glb or .obj)")
+    worlds = world_matrices(doc.json)
+    warnings: list[str] = []
+    objects, used = [], set()
+    for i in sorted(worlds):
+        node = doc.json["nodes"][i]
+        if "mesh" not in node:
+            continue
+        name = _object_name(doc.json, i, used)
+        extras = node.get("extras", {}).get("bake", {})
+        if not isinstance(extras, dict):
+            raise BakeError(f"{name}: extras.bake must be an object")
+        obj = _load_object(doc, i, name, worlds[i], worlds, warnings)
+        obj.tags = _tags(extras, name, tag_rules or {})
+        obj.settings = {k: v for k, v in extras.items() if k != "tags"}
+        objects.append(obj)
+    if not objects:
+        raise BakeError(f"{path.name}: the level has no meshes")
+    data = path.read_bytes() + b"".join(doc.buffers)
+    return Level(path, path.stem, doc, objects, sha256_bytes(data), warnings)

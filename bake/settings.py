@@ -1,0 +1,73 @@
+"""Typed stage settings from the pipeline file, per-object extras and `--set` overrides."""
+from __future__ import annotations
+
+import dataclasses
+import math
+import types
+import typing
+from typing import Any, TypeVar
+
+from .files import BakeError
+
+S = TypeVar("S")
+
+
+def _coerce(value: Any, kind: Any, key: str) -> Any:
+    origin = typing.get_origin(kind)
+    args = typing.get_args(kind)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        kind = next(a for a in args if a is not type(None))
+        return _coerce(value, kind, key)
+    if kind is float:
+        if isinstance(value, str) and value.strip().lower() in ("inf", "infinity", ".inf"):
+            return math.inf
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ValueError(f"'{key}' must be a number, got {value!r}")
+        if math.isnan(value):
+            raise ValueError(f"'{key}' must not be NaN")
+        return float(value)
+    if kind is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            if isinstance(value, float) and value.is_integer():
+                return int(value)
+            raise ValueError(f"'{key}' must be an integer, got {value!r}")
+        return value
+    if origin is tuple:
+        if isinstance(value, str):
+            value = [value]
+        if not isinstance(value, (list, tuple)) or not all(isinstance(v, str) for v in value):
+            raise ValueError(f"'{key}' must be a list of names, got {value!r}")
+        return tuple(value)
+    return value
+
+
+def parse(cls: type[S], values: dict, where: str) -> S:
+    """Build settings dataclass `cls` from a dict; unknown keys, wrong types and bad ranges raise BakeError.
+
+    `where` names what the values came from (a stage, or an object's extras), for the error line.
+    """
+    if not isinstance(values, dict):
+        raise BakeError(f"{where}: settings must be a mapping, got {values!r}")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - names)
+    if unknown:
+        raise BakeError(f"{where}: unknown setting(s) {unknown} (known: {sorted(names)})")
+    try:
+        return cls(**{k: _coerce(v, hints[k], k) for k, v in values.items()})
+    except ValueError as e:
+        raise BakeError(f"{where}: {e}") from None
+
+
+def as_dict(settings: Any) -> dict:
+    """Settings as plain JSON values (inf as the string 'inf', tuples as lists), for hashes and manifests."""
+    out = {}
+    for k, v in dataclasses.asdict(settings).items():
+        if isinstance(v, float) and math.isinf(v):
+            v = "inf"
+        elif isinstance(v, tuple):
+            v = list(v)
+        out[k] = v
+    return out

@@ -1,0 +1,217 @@
+"""vertex_ao stage: per-vertex ambient occlusion, baked with Embree (DESIGN.md, "The AO quantity").
+
+AO(x) = 1 - (1/pi) * integral over the hemisphere of w(t(x, w)) (n.w) dw, with w(t) = (1 - t/D)^p for
+t < D, else 0 (p = 0: binary within D). Estimated by cosine-weighted RQMC (`bake.sampling`):
+AO ~ 1 - mean(w(t_i)), standard error from the spread of the replicate means.
+Receivers tagged `structural` are occluded by every structural object; all others by themselves alone
+(self AO, Hill 2010: props carry their own AO, structures their mutual AO). Vertices that share position
+and normal are baked once, so UV splits get no seams. A mesh instanced by several nodes with the same
+shape (equal metric L^T L of the world linear part) is baked once and keeps one shared `_AO`.
+"""
+from __future__ import annotations
+
+import functools
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from . import rays, sampling
+from .files import sha256_bytes
+from .scene import Level, SceneObject
+from .settings import as_dict
+
+NAME = "vertex_ao"
+#: Bumped whenever the stage's results change for the same inputs (part of the cache key).
+VERSION = 1
+#: Rays per block handed to one thread: large enough for Embree's batching, small enough for memory.
+BLOCK_RAYS = 1 << 18
+
+
+@dataclass(frozen=True)
+class Settings:
+    """vertex_ao parameters (pipeline.yaml `stages.vertex_ao`, or `extras.bake.vertex_ao` per object)."""
+
+    #: Tags whose objects get per-vertex AO.
+    receivers: tuple[str, ...] = ("rigid", "structural")
+    #: Rays per receiver per pass; rounded up to 16 replicates x a power of two (>= 16).
+    samples: int = 256
+    #: Cutoff distance D in world units (> 0, or inf): hits farther than D do not occlude.
+    distance: float = math.inf
+    #: Falloff exponent p >= 0 of w(t) = (1 - t/D)^p; 0 is binary occlusion within D.
+    falloff: float = 0.0
+    #: Adaptive mode: add passes to receivers whose standard error is above this (None: one pass).
+    target_error: float | None = None
+    #: Adaptive mode's cap on rays per receiver.
+    max_samples: int = 1024
+    #: Seed of the Sobol scramble and of every per-receiver rotation.
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.samples < 1 or self.max_samples < 1:
+            raise ValueError("'samples' and 'max_samples' must be >= 1")
+        if not self.distance >= 0:
+            raise ValueError(f"'distance' must be >= 0 or inf, got {self.distance}")
+        if not 0 <= self.falloff < math.inf:
+            raise ValueError(f"'falloff' must be a finite number >= 0, got {self.falloff}")
+        if self.target_error is not None and not self.target_error > 0:
+            raise ValueError(f"'target_error' must be > 0 or null, got {self.target_error}")
+
+    @property
+    def net_size(self) -> int:
+        """Points per replicate: samples / 16, rounded up to a power of two."""
+        return 1 << max(0, math.ceil(math.log2(max(1, math.ceil(self.samples / sampling.REPLICATES)))))
+
+
+@dataclass
+class Estimate:
+    """AO per receiver: value in [0, 1], its standard error, and the rays it took."""
+
+    ao: np.ndarray
+    se: np.ndarray
+    samples: np.ndarray
+    rays: int
+
+
+def _weights(scene: rays.RayScene, origins: np.ndarray, dirs: np.ndarray, settings: Settings) -> np.ndarray:
+    """Occlusion weight w(t) in [0, 1] per ray: OCCLUDED queries when binary, distances otherwise."""
+    d, p = settings.distance, settings.falloff
+    if p == 0 or math.isinf(d):
+        return rays.occluded(scene, origins, dirs, d).astype(np.float64)
+    t = rays.first_hit(scene, origins, dirs, d).astype(np.float64)
+    return np.where(t < d, np.power(np.clip(1.0 - t / d, 0.0, 1.0), p), 0.0)
+
+
+def estimate(scene: rays.RayScene, points: np.ndarray, normals: np.ndarray, key: np.uint64,
+             settings: Settings, jobs: int = 1, progress: Callable[[int], None] | None = None) -> Estimate:
+    """AO at receivers (points (n, 3) world, unit normals (n, 3)) against `scene`.
+
+    `key` (`sampling.object_key`) and the receiver's index select its random rotations, so a receiver's
+    value depends on its identity and the settings only. Adaptive passes follow `target_error`.
+    """
+    n = len(points)
+    m = settings.net_size
+    per_pass = sampling.REPLICATES * m
+    net = sampling.sobol_net(m, settings.seed)
+    s1, s2 = np.zeros(n), np.zeros(n)
+    reps = np.zeros(n, np.int64)
+    if n == 0 or settings.distance == 0:
+        return Estimate(np.ones(n), np.zeros(n), reps, 0)
+    origins = rays.offset_origins(scene.to_local(points), normals)
+    block = max(1, BLOCK_RAYS // per_pass)
+    active = np.arange(n)
+    total_rays = 0
+    while len(active):
+        first = reps[active[0]]
+        replicate_ids = np.arange(first, first + sampling.REPLICATES)
+
+        def run(chunk: np.ndarray) -> np.ndarray:
+            shifts = sampling.receiver_shifts(key, chunk, replicate_ids)
+            dirs = sampling.hemisphere_directions(normals[chunk], net, shifts).astype(np.float32)
+            org = np.repeat(origins[chunk], per_pass, axis=0)
+            w = _weights(scene, org, dirs.reshape(-1, 3), settings)
+            if progress:
+                progress(len(w))
+            return w.reshape(len(chunk), sampling.REPLICATES, m).mean(axis=2)
+
+        means = np.concatenate(rays.parallel_map(run, np.array_split(active, math.ceil(len(active) / block)), jobs))
+        s1[active] += means.sum(axis=1)
+        s2[active] += np.square(means).sum(axis=1)
+        reps[active] += sampling.REPLICATES
+        total_rays += len(active) * per_pass
+        if settings.target_error is None:
+            break
+        r = reps[active]
+        se_active = np.sqrt(np.maximum(s2[active] - s1[active] ** 2 / r, 0.0) / (r * (r - 1)))
+        active = active[(se_active > settings.target_error) & (r * m + per_pass <= settings.max_samples)]
+    mean_w = s1 / reps
+    se = np.sqrt(np.maximum(s2 - s1 * mean_w, 0.0) / (reps * (reps - 1)))
+    return Estimate(np.clip(1.0 - mean_w, 0.0, 1.0), se, reps * m, total_rays)
+
+
+@dataclass
+class Task:
+    """One bake: a receiver group (one object, or the instances of one mesh) against its occluder set."""
+
+    name: str
+    objects: list[SceneObject]
+    settings: Settings
+    occluders: list[SceneObject]
+    structural: bool
+
+    @functools.cached_property
+    def key(self) -> str:
+        """Cache key: stage version, settings, receiver geometry and occluder-set geometry."""
+        parts = [NAME, str(VERSION), repr(sorted(as_dict(self.settings).items())), self.name,
+                 self.objects[0].geometry_hash()] + [o.geometry_hash() for o in self.occluders]
+        return sha256_bytes("\0".join(parts).encode())
+
+
+@dataclass
+class Result:
+    """A task's output: per-vertex AO and standard error of its first object (float32), and its cost."""
+
+    ao: np.ndarray
+    se: np.ndarray
+    samples: np.ndarray
+    rays: int = 0
+    seconds: float = 0.0
+    receivers: int = 0
+    cached: bool = False
+    extra: dict = field(default_factory=dict)
+
+
+def _same_shape(a: SceneObject, b: SceneObject) -> bool:
+    """Whether two instances of a mesh have the same world shape up to a rigid motion (equal L^T L)."""
+    ma, mb = a.linear.T @ a.linear, b.linear.T @ b.linear
+    return bool(np.allclose(ma, mb, rtol=1e-9, atol=1e-12 * np.abs(ma).max()))
+
+
+def tasks(level: Level, settings_for: Callable[[SceneObject], Settings]) -> list[Task]:
+    """Group the level's receivers into tasks; instanced self-AO meshes share a task when shapes match."""
+    structural = [o for o in level.objects if "structural" in o.tags]
+    out: list[Task] = []
+    for obj in level.objects:
+        s = settings_for(obj)
+        if not obj.tags & set(s.receivers):
+            continue
+        if "structural" in obj.tags:
+            out.append(Task(obj.name, [obj], s, structural, True))
+            continue
+        match = next((t for t in out if not t.structural and not obj.skinned and not t.objects[0].skinned
+                      and t.objects[0].mesh == obj.mesh and t.settings == s and _same_shape(t.objects[0], obj)),
+                     None)
+        if match:
+            match.objects.append(obj)
+        else:
+            out.append(Task(obj.name, [obj], s, [obj], False))
+    return out
+
+
+def unique_receivers(obj: SceneObject) -> tuple[np.ndarray, np.ndarray]:
+    """Indices of the first vertex of each distinct (position, normal) pair, and each vertex's pair index."""
+    rows = np.concatenate([obj.vertices, obj.normals], axis=1).astype(np.float32)
+    _, first, inverse = np.unique(rows, axis=0, return_index=True, return_inverse=True)
+    order = np.argsort(first)
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    return first[order], rank[inverse.ravel()]
+
+
+def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = None) -> Result:
+    """Bake one task: build its occluder scene, estimate AO at its unique receivers, expand to vertices."""
+    start = time.perf_counter()
+    obj = task.objects[0]
+    scene = rays.build_scene((o.vertices, o.faces) for o in task.occluders)
+    first, inverse = unique_receivers(obj)
+    key = sampling.object_key(task.settings.seed, task.name)
+    est = estimate(scene, obj.vertices[first], obj.normals[first], key, task.settings, jobs, progress)
+    return Result(est.ao[inverse].astype(np.float32), est.se[inverse].astype(np.float32),
+                  est.samples[inverse].astype(np.int32), est.rays, time.perf_counter() - start, len(first))
+
+
+def estimate_rays(task: Task) -> int:
+    """Rays the first pass of `task` will cast (for progress bars; adaptive passes add to it)."""
+    return len(unique_receivers(task.objects[0])[0]) * sampling.REPLICATES * task.settings.net_size

@@ -1,0 +1,106 @@
+"""The `bake` command: parses, calls the `bake` library, prints. Exit codes: 0 clean, 2 bad input or usage."""
+from __future__ import annotations
+
+import json
+import os
+import sys
+from pathlib import Path
+
+import click
+
+from bake import config as config_mod, pipeline, report
+from bake.files import BakeError
+from bake.scene import load_level
+
+DEFAULT_CONFIG = Path("pipeline.yaml")
+
+
+def _fail(message: str) -> None:
+    click.echo(f"error: {message}", err=True)
+    sys.exit(2)
+
+
+def _config(path: Path | None, sets: tuple[str, ...]) -> config_mod.Config:
+    if path is None and DEFAULT_CONFIG.is_file():
+        path = DEFAULT_CONFIG
+    cfg = config_mod.load(path, set(pipeline.STAGES))
+    return config_mod.with_overrides(cfg, list(sets), set(pipeline.STAGES))
+
+
+def _progress_factory():
+    """Progress bars on a terminal only; CI logs and pipes get none."""
+    if not sys.stderr.isatty():
+        return None
+    bars = []
+
+    def factory(stage: str, total: int):
+        if bars:
+            bars.pop().render_finish()
+        bar = click.progressbar(length=max(total, 1), label=f"{stage:<10}", file=sys.stderr, show_eta=True)
+        bars.append(bar)
+        return bar.update
+
+    return factory
+
+
+config_option = click.option("-c", "--config", "config_path", type=click.Path(dir_okay=False, path_type=Path),
+                             help="Pipeline file (default: ./pipeline.yaml if present, else built-in defaults).")
+set_option = click.option("--set", "sets", multiple=True, metavar="STAGE.KEY=VALUE",
+                          help="Override one stage parameter, e.g. --set vertex_ao.samples=512 (repeatable).")
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(package_name="conviction-bake")
+def main() -> None:
+    """conviction-bake: bake AO and visibility data for a game level (after Hill, GDC 2010)."""
+
+
+@main.command()
+@click.argument("level", type=click.Path(path_type=Path))
+@config_option
+@click.option("-o", "--out", type=click.Path(file_okay=False, path_type=Path),
+              help="Output directory (default: build/<level name>).")
+@set_option
+@click.option("--only", multiple=True, metavar="STAGE", help="Run only this stage (repeatable).")
+@click.option("--jobs", "-j", type=click.IntRange(min=1), default=None,
+              help="Threads for ray queries (default: all cores). Results do not depend on it.")
+@click.option("--json", "as_json", is_flag=True, help="Print the report as JSON on stdout instead of a table.")
+def level(level: Path, config_path, out, sets, only, jobs, as_json) -> None:
+    """Bake LEVEL (.gltf, .glb or .obj) into a baked level directory."""
+    try:
+        cfg = _config(config_path, sets)
+        out = out or Path("build") / level.stem
+        scene = load_level(level, cfg.tags)
+        for w in scene.warnings:
+            click.echo(f"warning: {w}", err=True)
+        plan = pipeline.make_plan(scene, cfg, out, tuple(only))
+        rep = pipeline.run(plan, jobs or os.cpu_count() or 1, None if as_json else _progress_factory())
+    except BakeError as e:
+        _fail(str(e))
+    if as_json:
+        click.echo(json.dumps(rep, indent=1, sort_keys=True))
+    else:
+        click.echo(report.format_table(report.summary_rows(rep)))
+        click.echo(f"wrote {out} in {rep['seconds']:.2f} s")
+
+
+@main.command()
+@click.argument("level", type=click.Path(path_type=Path))
+@config_option
+@click.option("-o", "--out", type=click.Path(file_okay=False, path_type=Path),
+              help="Output directory whose cache is consulted (default: build/<level name>).")
+@set_option
+@click.option("--only", multiple=True, metavar="STAGE", help="Plan only this stage (repeatable).")
+def plan(level: Path, config_path, out, sets, only) -> None:
+    """Print what `bake level LEVEL` would run, what it would skip, and why. Writes nothing."""
+    try:
+        cfg = _config(config_path, sets)
+        scene = load_level(level, cfg.tags)
+        the_plan = pipeline.make_plan(scene, cfg, out or Path("build") / level.stem, tuple(only))
+    except BakeError as e:
+        _fail(str(e))
+    click.echo("\n".join(pipeline.describe(the_plan)))
+
+
+if __name__ == "__main__":
+    main()
