@@ -55,16 +55,18 @@ def build_scene(parts: Iterable[tuple[np.ndarray, np.ndarray]]) -> RayScene:
 
 
 def offset_origins(points: np.ndarray, normals: np.ndarray) -> np.ndarray:
-    """Move float32 points (n, 3) off their surface along unit normals (n, 3) by 256 ULPs per unit normal.
+    """Move float32 points (n, 3) off their surface along unit normals (n, 3).
 
-    Near zero (|p| < 1/32) the ULP is tiny, so a fixed 1/65536 * n is used there instead (Ray Tracing Gems 6-1).
+    The step is 256 ULPs of the point's largest coordinate magnitude (Ray Tracing Gems 6-1 uses each
+    component's own ULP; a point of a huge mesh with one coordinate near 0, such as (1e5, 0, 0), then gets
+    almost no offset along that axis although Embree's hit error there scales with 1e5). Near the origin
+    (all |p| < 1/32) the ULP is tiny, so a fixed 1/65536 * n is used instead, as in the listing.
     """
     p = np.ascontiguousarray(points, np.float32)
     n = np.asarray(normals, np.float32)
-    of_i = (_INT_SCALE * n).astype(np.int32)
-    bits = p.view(np.int32)
-    p_i = (bits + np.where(p < 0, -of_i, of_i)).view(np.float32)
-    return np.where(np.abs(p) < _ORIGIN, p + _FLOAT_SCALE * n, p_i).astype(np.float32)
+    big = np.abs(p).max(axis=1)
+    step = np.where(big < _ORIGIN, _FLOAT_SCALE, _INT_SCALE * np.spacing(big))
+    return (p + n * step[:, None]).astype(np.float32)
 
 
 def first_hit(scene: RayScene, origins: np.ndarray, dirs: np.ndarray, limit: float) -> np.ndarray:

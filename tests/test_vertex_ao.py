@@ -1,0 +1,201 @@
+"""vertex_ao against the exact form factors of REFERENCES.md, baked through the real pipeline from glTF."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+from bake import analytic
+from conftest import assert_within_error, bake_objects, grid, quad
+
+
+def _sphere(centre, r=1.0, subdivisions=4):
+    s = trimesh.creation.icosphere(subdivisions, radius=r)
+    return {"name": "sphere", "vertices": s.vertices + centre, "faces": s.faces, "tags": ["structural"]}
+
+
+def _inscribed_radius(obj) -> float:
+    """Smallest distance from the sphere's centre to a face plane: the tessellated sphere holds this ball."""
+    v = obj["vertices"] - obj["vertices"].mean(axis=0)
+    a, b, c = (v[obj["faces"][:, k]] for k in range(3))
+    n = np.cross(b - a, c - a)
+    return float(np.min(np.abs(np.einsum("ij,ij->i", n, a)) / np.linalg.norm(n, axis=1)))
+
+
+def _ground(n=40, half=6.0, **kw):
+    v, f, nrm = grid(n, -half, half, -half, half)
+    return {"name": "ground", "vertices": v, "faces": f, "normals": nrm, "tags": ["structural"], **kw}
+
+
+@pytest.mark.parametrize("height", [2.0, 0.5], ids=["above_horizon", "horizon_crossing"])
+def test_sphere_over_plane(tmp_path, height):
+    """Ground receivers under a unit sphere at `height`: h > r is the above-horizon regime; h < r sinks the
+    sphere into the ground so every receiver sees it cross its horizon (Snyder's formula).
+
+    Tessellation error, derived: the icosphere contains the ball of its inscribed radius r_in and lies inside
+    the unit ball, so its occluded directions are nested between theirs: 1 - F(r) <= AO <= 1 - F(r_in).
+    """
+    centre = np.array([0.0, 0.0, height])
+    sphere = _sphere(centre)
+    r_in = _inscribed_radius(sphere)
+    baked = bake_objects(tmp_path, [_ground(), sphere], samples=256)["ground"]
+    p = baked.vertices
+    keep = np.hypot(p[:, 0], p[:, 1]) > 1.05  # receivers outside the sphere's footprint on the ground
+    to_c = centre - p[keep]
+    d = np.linalg.norm(to_c, axis=1)
+    theta = np.arccos(to_c[:, 2] / d)
+    lo = 1.0 - analytic.sphere(d, 1.0, theta)
+    hi = 1.0 - analytic.sphere(d, r_in, theta)
+    assert_within_error(baked.ao[keep], baked.se[keep], baked.samples[keep], lo, hi, f"sphere h={height}")
+    if height < 1:
+        cos2, sin2 = (to_c[:, 2] / d) ** 2, 1.0 / d ** 2
+        assert np.all(cos2 < sin2), "every tested receiver must be in the horizon-crossing regime"
+
+
+def test_perpendicular_wall(tmp_path):
+    """A wall x in [-1, 2], z in [0, 1.5] standing at y = 1 on the ground (Howell B-4, two corner walls)."""
+    v, f, nrm = grid(40, -3.0, 4.0, -3.0, 0.95)
+    wall_v, wall_f = quad((-1, 1, 0), (2, 1, 0), (2, 1, 1.5), (-1, 1, 1.5))
+    baked = bake_objects(tmp_path, [
+        {"name": "ground", "vertices": v, "faces": f, "normals": nrm, "tags": ["structural"]},
+        {"name": "wall", "vertices": wall_v, "faces": wall_f, "tags": ["structural"]}], samples=256)["ground"]
+    p = baked.vertices
+    exact = 1.0 - analytic.perpendicular_rectangle(p[:, 0], p[:, 1], -1.0, 2.0, 1.0, 1.5)
+    rmse = assert_within_error(baked.ao, baked.se, baked.samples, exact, exact, "perpendicular wall")
+    assert rmse < 0.02
+
+
+def test_table_top(tmp_path):
+    """Floor receivers under and around a table top [-1, 1] x [-0.5, 0.5] at height 1 (four corner rectangles)."""
+    v, f, nrm = grid(40, -3.0, 3.0, -3.0, 3.0)
+    top_v, top_f = quad((-1, -0.5, 1), (1, -0.5, 1), (1, 0.5, 1), (-1, 0.5, 1))
+    baked = bake_objects(tmp_path, [
+        {"name": "floor", "vertices": v, "faces": f, "normals": nrm, "tags": ["structural"]},
+        {"name": "top", "vertices": top_v, "faces": top_f, "tags": ["structural"]}], samples=256)["floor"]
+    p = baked.vertices
+    exact = 1.0 - analytic.parallel_rectangle(p[:, 0], p[:, 1], -1.0, 1.0, -0.5, 0.5, 1.0)
+    rmse = assert_within_error(baked.ao, baked.se, baked.samples, exact, exact, "table top")
+    assert rmse < 0.02
+    centre = np.argmin(np.linalg.norm(p[:, :2], axis=1))
+    assert baked.ao[centre] < 0.7  # the darkening under the top is there: exact 1 - F = 0.553 at the centre
+
+
+def _wall_scene():
+    v, f, nrm = grid(16, -3.0, 4.0, -3.0, 0.95)
+    wall_v, wall_f = quad((-1, 1, 0), (2, 1, 0), (2, 1, 1.5), (-1, 1, 1.5))
+    return [{"name": "ground", "vertices": v, "faces": f, "normals": nrm, "tags": ["structural"]},
+            {"name": "wall", "vertices": wall_v, "faces": wall_f, "tags": ["structural"]}]
+
+
+@pytest.mark.parametrize("samples", [64, 256])
+def test_reported_error_matches_spread_across_seeds(tmp_path, samples):
+    """The reported standard error is honest: over 12 seeds, the RMS of each receiver's reported SE matches
+    the observed spread of its values across seeds, pooled over receivers, within a factor of 1.5."""
+    runs = [bake_objects(tmp_path / f"s{seed}", _wall_scene(), samples=samples, seed=seed)["ground"]
+            for seed in range(12)]
+    ao = np.stack([r.ao for r in runs])
+    se = np.stack([r.se for r in runs])
+    occluded = ao.std(axis=0) > 0
+    observed = np.sqrt(np.mean(ao[:, occluded].var(axis=0, ddof=1)))
+    reported = np.sqrt(np.mean(se[:, occluded] ** 2))
+    print(f"samples {samples}: observed spread {observed:.5f}, reported SE {reported:.5f}, "
+          f"ratio {reported / observed:.3f}")
+    assert 1 / 1.5 <= reported / observed <= 1.5
+
+
+def _table_scene(n=30, **ground_kw):
+    v, f, nrm = grid(n, -3.0, 3.0, -3.0, 3.0)
+    top_v, top_f = quad((-1, -0.5, 1), (1, -0.5, 1), (1, 0.5, 1), (-1, 0.5, 1))
+    return [{"name": "floor", "vertices": v, "faces": f, "normals": nrm, "tags": ["structural"], **ground_kw},
+            {"name": "top", "vertices": top_v, "faces": top_f, "tags": ["structural"], **ground_kw}]
+
+
+def _matrix(scale=1.0, translate=(0.0, 0.0, 0.0), tilt=0.0):
+    c, s = np.cos(tilt), np.sin(tilt)
+    m = np.diag([scale, scale, scale, 1.0])
+    m[:3, :3] = m[:3, :3] @ np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+    m[:3, 3] = translate
+    return m
+
+
+TRANSFORMS = {
+    "translate_1e5": _matrix(translate=(1e5, -1e5, 1e5), tilt=0.3),
+    "scale_1e-3": _matrix(scale=1e-3, tilt=0.3),
+    "scale_1e3": _matrix(scale=1e3, tilt=0.3),
+}
+
+
+@pytest.mark.parametrize("name", list(TRANSFORMS))
+def test_table_top_is_invariant_under_translation_and_scale(tmp_path, name):
+    """The table scene placed by a node transform 1e5 units from the origin, or scaled by 1e-3 or 1e3 (and
+    tilted, so no axis is special), gives the untransformed scene's exact AO within its errors."""
+    m = TRANSFORMS[name]
+    baked = bake_objects(tmp_path, _table_scene(matrix=m), samples=256)["floor"]
+    local = (np.linalg.inv(m) @ np.c_[baked.vertices, np.ones(len(baked.vertices))].T).T[:, :3]
+    exact = 1.0 - analytic.parallel_rectangle(local[:, 0], local[:, 1], -1.0, 1.0, -0.5, 0.5, 1.0)
+    assert_within_error(baked.ao, baked.se, baked.samples, exact, exact, f"table {name}")
+
+
+@pytest.mark.parametrize("name", list(TRANSFORMS) + ["vertices_at_1e5", "extent_2e5"])
+def test_flat_ground_has_no_self_intersection(tmp_path, name):
+    """A ground and a coplanar duplicate of it (z-fighting faces), alone: every vertex must be exactly 1.
+
+    Self-intersection speckle (a ray hitting its own or the twin surface) would show as AO < 1. Cases: the
+    transforms above; float32 vertex data stored 1e5 from the origin (axis-aligned: tilted float32 data there
+    is not coplanar, its rounding makes real bumps of 0.008 units); a tilted ground 2e5 units wide, whose
+    vertices sit up to 1e5 from the rebased centre, so the ULP-scaled origin offset is what saves them.
+    """
+    v, f, nrm = grid(24, -3.0, 3.0, -3.0, 3.0)
+    m = TRANSFORMS.get(name)
+    if name == "vertices_at_1e5":
+        v = v + 1e5
+    elif name == "extent_2e5":
+        v = v * (1e5 / 3.0) @ _matrix(tilt=0.3)[:3, :3].T
+        nrm = nrm @ _matrix(tilt=0.3)[:3, :3].T
+    objs = [{"name": n, "vertices": v, "faces": f, "normals": nrm, "tags": ["structural"], "matrix": m}
+            for n in ("ground", "ground_twin")]
+    baked = bake_objects(tmp_path, objs, samples=256)
+    for b in baked.values():
+        assert np.all(b.ao == 1.0) and np.all(b.se == 0.0)
+
+
+@pytest.mark.parametrize("distance", [0.0, 1e-6])
+def test_cutoff_near_zero_gives_no_occlusion(tmp_path, distance):
+    """D -> 0: nothing is close enough to occlude, so AO is exactly 1 everywhere (falloff 1)."""
+    baked = bake_objects(tmp_path, _table_scene(), samples=64, distance=distance, falloff=1.0)
+    assert all(np.all(b.ao == 1.0) for b in baked.values())
+
+
+def test_huge_falloff_exponent_stays_finite_and_monotone(tmp_path):
+    """p = 1e6 makes (1 - t/D)^p vanish for any t > 0: AO is finite, in [0, 1], and never below p = 1's AO
+    (the weight falls with p), which itself lies below the binary AO within D."""
+    runs = {p: bake_objects(tmp_path / str(p), _table_scene(), samples=256, distance=2.0, falloff=p)["floor"]
+            for p in (0.0, 1.0, 1e6)}
+    huge, one, binary = runs[1e6], runs[1.0], runs[0.0]
+    assert np.all(np.isfinite(huge.ao)) and np.all((huge.ao >= 0) & (huge.ao <= 1))
+    assert np.all(huge.ao == 1.0)  # the top is 1 unit above the floor: w = (1 - 1/2)^1e6 underflows to 0
+    assert np.all(one.ao >= binary.ao - 4 * np.hypot(one.se, binary.se))
+
+
+def test_concave_corner(tmp_path):
+    """Receivers on the inside edge of a floor meeting a wall at 90 degrees, normal bisecting the corner.
+
+    Exact: the open quarter-space w.y > 0, w.z > 0 projects to (1/pi) * int (w.y + w.z)/sqrt(2) dw =
+    (pi/2 + pi/2) / (sqrt(2) pi), so AO = 1/sqrt(2). D = 1 keeps the finite planes' ends out of reach.
+    """
+    n = 20
+    xs = np.linspace(-5, 5, n + 1)
+    ts = np.linspace(0, 5, n + 1)
+    X, T = np.meshgrid(xs, ts, indexing="ij")
+    floor = np.stack([X.ravel(), T.ravel(), np.zeros(X.size)], 1)
+    wall = np.stack([X.ravel(), np.zeros(X.size), T.ravel()], 1)
+    _, f, _ = grid(n, 0, 1, 0, 1)
+    nf, nw = np.tile([0.0, 0.0, 1.0], (len(floor), 1)), np.tile([0.0, 1.0, 0.0], (len(wall), 1))
+    edge = T.ravel() == 0
+    nf[edge] = nw[edge] = np.array([0.0, 1.0, 1.0]) / np.sqrt(2)
+    obj = {"name": "corner", "vertices": np.concatenate([floor, wall]), "faces": np.concatenate([f, f + len(floor)]),
+           "normals": np.concatenate([nf, nw]), "tags": ["structural"]}
+    b = bake_objects(tmp_path, [obj], samples=1024, distance=1.0)["corner"]
+    sel = np.concatenate([edge, edge]) & (np.abs(b.vertices[:, 0]) < 4)
+    exact = np.full(sel.sum(), 1.0 / np.sqrt(2.0))
+    assert_within_error(b.ao[sel], b.se[sel], b.samples[sel], exact, exact, "concave corner")
