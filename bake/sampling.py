@@ -52,14 +52,6 @@ def sobol_net(m: int, seed: int) -> np.ndarray:
     return qmc.Sobol(d=2, scramble=True, seed=np.random.default_rng(seed)).random(m2)
 
 
-def cosine_hemisphere(u: np.ndarray) -> np.ndarray:
-    """Map points of [0, 1)^2 (..., 2) to unit directions (..., 3) about +Z with density cos(theta)/pi."""
-    r = np.sqrt(u[..., 0])
-    phi = 2.0 * np.pi * u[..., 1]
-    z = np.sqrt(np.maximum(0.0, 1.0 - u[..., 0]))
-    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=-1)
-
-
 def tangent_frames(normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Orthonormal tangents (t, b) for unit normals (n, 3), continuous except at n.z = -1.
 
@@ -75,12 +67,23 @@ def tangent_frames(normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def hemisphere_directions(normals: np.ndarray, net: np.ndarray, shifts: np.ndarray) -> np.ndarray:
-    """World directions (n, R * m, 3) about each normal: the net shifted per replicate, cosine-mapped.
+    """World directions, float32 (n * R * m, 3), cosine-distributed about each unit normal (n, 3).
 
-    normals: (n, 3) unit; net: (m, 2); shifts: (n, R, 2). Ordering: replicate-major within a receiver.
+    net: (m, 2) points of [0, 1)^2; shifts: (n, R, 2) per receiver and replicate. The point u, shifted to
+    frac(u + s), maps to r = sqrt(u1), phi = 2 pi u2, z = sqrt(1 - u1) (density cos(theta)/pi). The shift
+    of u2 is a rotation by 2 pi s2 about the normal, so phi's cosine and sine come from angle sums of the
+    net's and the shift's (a few float32 multiplies per ray instead of trigonometry per ray).
+    Ordering: receiver-major, then replicate, then net point.
     """
-    u = np.mod(net[None, None, :, :] + shifts[:, :, None, :], 1.0).reshape(len(normals), -1, 2)
-    local = cosine_hemisphere(u)
+    n, reps, m = len(normals), shifts.shape[1], len(net)
+    u = net[None, None, :, 0].astype(np.float32) + shifts[:, :, None, 0].astype(np.float32)
+    np.subtract(u, np.float32(1.0), out=u, where=u >= 1.0)
+    r = np.sqrt(u)
+    z = np.sqrt(np.maximum(np.float32(1.0) - u, np.float32(0.0)))
+    c0, s0 = np.cos(2 * np.pi * net[:, 1]).astype(np.float32), np.sin(2 * np.pi * net[:, 1]).astype(np.float32)
+    c1 = np.cos(2 * np.pi * shifts[:, :, 1:2]).astype(np.float32)
+    s1 = np.sin(2 * np.pi * shifts[:, :, 1:2]).astype(np.float32)
+    local = np.stack([r * (c0 * c1 - s0 * s1), r * (s0 * c1 + c0 * s1), z], axis=-1).reshape(n, reps * m, 3)
     t, b = tangent_frames(normals)
-    return (local[..., 0:1] * t[:, None, :] + local[..., 1:2] * b[:, None, :]
-            + local[..., 2:3] * normals[:, None, :])
+    frame = np.stack([t, b, normals], axis=1).astype(np.float32)
+    return np.matmul(local, frame).reshape(-1, 3)

@@ -76,12 +76,24 @@ class Estimate:
 
 
 def _weights(scene: rays.RayScene, origins: np.ndarray, dirs: np.ndarray, settings: Settings) -> np.ndarray:
-    """Occlusion weight w(t) in [0, 1] per ray: OCCLUDED queries when binary, distances otherwise."""
+    """Occlusion weight w(t) in [0, 1] per ray: OCCLUDED queries (bool) when binary, distances otherwise."""
     d, p = settings.distance, settings.falloff
     if p == 0 or math.isinf(d):
-        return rays.occluded(scene, origins, dirs, d).astype(np.float64)
+        return rays.occluded(scene, origins, dirs, d)
     t = rays.first_hit(scene, origins, dirs, d).astype(np.float64)
     return np.where(t < d, np.power(np.clip(1.0 - t / d, 0.0, 1.0), p), 0.0)
+
+
+def block_rays(origins: np.ndarray, normals: np.ndarray, net: np.ndarray, key: np.uint64, chunk: np.ndarray,
+               replicate_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The rays of receivers `chunk` for replicates `replicate_ids`: float32 origins and directions (k, 3).
+
+    origins: offset ray origins of all receivers (scene frame); normals: their unit normals (world).
+    Receiver-major, then replicate, then net point: the layout `estimate` reduces.
+    """
+    shifts = sampling.receiver_shifts(key, chunk, replicate_ids)
+    dirs = sampling.hemisphere_directions(normals[chunk], net, shifts)
+    return np.repeat(origins[chunk], len(replicate_ids) * len(net), axis=0), dirs
 
 
 def estimate(scene: rays.RayScene, points: np.ndarray, normals: np.ndarray, key: np.uint64,
@@ -108,10 +120,8 @@ def estimate(scene: rays.RayScene, points: np.ndarray, normals: np.ndarray, key:
         replicate_ids = np.arange(first, first + sampling.REPLICATES)
 
         def run(chunk: np.ndarray) -> np.ndarray:
-            shifts = sampling.receiver_shifts(key, chunk, replicate_ids)
-            dirs = sampling.hemisphere_directions(normals[chunk], net, shifts).astype(np.float32)
-            org = np.repeat(origins[chunk], per_pass, axis=0)
-            w = _weights(scene, org, dirs.reshape(-1, 3), settings)
+            org, dirs = block_rays(origins, normals, net, key, chunk, replicate_ids)
+            w = _weights(scene, org, dirs, settings)
             if progress:
                 progress(len(w))
             return w.reshape(len(chunk), sampling.REPLICATES, m).mean(axis=2)
@@ -164,9 +174,13 @@ class Result:
 
 
 def _same_shape(a: SceneObject, b: SceneObject) -> bool:
-    """Whether two instances of a mesh have the same world shape up to a rigid motion (equal L^T L)."""
+    """Whether two instances of a mesh have the same world shape up to a rigid motion (equal L^T L).
+
+    The tolerance, 1e-5 relative, accepts float32-rounded rotations (glTF stores quaternions as float32)
+    and changes AO far less than its sampling error.
+    """
     ma, mb = a.linear.T @ a.linear, b.linear.T @ b.linear
-    return bool(np.allclose(ma, mb, rtol=1e-9, atol=1e-12 * np.abs(ma).max()))
+    return bool(np.allclose(ma, mb, rtol=0.0, atol=1e-5 * np.abs(ma).max()))
 
 
 def tasks(level: Level, settings_for: Callable[[SceneObject], Settings]) -> list[Task]:

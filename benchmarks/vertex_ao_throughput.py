@@ -1,0 +1,70 @@
+"""Baker throughput against raw Embree: rays per second of `vertex_ao.estimate` and of bare
+`EmbreeScene.run(..., query='OCCLUDED')` on exactly the same rays, blocks and thread count, and their ratio.
+
+Target (issue 2): the baker sustains >= 0.8 of raw OCCLUDED throughput with 2 threads.
+Usage: python benchmarks/vertex_ao_throughput.py [--level assets/market/market.glb] [--jobs 2] [--samples 256]
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import time
+
+import numpy as np
+
+from bake import rays, sampling, vertex_ao
+from bake.scene import load_level
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--level", default="assets/market/market.glb")
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--samples", type=int, default=256)
+    ap.add_argument("--distance", type=float, default=4.0, help="cutoff D in world units (binary within D)")
+    ap.add_argument("--repeat", type=int, default=3, help="best of this many timings")
+    args = ap.parse_args()
+
+    level = load_level(args.level)
+    structural = [o for o in level.objects if "structural" in o.tags]
+    scene = rays.build_scene((o.vertices, o.faces) for o in structural)
+    firsts = [vertex_ao.unique_receivers(o)[0] for o in structural]
+    points = np.concatenate([o.vertices[f] for o, f in zip(structural, firsts)])
+    normals = np.concatenate([o.normals[f] for o, f in zip(structural, firsts)])
+    settings = vertex_ao.Settings(samples=args.samples, distance=args.distance, falloff=0.0)
+    key = sampling.object_key(settings.seed, "benchmark")
+    print(f"{args.level}: {scene.triangles:,} triangles, {len(points):,} receivers, "
+          f"{settings.net_size * sampling.REPLICATES} rays each, D = {args.distance}, {args.jobs} thread(s)")
+
+    def best(fn):
+        times = []
+        for _ in range(args.repeat):
+            t0 = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - t0)
+        return min(times)
+
+    for jobs in sorted({1, args.jobs}):
+        est = {}
+        t_baker = best(lambda: est.update(e=vertex_ao.estimate(scene, points, normals, key, settings, jobs)))
+        n_rays = est["e"].rays
+        origins = rays.offset_origins(scene.to_local(points), normals)
+        net = sampling.sobol_net(settings.net_size, settings.seed)
+        block = max(1, vertex_ao.BLOCK_RAYS // (sampling.REPLICATES * settings.net_size))
+        chunks = np.array_split(np.arange(len(points)), math.ceil(len(points) / block))
+        reps = np.arange(sampling.REPLICATES)
+        batches = [vertex_ao.block_rays(origins, normals, net, key, c, reps) for c in chunks]
+        tfar = [np.full(len(o), args.distance, np.float32) for o, _ in batches]
+
+        def raw():
+            rays.parallel_map(lambda i: scene.embree.run(batches[i][0], batches[i][1], dists=tfar[i],
+                                                         query="OCCLUDED"), range(len(batches)), jobs)
+
+        t_raw = best(raw)
+        baker, bare = n_rays / t_baker / 1e6, n_rays / t_raw / 1e6
+        print(f"jobs {jobs}: baker {baker:6.2f} Mrays/s ({t_baker:.3f} s), raw OCCLUDED {bare:6.2f} Mrays/s "
+              f"({t_raw:.3f} s), ratio {baker / bare:.3f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,105 @@
+"""The `bake` command: exit codes, one-line errors, nothing damaged on bad input, --json, plan, --set."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from cli.main import main
+from conftest import grid, quad, write_level
+
+
+def _level(tmp_path, nan=False):
+    v, f, nrm = grid(10, -2.0, 2.0, -2.0, 2.0)
+    top_v, top_f = quad((-1, -0.5, 1), (1, -0.5, 1), (1, 0.5, 1), (-1, 0.5, 1))
+    if nan:
+        top_v[0, 0] = np.nan
+    return write_level(tmp_path / "cafe.glb", [
+        {"name": "floor", "vertices": v, "faces": f, "normals": nrm, "tags": ["structural"]},
+        {"name": "table_top", "vertices": top_v, "faces": top_f, "tags": ["structural"]}])
+
+
+def test_level_bakes_prints_a_summary_and_defaults_out_to_build(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    level = _level(tmp_path)
+    res = CliRunner().invoke(main, ["level", str(level), "--set", "vertex_ao.samples=32", "--jobs", "2"])
+    assert res.exit_code == 0, res.output
+    assert "vertex_ao" in res.output and "Mrays/s" in res.output
+    assert (tmp_path / "build" / "cafe" / "level.glb").is_file()
+
+
+def test_json_output_is_the_report(tmp_path):
+    res = CliRunner().invoke(main, ["level", str(_level(tmp_path)), "-o", str(tmp_path / "o"), "--json",
+                                    "--set", "vertex_ao.samples=32"])
+    assert res.exit_code == 0
+    report = json.loads(res.stdout)
+    assert report["stages"]["vertex_ao"]["totals"]["objects"] == 2
+    assert report == json.loads((tmp_path / "o" / "report.json").read_text())
+
+
+def test_bad_input_is_one_line_exit_2_and_earlier_output_survives(tmp_path):
+    out = tmp_path / "o"
+    runner = CliRunner()
+    assert runner.invoke(main, ["level", str(_level(tmp_path)), "-o", str(out), "--set", "vertex_ao.samples=32"]
+                         ).exit_code == 0
+    before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    res = runner.invoke(main, ["level", str(_level(tmp_path, nan=True)), "-o", str(out)])
+    assert res.exit_code == 2
+    assert res.stderr.strip() == "error: table_top: 1 vertex position(s) are NaN or Inf"
+    assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
+
+
+def test_bad_input_on_a_fresh_output_writes_nothing(tmp_path):
+    res = CliRunner().invoke(main, ["level", str(_level(tmp_path, nan=True)), "-o", str(tmp_path / "o")])
+    assert res.exit_code == 2 and not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--set", "vertex_ao.samples=lots"], "error: stages.vertex_ao: 'samples' must be an integer, got 'lots'"),
+    (["--set", "vertex_ao.distance=-1"], "error: stages.vertex_ao: 'distance' must be >= 0 or inf, got -1.0"),
+    (["--set", "nonsense"], "error: --set nonsense: expected stage.key=value"),
+    (["--set", "vertex_ao.colour=red"], "error: stages.vertex_ao: unknown setting(s) ['colour']"),
+    (["--only", "lightning"], "error: --only: unknown stage(s) ['lightning']"),
+])
+def test_bad_settings_are_one_line_exit_2(tmp_path, args, message):
+    res = CliRunner().invoke(main, ["level", str(_level(tmp_path)), "-o", str(tmp_path / "o"), *args])
+    assert res.exit_code == 2
+    assert res.stderr.startswith(message) and res.stderr.count("\n") == 1
+
+
+def test_missing_level_file(tmp_path):
+    res = CliRunner().invoke(main, ["level", str(tmp_path / "nope.glb")])
+    assert res.exit_code == 2 and "level file not found" in res.stderr
+
+
+def test_plan_says_what_would_run_and_what_is_cached(tmp_path):
+    level, out = _level(tmp_path), tmp_path / "o"
+    runner = CliRunner()
+    first = runner.invoke(main, ["plan", str(level), "-o", str(out)])
+    assert first.exit_code == 0 and "vertex_ao: 2 to bake, 0 unchanged" in first.output
+    assert not out.exists()
+    runner.invoke(main, ["level", str(level), "-o", str(out), "--set", "vertex_ao.samples=32"])
+    again = runner.invoke(main, ["plan", str(level), "-o", str(out), "--set", "vertex_ao.samples=32"])
+    assert "vertex_ao: 0 to bake, 2 unchanged (cached)" in again.output
+    skipped = runner.invoke(main, ["plan", str(level), "--set", "vertex_ao.receivers=[character]"])
+    assert "vertex_ao: skipped: no objects tagged character" in skipped.output
+
+
+def test_pipeline_file_tags_and_stage_settings(tmp_path):
+    cfg = tmp_path / "p.yaml"
+    cfg.write_text("tags:\n  field: ['table_*']\nstages:\n  vertex_ao:\n    samples: 32\n    distance: 2\n")
+    res = CliRunner().invoke(main, ["level", str(_level(tmp_path)), "-c", str(cfg), "-o", str(tmp_path / "o"),
+                                    "--json"])
+    assert res.exit_code == 0
+    manifest = json.loads((tmp_path / "o" / "manifest.json").read_text())
+    assert manifest["settings"]["stages"]["vertex_ao"]["distance"] == 2.0
+    assert manifest["settings"]["tags"] == {"field": ["table_*"]}
+
+
+def test_console_script_help():
+    res = subprocess.run([sys.executable, "-m", "cli.main", "--help"], capture_output=True, text=True)
+    assert res.returncode == 0 and "level" in res.stdout and "plan" in res.stdout

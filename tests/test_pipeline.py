@@ -1,0 +1,174 @@
+"""Planner, cache, determinism, instancing and output layout of a bake, through the real pipeline."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import trimesh
+
+from bake import config, gltf, pipeline, sampling
+from bake.files import sha256_file
+from bake.gltf_validator import validate
+from bake.scene import add_mesh, load_level
+from conftest import bake_objects, grid, quad, read_ao, write_level
+
+
+def _scene():
+    v, f, nrm = grid(60, -4.0, 4.0, -4.0, 4.0)
+    top_v, top_f = quad((-1, -0.5, 1), (1, -0.5, 1), (1, 0.5, 1), (-1, 0.5, 1))
+    box = trimesh.creation.box(extents=(0.5, 0.5, 0.5))
+    cup = trimesh.creation.annulus(0.3, 0.5, 0.6, sections=24)
+    return [{"name": "floor", "vertices": v, "faces": f, "normals": nrm, "tags": ["structural"]},
+            {"name": "top", "vertices": top_v, "faces": top_f, "tags": ["structural"]},
+            {"name": "crate", "vertices": box.vertices, "faces": box.faces},
+            {"name": "cup", "vertices": cup.vertices, "faces": cup.faces, "tags": ["field"]}]
+
+
+def _bake(level_path, out, jobs=1, **settings):
+    cfg = config.Config(stages={"vertex_ao": settings})
+    return pipeline.run(pipeline.make_plan(load_level(level_path, cfg.tags), cfg, out), jobs)
+
+
+def _hashes(out):
+    return {p.relative_to(out).as_posix(): sha256_file(p) for p in sorted(out.rglob("*")) if p.is_file()
+            and p.name not in ("report.json", "report.html")}
+
+
+def test_outputs_are_byte_identical_across_job_counts(tmp_path):
+    """--jobs 1 and --jobs 2 give the same level.glb, manifest and cache, byte for byte (several blocks)."""
+    level = write_level(tmp_path / "level.glb", _scene())
+    _bake(level, tmp_path / "j1", jobs=1)
+    _bake(level, tmp_path / "j2", jobs=2)
+    h1, h2 = _hashes(tmp_path / "j1"), _hashes(tmp_path / "j2")
+    assert "level.glb" in h1 and "manifest.json" in h1 and h1 == h2
+
+
+def test_unchanged_second_bake_rebakes_nothing(tmp_path):
+    level = write_level(tmp_path / "level.glb", _scene())
+    first = _bake(level, tmp_path / "out")
+    before = _hashes(tmp_path / "out")
+    second = _bake(level, tmp_path / "out")
+    totals = second["stages"]["vertex_ao"]["totals"]
+    assert first["stages"]["vertex_ao"]["totals"]["baked"] == 4
+    assert totals["baked"] == 0 and totals["cached"] == 4 and totals["rays"] == 0
+    assert all(o["cached"] for o in second["stages"]["vertex_ao"]["objects"])
+    assert _hashes(tmp_path / "out") == before
+
+
+def test_changed_object_rebakes_only_what_depends_on_it(tmp_path):
+    """A prop's own setting re-bakes that prop; moving a structural object re-bakes every structural one."""
+    objs = _scene()
+    level = write_level(tmp_path / "level.glb", objs)
+    _bake(level, tmp_path / "out")
+    objs[2]["settings"] = {"vertex_ao": {"samples": 64}}
+    write_level(level, objs)
+    rep = _bake(level, tmp_path / "out")
+    baked = {o["name"] for o in rep["stages"]["vertex_ao"]["objects"] if not o["cached"]}
+    assert baked == {"crate"}
+    objs[1]["vertices"] = objs[1]["vertices"] + [0, 0, 0.1]
+    write_level(level, objs)
+    rep = _bake(level, tmp_path / "out")
+    baked = {o["name"] for o in rep["stages"]["vertex_ao"]["objects"] if not o["cached"]}
+    assert baked == {"floor", "top"}
+    assert len(list((tmp_path / "out" / "cache" / "vertex_ao").glob("*.npy"))) == 4  # stale results pruned
+
+
+def test_stage_without_inputs_is_left_out_and_writes_nothing(tmp_path):
+    """No receivers tagged for vertex_ao: the plan says why, no cache folder, no _AO in the output."""
+    level = write_level(tmp_path / "level.glb", _scene())
+    rep = _bake(level, tmp_path / "out", receivers=["character"])
+    assert rep["stages"]["vertex_ao"] == {"status": "skipped", "reason": "no objects tagged character"}
+    assert not (tmp_path / "out" / "cache").exists()
+    assert read_ao(tmp_path / "out" / "level.glb") == {}
+
+
+def test_output_glb_passes_khronos_validator_and_keeps_nodes(tmp_path):
+    level = write_level(tmp_path / "level.glb", _scene())
+    _bake(level, tmp_path / "out")
+    out = tmp_path / "out" / "level.glb"
+    report = validate(out)
+    assert report["issues"]["numErrors"] == 0, report["issues"]["messages"][:5]
+    src, dst = gltf.read(level).json, gltf.read(out).json
+    assert [n["name"] for n in src["nodes"]] == [n["name"] for n in dst["nodes"]]
+    assert [n.get("matrix") for n in src["nodes"]] == [n.get("matrix") for n in dst["nodes"]]
+    for name, ao in read_ao(out).items():
+        assert ao.dtype == np.float32 and np.all((ao >= 0) & (ao <= 1)), name
+    acc = dst["accessors"][dst["meshes"][0]["primitives"][0]["attributes"]["_AO"]]
+    assert (acc["componentType"], acc["type"]) == (5126, "SCALAR")
+
+
+def test_manifest_lists_inputs_settings_and_every_baked_file(tmp_path):
+    level = write_level(tmp_path / "level.glb", _scene())
+    _bake(level, tmp_path / "out", samples=64)
+    out = tmp_path / "out"
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["inputs"][0]["sha256"] == load_level(level).input_hash
+    assert manifest["settings"]["stages"]["vertex_ao"]["samples"] == 64
+    assert manifest["files"] == {k: v for k, v in _hashes(out).items() if k != "manifest.json"}
+    report = json.loads((out / "report.json").read_text())
+    for obj in report["stages"]["vertex_ao"]["objects"]:
+        assert {"receivers", "samples", "rays", "seconds", "mean_se", "p95_se"} <= set(obj)
+    assert report["stages"]["vertex_ao"]["totals"]["rays_per_second"] > 0
+
+
+def _instances(tags):
+    ring = trimesh.creation.annulus(0.3, 0.5, 0.6, sections=12)
+    w = gltf.Writer()
+    add_mesh(w, "ring_a", ring.vertices, ring.faces, extras={"bake": {"tags": tags}})
+    for k, (x, rot) in enumerate([(0.4, [0, 0, 0.7071068, 0.7071068]), (3.0, [0, 0, 0, 1])]):
+        w.json["nodes"].append({"name": f"ring_{'bc'[k]}", "mesh": 0, "translation": [x, 0, 0], "rotation": rot,
+                                "extras": {"bake": {"tags": tags}}})
+        w.json["scenes"][0]["nodes"].append(len(w.json["nodes"]) - 1)
+    return w.glb()
+
+
+def test_instanced_self_ao_mesh_is_baked_once_and_shared(tmp_path):
+    """Three nodes of one mesh (rigid): one task, one `_AO` on the one shared mesh."""
+    (tmp_path / "level.glb").write_bytes(_instances(["rigid"]))
+    rep = _bake(tmp_path / "level.glb", tmp_path / "out")
+    objects = rep["stages"]["vertex_ao"]["objects"]
+    assert len(objects) == 1 and objects[0]["instances"] == ["ring_a", "ring_b", "ring_c"]
+    doc = gltf.read(tmp_path / "out" / "level.glb").json
+    assert len(doc["meshes"]) == 1 and {n["mesh"] for n in doc["nodes"]} == {0}
+    assert validate(tmp_path / "out" / "level.glb")["issues"]["numErrors"] == 0
+
+
+def test_instanced_structural_mesh_gets_a_copy_per_node(tmp_path):
+    """Structural AO depends on the neighbours, so each node gets its own mesh with its own `_AO`."""
+    (tmp_path / "level.glb").write_bytes(_instances(["structural"]))
+    _bake(tmp_path / "level.glb", tmp_path / "out")
+    out = tmp_path / "out" / "level.glb"
+    doc = gltf.read(out).json
+    assert len(doc["meshes"]) == 3 and sorted(n["mesh"] for n in doc["nodes"]) == [0, 1, 2]
+    ao = read_ao(out)
+    assert not np.array_equal(ao["ring_a"], ao["ring_b"])  # ring_b overlaps ring_a, ring_c stands apart
+    assert validate(out)["issues"]["numErrors"] == 0
+
+
+def test_vertices_sharing_position_and_normal_get_one_value(tmp_path):
+    """A UV seam: the grid's middle column duplicated for the right half's faces. Both copies, equal values."""
+    v, f, nrm = grid(20, -2.0, 2.0, -2.0, 2.0)
+    top_v, top_f = quad((-1, -0.5, 1), (1, -0.5, 1), (1, 0.5, 1), (-1, 0.5, 1))
+    seam = np.where(np.isclose(v[:, 0], 0.0))[0]
+    dup = np.arange(len(v), len(v) + len(seam))
+    right = v[f].mean(axis=1)[:, 0] > 0
+    remap = np.arange(len(v))
+    remap[seam] = dup
+    f = np.where(right[:, None], remap[f], f)
+    v, nrm = np.concatenate([v, v[seam]]), np.concatenate([nrm, nrm[seam]])
+    b = bake_objects(tmp_path, [
+        {"name": "floor", "vertices": v, "faces": f, "normals": nrm, "tags": ["structural"]},
+        {"name": "top", "vertices": top_v, "faces": top_f, "tags": ["structural"]}])["floor"]
+    np.testing.assert_array_equal(b.ao[seam], b.ao[dup])
+    assert np.any(b.ao[seam] < 1.0)
+
+
+def test_adaptive_passes_reach_the_target_or_the_cap(tmp_path):
+    """target_error: every receiver ends with SE <= target or with max_samples rays; cheaper ones stop early."""
+    objs = _scene()[:2]
+    base = bake_objects(tmp_path / "base", objs, samples=64)["floor"]
+    adapt = bake_objects(tmp_path / "adapt", objs, samples=64, target_error=0.01, max_samples=1024)["floor"]
+    per_pass = sampling.REPLICATES * 4
+    assert np.all((adapt.se <= 0.01) | (adapt.samples + per_pass > 1024))
+    assert adapt.samples.min() == 64 and adapt.samples.max() > 64
+    assert adapt.se.mean() < base.se.mean()
