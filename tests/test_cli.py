@@ -103,3 +103,16 @@ def test_pipeline_file_tags_and_stage_settings(tmp_path):
 def test_console_script_help():
     res = subprocess.run([sys.executable, "-m", "cli.main", "--help"], capture_output=True, text=True)
     assert res.returncode == 0 and "level" in res.stdout and "plan" in res.stdout
+
+
+def test_repository_pipeline_file_is_valid(tmp_path):
+    """The documented default pipeline parses: known stages, known keys, valid values."""
+    from pathlib import Path
+
+    from bake import config, pipeline, settings
+
+    root = Path(__file__).resolve().parents[1]
+    cfg = config.load(root / "pipeline.yaml", set(pipeline.STAGES))
+    for name, stage in pipeline.STAGES.items():
+        settings.parse(stage.Settings, cfg.stages.get(name, {}), name)
+    assert cfg.tags["structural"]

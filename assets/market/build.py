@@ -13,6 +13,7 @@ Run from the repository root: python assets/market/build.py
 """
 from __future__ import annotations
 
+import itertools
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
@@ -119,6 +120,7 @@ def capsule(radius: float, p0: np.ndarray, p1: np.ndarray, count: tuple[int, int
 
 
 def sphere(radius: float, centre: Iterable[float], subdivisions: int = 2) -> Part:
+    """Smooth icosphere around `centre`."""
     m = creation.icosphere(subdivisions=subdivisions, radius=radius)
     m.apply_translation(np.asarray(centre, float))
     return smooth(m)
@@ -304,7 +306,6 @@ def window_openings(length: float, height: float, doors: list[float], margin: fl
 def building(spec: BuildingSpec) -> Part:
     """A hollow shell: the facade has doors and windows, the two side walls windows, the back wall
     none; inner floor slabs per storey, a roof slab and a cornice along the facade."""
-    normal = {"+x": 0, "-x": 0, "+z": 2, "-z": 2}[spec.facade]
     parts = []
     for side in ("+x", "-x", "+z", "-z"):
         frame, length = side_frame(spec.x0, spec.x1, spec.z0, spec.z1, side)
@@ -313,7 +314,7 @@ def building(spec: BuildingSpec) -> Part:
             openings = [door(u) for u in doors] + window_openings(length, spec.height, doors)
             cornice = box((0.0, spec.height - 0.35, 0.0), (length, spec.height, 0.3))
             parts.append(moved(merge([wall(length, spec.height, openings), cornice]), frame))
-        elif {"+x": 0, "-x": 0, "+z": 2, "-z": 2}[side] != normal:  # a side wall
+        elif side[1] != spec.facade[1]:  # a side wall (perpendicular to the facade)
             parts.append(moved(wall(length, spec.height, window_openings(length, spec.height, [])), frame))
         else:  # the back wall, at the edge of the level
             parts.append(moved(wall(length, spec.height, []), frame))
@@ -430,15 +431,16 @@ def crate(size: float = 0.6, batten: float = 0.06) -> Part:
     h = size / 2
     parts = [box((-h + 0.02, 0.0, -h + 0.02), (h - 0.02, size - 0.02, h - 0.02))]
     lo, hi = (-h, 0.0, -h), (h, size, h)
-    for axis in range(3):
-        for a in (0, 1):
-            for b in (0, 1):
-                corner_lo, corner_hi = list(lo), list(hi)
-                for k, pick in zip([i for i in range(3) if i != axis], (a, b)):
-                    edge = (lo, hi)[pick][k]
-                    corner_lo[k] = edge if pick == 0 else edge - batten
-                    corner_hi[k] = edge + batten if pick == 0 else edge
-                parts.append(box(corner_lo, corner_hi))
+    for axis in range(3):  # four battens run along each axis, one at each edge parallel to it
+        others = [k for k in range(3) if k != axis]
+        for corner in itertools.product((False, True), repeat=2):
+            b_lo, b_hi = list(lo), list(hi)
+            for k, at_hi in zip(others, corner):
+                if at_hi:
+                    b_lo[k] = hi[k] - batten
+                else:
+                    b_hi[k] = lo[k] + batten
+            parts.append(box(b_lo, b_hi))
     return merge(parts)
 
 
@@ -548,10 +550,9 @@ def character(writer: gltf.Writer, name: str, x: float, z: float, yaw: float, sc
     world = []
     for joint, parent, offset, rotation in SKELETON:
         local = joint_matrix(offset, rotation, scale)
-        node = {"name": f"{name}_{joint}", "translation": [float(v) for v in local[:3, 3]]}
         if parent is None:  # the root also carries the character's place and heading
             local = pose(x, 0.0, z, yaw) @ local
-            node["translation"] = [float(v) for v in local[:3, 3]]
+        node = {"name": f"{name}_{joint}", "translation": [float(v) for v in local[:3, 3]]}
         quat = trimesh.transformations.quaternion_from_matrix(local)  # (w, x, y, z)
         if not np.allclose(quat, [1, 0, 0, 0]):
             node["rotation"] = [float(quat[1]), float(quat[2]), float(quat[3]), float(quat[0])]

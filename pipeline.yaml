@@ -1,0 +1,25 @@
+# conviction-bake: the default pipeline.
+# `bake level LEVEL` reads ./pipeline.yaml when no -c is given. Every parameter can be overridden per
+# object in the glTF node's extras ({"bake": {"vertex_ao": {"samples": 512}}}) and on the command line
+# (--set vertex_ao.samples=512). Unknown keys are errors, so a typo never silently falls back.
+
+# Tags by name glob (fnmatch, case-sensitive), added to the tags a node carries in extras.bake.tags.
+#   structural  big static meshes: AO against all structural meshes; welded into occluders
+#   rigid       props (the default for untagged meshes): self AO only
+#   field       props that darken their surroundings: get an AO field volume
+#   character   skinned meshes: analytic ellipsoid AO
+#   occluder / no_occluder   force an object into or out of the occluder set
+tags:
+  structural: ["ground*", "building_*", "arcade*", "shop_*"]
+  field: ["stall_*", "table_*", "crate*", "barrel_*", "cart*"]
+
+stages:
+  # Per-vertex AO (DESIGN.md, "The AO quantity"): AO = 1 - mean w(t), w(t) = (1 - t/D)^p within D.
+  vertex_ao:
+    receivers: [rigid, structural]  # tags whose objects are baked
+    samples: 256        # rays per receiver per pass: 16 replicates x a power of two (64 fast, 256 medium, 1024 high)
+    distance: 4.0       # cutoff D, world units (metres in the sample level); a number or inf
+    falloff: 1.0        # exponent p of (1 - t/D)^p; 0 = binary occlusion within D
+    target_error: null  # adaptive: keep adding passes to receivers whose standard error exceeds this
+    max_samples: 1024   # adaptive: cap on rays per receiver
+    seed: 0             # Sobol scramble and per-receiver rotations; same seed, same bytes
