@@ -6,6 +6,7 @@ version) has a result in OUT/cache is not re-baked.
 """
 from __future__ import annotations
 
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -13,10 +14,12 @@ from typing import Callable
 
 import numpy as np
 
-from . import __version__, config as config_mod, output, report, settings as settings_mod, vertex_ao
+from . import __version__, config as config_mod, output, rays, report, settings as settings_mod, vertex_ao
 from .files import BakeError, atomic_write
 from .scene import Level, SceneObject, load_level
 
+#: A task expected to cast at least this many rays is baked with all threads; smaller ones share them.
+BIG_TASK_RAYS = 1 << 21
 #: Why a stage left out by `--only` did not run (its cached results are kept).
 NOT_SELECTED = "not selected (--only)"
 #: The stages in run order. Each has NAME, VERSION, Settings, tasks(level, settings_for) and bake(task, ...).
@@ -106,6 +109,16 @@ def _load_cached(path: Path) -> vertex_ao.Result:
                             receivers=int(data.shape[0]), cached=True)
 
 
+def _thread_safe(tick: Callable[[int], None]) -> Callable[[int], None]:
+    lock = threading.Lock()
+
+    def locked(n: int) -> None:
+        with lock:
+            tick(n)
+
+    return locked
+
+
 def run(plan: Plan, jobs: int = 1, progress: Callable[[str, int], Callable[[int], None]] | None = None) -> dict:
     """Run the plan's stages, write OUT (cache, level.glb, report, manifest), return the report dict.
 
@@ -114,25 +127,33 @@ def run(plan: Plan, jobs: int = 1, progress: Callable[[str, int], Callable[[int]
     start = time.perf_counter()
     out = plan.out
     results: dict[str, list[tuple]] = {}
+    walls: dict[str, float] = {}
     for sp in plan.stages:
         if sp.skipped:
             continue
+        stage_start = time.perf_counter()
         stage = STAGES[sp.name]
         fresh = [t for t in sp.tasks if not sp.cached[t.name]]
-        total = sum(stage.estimate_rays(t) for t in fresh)
-        tick = progress(sp.name, total) if progress and fresh else None
+        sizes = {t.name: stage.estimate_rays(t) for t in fresh}
+        tick = _thread_safe(progress(sp.name, sum(sizes.values()))) if progress and fresh else None
+        # Big tasks use every thread in turn; small ones (one ray block or so) run side by side, one thread each.
+        big = [t for t in fresh if sizes[t.name] >= BIG_TASK_RAYS]
+        small = [t for t in fresh if sizes[t.name] < BIG_TASK_RAYS]
+        baked = {t.name: stage.bake(t, jobs, tick) for t in big}
+        baked.update(zip((t.name for t in small), rays.parallel_map(lambda t: stage.bake(t, 1, tick), small, jobs)))
         rows = []
         for t in sp.tasks:
             path = cache_path(out, sp.name, t.key)
             if sp.cached[t.name]:
                 res = _load_cached(path)
             else:
-                res = stage.bake(t, jobs, tick)
+                res = baked[t.name]
                 atomic_write(path, output.npy_bytes(np.stack([res.ao, res.se, res.samples.astype(np.float32)], 1)))
             rows.append((t, res))
         results[sp.name] = rows
+        walls[sp.name] = time.perf_counter() - stage_start
     files = {"level.glb": output.level_glb(plan.level, results.get(vertex_ao.NAME, []))}
-    rep = report.build(plan, results, jobs, time.perf_counter() - start)
+    rep = report.build(plan, results, walls, jobs, time.perf_counter() - start)
     files["report.json"] = report.json_bytes(rep)
     files["report.html"] = report.html_bytes(rep).encode()
     for name, data in files.items():

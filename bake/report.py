@@ -12,8 +12,11 @@ def _se_stats(se: np.ndarray) -> dict:
             "p95_se": float(np.percentile(se, 95)) if se.size else 0.0}
 
 
-def build(plan, results: dict[str, list[tuple]], jobs: int, seconds: float) -> dict:
-    """The report of one run. Cached tasks cost 0 rays and 0 s this run and say so; their errors still count."""
+def build(plan, results: dict[str, list[tuple]], walls: dict[str, float], jobs: int, seconds: float) -> dict:
+    """The report of one run. Cached tasks cost 0 rays and 0 s this run and say so; their errors still count.
+
+    Per object, seconds is that task's own time; a stage's total is its wall-clock time (tasks overlap).
+    """
     stages = {}
     for sp in plan.stages:
         if sp.skipped:
@@ -32,7 +35,7 @@ def build(plan, results: dict[str, list[tuple]], jobs: int, seconds: float) -> d
                 "cached": res.cached, **_se_stats(res.se),
             })
         rays = sum(o["rays"] for o in objects)
-        secs = sum(o["seconds"] for o in objects)
+        secs = walls[sp.name]
         se_all = np.concatenate([r.se for _, r in results[sp.name]]) if results[sp.name] else np.zeros(0)
         stages[sp.name] = {
             "status": "ran", "objects": objects,
