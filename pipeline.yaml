@@ -10,7 +10,7 @@
 #   character   skinned meshes: analytic ellipsoid AO
 #   occluder / no_occluder   force an object into or out of the occluder set
 tags:
-  structural: ["ground*", "building_*", "arcade*", "shop_*"]
+  structural: ["ground*", "building_*", "arcade*", "shop_room*", "wall_*"]
   field: ["stall_*", "table_*", "crate*", "barrel_*", "cart*"]
 
 stages:

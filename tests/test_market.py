@@ -1,0 +1,43 @@
+"""The sample level: its script rebuilds the committed market.glb byte for byte, and it bakes cleanly."""
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+from bake import config, pipeline
+from bake.gltf_validator import validate
+from bake.scene import load_level
+
+MARKET = Path(__file__).resolve().parents[1] / "assets" / "market"
+
+
+def _build_module():
+    spec = importlib.util.spec_from_file_location("market_build", MARKET / "build.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # its dataclasses look their module up there
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_script_rebuilds_the_committed_file():
+    assert _build_module().build() == (MARKET / "market.glb").read_bytes()
+
+
+def test_market_content():
+    level = load_level(MARKET / "market.glb")
+    assert level.warnings == []
+    assert len(level.objects) >= 60 and sum(len(o.faces) for o in level.objects) >= 50_000
+    chars = [o for o in level.objects if "character" in o.tags]
+    assert len(chars) >= 3 and all(o.skinned for o in chars)
+    assert sum("structural" in o.tags for o in level.objects) >= 6
+    assert validate(MARKET / "market.glb")["issues"]["numErrors"] == 0
+
+
+def test_market_bakes_and_validates(tmp_path):
+    cfg = config.load(MARKET.parents[1] / "pipeline.yaml", set(pipeline.STAGES))
+    cfg = config.with_overrides(cfg, ["vertex_ao.samples=16"], set(pipeline.STAGES))
+    report = pipeline.bake_level(MARKET / "market.glb", cfg, tmp_path, jobs=2)
+    totals = report["stages"]["vertex_ao"]["totals"]
+    assert totals["objects"] > 30 and totals["rays"] > 0
+    assert validate(tmp_path / "level.glb")["issues"]["numErrors"] == 0
