@@ -20,13 +20,6 @@ def _fail(message: str) -> None:
     sys.exit(2)
 
 
-def _config(path: Path | None, sets: tuple[str, ...]) -> config_mod.Config:
-    if path is None and DEFAULT_CONFIG.is_file():
-        path = DEFAULT_CONFIG
-    cfg = config_mod.load(path, set(pipeline.STAGES))
-    return config_mod.with_overrides(cfg, list(sets), set(pipeline.STAGES))
-
-
 def _progress_factory():
     """Progress bars on a terminal only; CI logs and pipes get none."""
     if not sys.stderr.isatty():
@@ -43,10 +36,30 @@ def _progress_factory():
     return factory
 
 
-config_option = click.option("-c", "--config", "config_path", type=click.Path(dir_okay=False, path_type=Path),
-                             help="Pipeline file (default: ./pipeline.yaml if present, else built-in defaults).")
-set_option = click.option("--set", "sets", multiple=True, metavar="STAGE.KEY=VALUE",
-                          help="Override one stage parameter, e.g. --set vertex_ao.samples=512 (repeatable).")
+def plan_options(fn):
+    """The arguments `level` and `plan` share: LEVEL, -c, -o, --set, --only."""
+    for option in reversed([
+        click.argument("level", type=click.Path(path_type=Path)),
+        click.option("-c", "--config", "config_path", type=click.Path(dir_okay=False, path_type=Path),
+                     help="Pipeline file (default: ./pipeline.yaml if present, else built-in defaults)."),
+        click.option("-o", "--out", type=click.Path(file_okay=False, path_type=Path),
+                     help="Output directory, and the cache consulted (default: build/<level name>)."),
+        click.option("--set", "sets", multiple=True, metavar="STAGE.KEY=VALUE",
+                     help="Override one stage parameter, e.g. --set vertex_ao.samples=512 (repeatable)."),
+        click.option("--only", multiple=True, metavar="STAGE", help="Only this stage (repeatable)."),
+    ]):
+        fn = option(fn)
+    return fn
+
+
+def _plan(level: Path, config_path: Path | None, out: Path | None, sets, only) -> pipeline.Plan:
+    """Import LEVEL with the pipeline file and overrides, and plan its bake into OUT. Raises BakeError."""
+    if config_path is None and DEFAULT_CONFIG.is_file():
+        config_path = DEFAULT_CONFIG
+    cfg = config_mod.load(config_path, set(pipeline.STAGES))
+    cfg = config_mod.with_overrides(cfg, list(sets), set(pipeline.STAGES))
+    scene = load_level(level, cfg.tags)
+    return pipeline.make_plan(scene, cfg, out or Path("build") / level.stem, tuple(only))
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -56,47 +69,32 @@ def main() -> None:
 
 
 @main.command()
-@click.argument("level", type=click.Path(path_type=Path))
-@config_option
-@click.option("-o", "--out", type=click.Path(file_okay=False, path_type=Path),
-              help="Output directory (default: build/<level name>).")
-@set_option
-@click.option("--only", multiple=True, metavar="STAGE", help="Run only this stage (repeatable).")
+@plan_options
 @click.option("--jobs", "-j", type=click.IntRange(min=1), default=None,
               help="Threads for ray queries (default: all cores). Results do not depend on it.")
 @click.option("--json", "as_json", is_flag=True, help="Print the report as JSON on stdout instead of a table.")
 def level(level: Path, config_path, out, sets, only, jobs, as_json) -> None:
     """Bake LEVEL (.gltf, .glb or .obj) into a baked level directory."""
     try:
-        cfg = _config(config_path, sets)
-        out = out or Path("build") / level.stem
-        scene = load_level(level, cfg.tags)
-        for w in scene.warnings:
+        the_plan = _plan(level, config_path, out, sets, only)
+        for w in the_plan.level.warnings:
             click.echo(f"warning: {w}", err=True)
-        plan = pipeline.make_plan(scene, cfg, out, tuple(only))
-        rep = pipeline.run(plan, jobs or os.cpu_count() or 1, None if as_json else _progress_factory())
+        rep = pipeline.run(the_plan, jobs or os.cpu_count() or 1, None if as_json else _progress_factory())
     except BakeError as e:
         _fail(str(e))
     if as_json:
         click.echo(json.dumps(rep, indent=1, sort_keys=True))
     else:
         click.echo(report.format_table(report.summary_rows(rep)))
-        click.echo(f"wrote {out} in {rep['seconds']:.2f} s")
+        click.echo(f"wrote {the_plan.out} in {rep['seconds']:.2f} s")
 
 
 @main.command()
-@click.argument("level", type=click.Path(path_type=Path))
-@config_option
-@click.option("-o", "--out", type=click.Path(file_okay=False, path_type=Path),
-              help="Output directory whose cache is consulted (default: build/<level name>).")
-@set_option
-@click.option("--only", multiple=True, metavar="STAGE", help="Plan only this stage (repeatable).")
+@plan_options
 def plan(level: Path, config_path, out, sets, only) -> None:
     """Print what `bake level LEVEL` would run, what it would skip, and why. Writes nothing."""
     try:
-        cfg = _config(config_path, sets)
-        scene = load_level(level, cfg.tags)
-        the_plan = pipeline.make_plan(scene, cfg, out or Path("build") / level.stem, tuple(only))
+        the_plan = _plan(level, config_path, out, sets, only)
     except BakeError as e:
         _fail(str(e))
     click.echo("\n".join(pipeline.describe(the_plan)))
