@@ -20,20 +20,21 @@ def _fail(message: str) -> None:
     sys.exit(2)
 
 
-def _progress_factory():
-    """Progress bars on a terminal only; CI logs and pipes get none."""
-    if not sys.stderr.isatty():
-        return None
-    bars = []
+class _ProgressBars:
+    """One click progress bar per stage, on stderr; `close` ends the last one before the summary prints."""
 
-    def factory(stage: str, total: int):
-        if bars:
-            bars.pop().render_finish()
-        bar = click.progressbar(length=max(total, 1), label=f"{stage:<10}", file=sys.stderr, show_eta=True)
-        bars.append(bar)
-        return bar.update
+    def __init__(self):
+        self.bar = None
 
-    return factory
+    def __call__(self, stage: str, total: int):
+        self.close()
+        self.bar = click.progressbar(length=max(total, 1), label=f"{stage:<10}", file=sys.stderr, show_eta=True)
+        return self.bar.update
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.render_finish()
+            self.bar = None
 
 
 def plan_options(fn):
@@ -79,7 +80,10 @@ def level(level: Path, config_path, out, sets, only, jobs, as_json) -> None:
         the_plan = _plan(level, config_path, out, sets, only)
         for w in the_plan.level.warnings:
             click.echo(f"warning: {w}", err=True)
-        rep = pipeline.run(the_plan, jobs or os.cpu_count() or 1, None if as_json else _progress_factory())
+        bars = _ProgressBars() if sys.stderr.isatty() and not as_json else None
+        rep = pipeline.run(the_plan, jobs or os.cpu_count() or 1, bars)
+        if bars:
+            bars.close()
     except BakeError as e:
         _fail(str(e))
     if as_json:
