@@ -77,13 +77,15 @@ def hemisphere_directions(normals: np.ndarray, net: np.ndarray, shifts: np.ndarr
     """
     n, reps, m = len(normals), shifts.shape[1], len(net)
     u = net[None, None, :, 0].astype(np.float32) + shifts[:, :, None, 0].astype(np.float32)
-    np.subtract(u, np.float32(1.0), out=u, where=u >= 1.0)
-    r = np.sqrt(u)
-    z = np.sqrt(np.maximum(np.float32(1.0) - u, np.float32(0.0)))
+    u -= u >= 1.0
     c0, s0 = np.cos(2 * np.pi * net[:, 1]).astype(np.float32), np.sin(2 * np.pi * net[:, 1]).astype(np.float32)
     c1 = np.cos(2 * np.pi * shifts[:, :, 1:2]).astype(np.float32)
     s1 = np.sin(2 * np.pi * shifts[:, :, 1:2]).astype(np.float32)
-    local = np.stack([r * (c0 * c1 - s0 * s1), r * (s0 * c1 + c0 * s1), z], axis=-1).reshape(n, reps * m, 3)
+    local = np.empty((n, reps, m, 3), np.float32)  # written in place: no stacked temporaries
+    r = np.sqrt(u)
+    np.multiply(r, c0 * c1 - s0 * s1, out=local[..., 0])
+    np.multiply(r, s0 * c1 + c0 * s1, out=local[..., 1])
+    np.sqrt(np.maximum(np.float32(1.0) - u, np.float32(0.0)), out=local[..., 2])
     t, b = tangent_frames(normals)
     frame = np.stack([t, b, normals], axis=1).astype(np.float32)
-    return np.matmul(local, frame).reshape(-1, 3)
+    return np.matmul(local.reshape(n, reps * m, 3), frame).reshape(-1, 3)
