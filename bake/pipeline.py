@@ -14,15 +14,14 @@ from typing import Callable
 
 import numpy as np
 
-from . import __version__, config as config_mod, output, rays, report, settings as settings_mod, vertex_ao
+from . import __version__, config as config_mod, output, report, settings as settings_mod, vertex_ao
 from .files import BakeError, atomic_write
 from .scene import Level, SceneObject, load_level
 
-#: A task expected to cast at least this many rays is baked with all threads; smaller ones share them.
-BIG_TASK_RAYS = 1 << 21
 #: Why a stage left out by `--only` did not run (its cached results are kept).
 NOT_SELECTED = "not selected (--only)"
-#: The stages in run order. Each has NAME, VERSION, Settings, tasks(level, settings_for) and bake(task, ...).
+#: The stages in run order. Each has NAME, VERSION, Settings, tasks(level, settings_for), estimate_rays(task)
+#: and bake_tasks(tasks, jobs, progress).
 STAGES = {vertex_ao.NAME: vertex_ao}
 
 
@@ -134,13 +133,9 @@ def run(plan: Plan, jobs: int = 1, progress: Callable[[str, int], Callable[[int]
         stage_start = time.perf_counter()
         stage = STAGES[sp.name]
         fresh = [t for t in sp.tasks if not sp.cached[t.name]]
-        sizes = {t.name: stage.estimate_rays(t) for t in fresh}
-        tick = _thread_safe(progress(sp.name, sum(sizes.values()))) if progress and fresh else None
-        # Big tasks use every thread in turn; small ones (one ray block or so) run side by side, one thread each.
-        big = [t for t in fresh if sizes[t.name] >= BIG_TASK_RAYS]
-        small = [t for t in fresh if sizes[t.name] < BIG_TASK_RAYS]
-        baked = {t.name: stage.bake(t, jobs, tick) for t in big}
-        baked.update(zip((t.name for t in small), rays.parallel_map(lambda t: stage.bake(t, 1, tick), small, jobs)))
+        total = sum(stage.estimate_rays(t) for t in fresh) if progress else 0
+        tick = _thread_safe(progress(sp.name, total)) if progress and fresh else None
+        baked = dict(zip((t.name for t in fresh), stage.bake_tasks(fresh, jobs, tick)))
         rows = []
         for t in sp.tasks:
             path = cache_path(out, sp.name, t.key)

@@ -214,11 +214,16 @@ def unique_receivers(obj: SceneObject) -> tuple[np.ndarray, np.ndarray]:
     return first[order], rank[inverse.ravel()]
 
 
-def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = None) -> Result:
-    """Bake one task: build its occluder scene, estimate AO at its unique receivers, expand to vertices."""
+def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = None,
+         scene: rays.RayScene | None = None) -> Result:
+    """Bake one task: estimate AO at its unique receivers against its occluder scene, expand to vertices.
+
+    `scene` is the task's occluder scene when the caller already built it (structural tasks share one).
+    """
     start = time.perf_counter()
     obj = task.objects[0]
-    scene = rays.build_scene((o.vertices, o.faces) for o in task.occluders)
+    if scene is None:
+        scene = rays.build_scene((o.vertices, o.faces) for o in task.occluders)
     first, inverse = unique_receivers(obj)
     key = sampling.object_key(task.settings.seed, task.name)
     est = estimate(scene, obj.vertices[first], obj.normals[first], key, task.settings, jobs, progress)
@@ -229,3 +234,26 @@ def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = Non
 def estimate_rays(task: Task) -> int:
     """Rays the first pass of `task` will cast (for progress bars; adaptive passes add to it)."""
     return len(unique_receivers(task.objects[0])[0]) * sampling.REPLICATES * task.settings.net_size
+
+
+#: A task expected to cast at least this many rays is baked with all threads; smaller ones share them.
+BIG_TASK_RAYS = 1 << 21
+
+
+def bake_tasks(tasks: list[Task], jobs: int = 1, progress: Callable[[int], None] | None = None) -> list[Result]:
+    """Bake several tasks, results in input order. Structural tasks share one Embree scene of all
+    structural objects. Big tasks use every thread in turn; small ones (about one block of rays) run side
+    by side, one thread each, so a level of many small props still keeps every core busy."""
+    structural = next((t.occluders for t in tasks if t.structural), None)
+    shared = rays.build_scene((o.vertices, o.faces) for o in structural) if structural else None
+    results: dict[int, Result] = {}
+    small = []
+    for i, t in enumerate(tasks):
+        if estimate_rays(t) >= BIG_TASK_RAYS:
+            results[i] = bake(t, jobs, progress, shared if t.structural else None)
+        else:
+            small.append(i)
+    done = rays.parallel_map(lambda i: bake(tasks[i], 1, progress, shared if tasks[i].structural else None),
+                             small, jobs)
+    results.update(zip(small, done))
+    return [results[i] for i in range(len(tasks))]
