@@ -188,6 +188,9 @@ def _load_object(doc: gltf.Document, i: int, name: str, world: np.ndarray, world
         prims.append(Primitive(mesh_index, p, offset, len(pos)))
         offset += len(pos)
     if not prims:
+        if any(prim.get("mode", 4) in (0, 1, 2, 3) for prim in meshes[mesh_index].get("primitives", [])):
+            warnings.append(f"{name}: skipped: points or lines only, no surface to bake")
+            return None
         raise BakeError(f"{name}: empty mesh (no triangle primitives with positions)")
     local = np.concatenate(verts)
     faces_all = np.concatenate(faces)
@@ -315,6 +318,8 @@ def load_level(path: Path, tag_rules: dict[str, list[str]] | None = None) -> Lev
         if not isinstance(extras, dict):
             raise BakeError(f"{name}: extras.bake must be an object")
         obj = _load_object(doc, i, name, worlds[i], worlds, warnings)
+        if obj is None:
+            continue
         obj.tags = _tags(extras, name, tag_rules or {})
         obj.settings = {k: v for k, v in extras.items() if k != "tags"}
         objects.append(obj)

@@ -150,3 +150,13 @@ def test_skinned_mesh_is_posed_by_its_joints(tmp_path):
     obj = load_level(tmp_path / "l.glb").objects[0]
     assert obj.skinned
     np.testing.assert_allclose(obj.vertices, v + [5, 0, 0])
+
+
+def test_lines_only_mesh_is_skipped_with_a_warning(tmp_path):
+    path = write_level(tmp_path / "l.glb", [_tri("floor"), _tri("spline")])
+    doc = gltf.read(path)
+    doc.json["meshes"][1]["primitives"][0]["mode"] = 1
+    (tmp_path / "m.glb").write_bytes(gltf.Writer(doc).glb())
+    level = load_level(tmp_path / "m.glb")
+    assert [o.name for o in level.objects] == ["floor"]
+    assert level.warnings == ["spline: skipped: points or lines only, no surface to bake"]
