@@ -103,45 +103,59 @@ def read(path: Path) -> Document:
     return Document(doc_json, buffers, path)
 
 
-def _view_bytes(doc: Document, view_index: int, what: str) -> tuple[bytes, int, int]:
-    """(buffer bytes, start, length) of a buffer view, bounds-checked."""
+#: Elements one accessor may declare: far above any real mesh, far below an allocation that takes a machine down.
+MAX_COUNT = 1 << 28
+#: Sparse index component types allowed by the glTF 2.0 specification (unsigned only).
+SPARSE_INDEX_TYPES = (5121, 5123, 5125)
+
+
+def integer(obj: dict, key: str, what: str, default: int | None = None, lo: int = 0, hi: int | None = None) -> int:
+    """`obj[key]` as a checked int in [lo, hi] (glTF indices, counts, offsets); BakeError naming `what` if not."""
+    value = obj.get(key, default) if isinstance(obj, dict) else None
+    if isinstance(value, bool) or not isinstance(value, int) or value < lo or (hi is not None and value > hi):
+        bound = f"[{lo}, {hi}]" if hi is not None else f">= {lo}"
+        raise BakeError(f"{what}: '{key}' must be an integer {bound}, got {value!r}")
+    return value
+
+
+def _view_bytes(doc: Document, view_index: int, what: str) -> tuple[bytes, int, int, dict]:
+    """(buffer bytes, start, length, view) of a buffer view, bounds-checked."""
     views = doc.json.get("bufferViews", [])
     if not 0 <= view_index < len(views):
         raise BakeError(f"{what}: bufferView {view_index} does not exist")
     view = views[view_index]
-    buf_index = view.get("buffer", -1)
-    if not 0 <= buf_index < len(doc.buffers):
-        raise BakeError(f"{what}: bufferView {view_index} names a missing buffer")
-    start, length = view.get("byteOffset", 0), view["byteLength"]
-    if start < 0 or start + length > len(doc.buffers[buf_index]):
-        raise BakeError(f"{what}: bufferView {view_index} runs past the end of its buffer")
-    return doc.buffers[buf_index], start, length
+    where = f"{what}: bufferView {view_index}"
+    buf_index = integer(view, "buffer", where, hi=len(doc.buffers) - 1)
+    start, length = integer(view, "byteOffset", where, 0), integer(view, "byteLength", where, lo=1)
+    if start + length > len(doc.buffers[buf_index]):
+        raise BakeError(f"{where} runs past the end of its buffer")
+    return doc.buffers[buf_index], start, length, view
 
 
 def accessor(doc: Document, index: int, what: str = "accessor") -> np.ndarray:
     """Decode accessor `index` to an array of shape (count, components) (SCALAR: (count,)).
 
     Integer data stays integer; `normalized` accessors are converted to float32 in [0, 1] / [-1, 1].
-    Interleaved views (byteStride) and sparse accessors are supported. Sizes are checked first.
+    Interleaved views (byteStride) and sparse accessors are supported. Every size, offset and stride is
+    checked against the real bytes before anything is read or allocated.
     """
     accs = doc.json.get("accessors", [])
-    if not 0 <= index < len(accs):
-        raise BakeError(f"{what}: accessor {index} does not exist")
+    if isinstance(index, bool) or not isinstance(index, int) or not 0 <= index < len(accs):
+        raise BakeError(f"{what}: accessor {index!r} does not exist")
     acc = accs[index]
+    where = f"{what}: accessor {index}"
     dtype = np.dtype(COMPONENT_DTYPES.get(acc.get("componentType"), np.void)).newbyteorder("<")
     if dtype.kind == "V" or acc.get("type") not in TYPE_SIZES:
-        raise BakeError(f"{what}: accessor {index} has an unsupported component type or type")
-    ncomp, count = TYPE_SIZES[acc["type"]], int(acc["count"])
-    if count < 0:
-        raise BakeError(f"{what}: accessor {index} has a negative count")
+        raise BakeError(f"{where} has an unsupported component type or type")
+    ncomp, count = TYPE_SIZES[acc["type"]], integer(acc, "count", where, hi=MAX_COUNT)
     elem = ncomp * dtype.itemsize
     if "bufferView" in acc:
-        buf, start, length = _view_bytes(doc, acc["bufferView"], what)
-        stride = doc.json["bufferViews"][acc["bufferView"]].get("byteStride", elem)
-        offset = acc.get("byteOffset", 0)
+        buf, start, length, view = _view_bytes(doc, integer(acc, "bufferView", where), where)
+        stride = integer(view, "byteStride", where, default=elem, lo=elem, hi=max(252, elem))
+        offset = integer(acc, "byteOffset", where, 0)
         if count and offset + stride * (count - 1) + elem > length:
-            raise BakeError(f"{what}: accessor {index} declares {count} elements, its bufferView is too small")
-        raw = np.frombuffer(buf, dtype=np.uint8, count=length, offset=start)[offset:]
+            raise BakeError(f"{where} declares {count} elements, its bufferView is too small")
+        raw = np.frombuffer(buf, dtype=np.uint8, count=length, offset=start)[offset: offset + stride * count]
         if stride == elem:
             out = np.frombuffer(raw[: count * elem].tobytes(), dtype=dtype).reshape(count, ncomp)
         else:
@@ -151,16 +165,21 @@ def accessor(doc: Document, index: int, what: str = "accessor") -> np.ndarray:
         out = np.zeros((count, ncomp), dtype=dtype)
     if "sparse" in acc:
         sp = acc["sparse"]
-        idx_acc = {"componentType": sp["indices"]["componentType"], "type": "SCALAR", "count": sp["count"],
-                   "bufferView": sp["indices"]["bufferView"], "byteOffset": sp["indices"].get("byteOffset", 0)}
-        val_acc = {"componentType": acc["componentType"], "type": acc["type"], "count": sp["count"],
-                   "bufferView": sp["values"]["bufferView"], "byteOffset": sp["values"].get("byteOffset", 0)}
-        tmp = Document({"accessors": [idx_acc, val_acc], "bufferViews": doc.json["bufferViews"]}, doc.buffers)
-        idx = accessor(tmp, 0, what).astype(np.int64)
+        if not isinstance(sp, dict) or not isinstance(sp.get("indices"), dict) or not isinstance(sp.get("values"), dict):
+            raise BakeError(f"{where}: sparse needs 'indices' and 'values'")
+        if sp["indices"].get("componentType") not in SPARSE_INDEX_TYPES:
+            raise BakeError(f"{where}: sparse indices must be unsigned integers")
+        n = integer(sp, "count", where, lo=1, hi=count)
+        idx_acc = {"componentType": sp["indices"]["componentType"], "type": "SCALAR", "count": n,
+                   "bufferView": sp["indices"].get("bufferView"), "byteOffset": sp["indices"].get("byteOffset", 0)}
+        val_acc = {"componentType": acc["componentType"], "type": acc["type"], "count": n,
+                   "bufferView": sp["values"].get("bufferView"), "byteOffset": sp["values"].get("byteOffset", 0)}
+        tmp = Document({"accessors": [idx_acc, val_acc], "bufferViews": doc.json.get("bufferViews", [])}, doc.buffers)
+        idx = accessor(tmp, 0, where).astype(np.int64)
         if np.any(idx >= count):
-            raise BakeError(f"{what}: accessor {index} has sparse indices out of range")
+            raise BakeError(f"{where} has sparse indices out of range")
         out = out.copy()
-        out[idx] = accessor(tmp, 1, what).reshape(-1, ncomp)
+        out[idx] = accessor(tmp, 1, where).reshape(-1, ncomp)
     if acc.get("normalized") and dtype.kind in "iu":
         info = np.iinfo(dtype)
         out = np.maximum(out.astype(np.float32) / info.max, -1.0)

@@ -2,8 +2,10 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from bake import gltf
+from bake.files import BakeError
 from bake.gltf_validator import validate
 from conftest import quad, write_level
 
@@ -56,3 +58,34 @@ def test_validator_reports_a_broken_file(tmp_path):
     report = validate(tmp_path / "bad.glb")
     assert report["issues"]["numErrors"] > 0
     assert any(m["code"] == "ACCESSOR_MAX_MISMATCH" for m in report["issues"]["messages"])
+
+
+def _one_view_doc(accessor: dict, view: dict | None = None, data: bytes = bytes(48)) -> gltf.Document:
+    return _doc({"bufferViews": [{"buffer": 0, "byteLength": len(data), **(view or {})}],
+                 "accessors": [{"componentType": 5126, "type": "VEC3", **accessor}]}, data)
+
+
+@pytest.mark.parametrize("acc, view, message", [
+    ({"bufferView": 0, "count": 2}, {"byteStride": -12}, "'byteStride' must be an integer"),
+    ({"bufferView": 0, "count": 2}, {"byteStride": 4}, "'byteStride' must be an integer"),
+    ({"bufferView": 0, "count": 2, "byteOffset": -12}, None, "'byteOffset' must be an integer"),
+    ({"bufferView": 0, "count": 2, "byteOffset": 1.5}, None, "'byteOffset' must be an integer"),
+    ({"count": 10 ** 12}, None, "'count' must be an integer"),
+    ({"bufferView": 0}, None, "'count' must be an integer"),
+    ({"bufferView": 0, "count": 5}, None, "declares 5 elements, its bufferView is too small"),
+    ({"bufferView": 0, "count": 2}, {"byteLength": 4800}, "runs past the end of its buffer"),
+])
+def test_hostile_accessors_are_refused_before_reading(acc, view, message):
+    """Negative or short strides, negative offsets, huge counts: one clear error, nothing read or allocated."""
+    with pytest.raises(BakeError, match=message):
+        gltf.accessor(_one_view_doc(acc, view), 0, "evil")
+
+
+def test_sparse_indices_must_be_unsigned():
+    data = np.array([-1], np.int8).tobytes() + bytes(3) + np.ones(3, np.float32).tobytes()
+    doc = _doc({"bufferViews": [{"buffer": 0, "byteLength": 1}, {"buffer": 0, "byteOffset": 4, "byteLength": 12}],
+                "accessors": [{"componentType": 5126, "type": "VEC3", "count": 3,
+                               "sparse": {"count": 1, "indices": {"bufferView": 0, "componentType": 5120},
+                                          "values": {"bufferView": 1}}}]}, data)
+    with pytest.raises(BakeError, match="sparse indices must be unsigned"):
+        gltf.accessor(doc, 0, "evil")

@@ -113,13 +113,13 @@ def test_external_buffer_inside_the_folder_loads(tmp_path):
 def test_declared_count_larger_than_buffer_is_an_error(tmp_path):
     path = write_level(tmp_path / "l.glb", [_tri("liar")])
     doc = gltf.read(path)
-    doc.json["accessors"][0]["count"] = 10 ** 9
+    doc.json["accessors"][0]["count"] = 1000
     js = json.dumps(doc.json).encode()
     js += b" " * (-len(js) % 4)
     body = doc.buffers[0]
     data = struct.pack("<III", gltf.GLB_MAGIC, 2, 28 + len(js) + len(body)) + struct.pack("<II", len(js), gltf.CHUNK_JSON)
     path.write_bytes(data + js + struct.pack("<II", len(body), gltf.CHUNK_BIN) + body)
-    with pytest.raises(BakeError, match=r"^liar: primitive 0: accessor 0 declares 1000000000 elements"):
+    with pytest.raises(BakeError, match=r"^liar: primitive 0: accessor 0 declares 1000 elements"):
         load_level(path)
 
 
