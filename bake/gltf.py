@@ -44,11 +44,16 @@ class Document:
 
 def _resolve_uri(uri: str, base: Path, what: str) -> bytes:
     """Bytes behind a glTF URI: a data URI, or a relative path that must stay inside `base`."""
+    if not isinstance(uri, str) or "\0" in unquote(uri):
+        raise BakeError(f"{what}: URI must be a string without NUL characters")
     if uri.startswith("data:"):
         head, _, payload = uri.partition(",")
         if not head.endswith(";base64"):
             raise BakeError(f"{what}: only base64 data URIs are supported")
-        return base64.b64decode(payload)
+        try:
+            return base64.b64decode(payload, validate=True)
+        except ValueError:
+            raise BakeError(f"{what}: data URI is not valid base64") from None
     if ":" in uri.split("/")[0] or uri.startswith("/") or uri.startswith("\\"):
         raise BakeError(f"{what}: external URI '{uri}' refused (absolute path or scheme)")
     target = (base / unquote(uri)).resolve()
@@ -77,28 +82,35 @@ def read(path: Path) -> Document:
             offset += 8 + clen
         if not chunks or chunks[0][0] != CHUNK_JSON:
             raise BakeError(f"{path.name}: GLB has no JSON chunk")
-        doc_json = json.loads(chunks[0][1].decode("utf-8"))
+        try:
+            doc_json = json.loads(chunks[0][1].decode("utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise BakeError(f"{path.name}: GLB JSON chunk is not valid JSON ({e})") from None
         bin_chunk = next((c for t, c in chunks[1:] if t == CHUNK_BIN), None)
     else:
         try:
             doc_json = json.loads(data.decode("utf-8"))
         except (UnicodeDecodeError, json.JSONDecodeError) as e:
             raise BakeError(f"{path.name}: not a glTF file ({e})") from None
-    if str(doc_json.get("asset", {}).get("version", "")).split(".")[0] != "2":
+    asset = doc_json.get("asset") if isinstance(doc_json, dict) else None
+    if not isinstance(asset, dict) or str(asset.get("version", "")).split(".")[0] != "2":
         raise BakeError(f"{path.name}: not glTF 2.0 (asset.version missing or not 2.x)")
     buffers = []
     for i, buf in enumerate(doc_json.get("buffers", [])):
+        if not isinstance(buf, dict):
+            raise BakeError(f"{path.name}: buffer {i} is not an object")
         if "uri" in buf:
             content = _resolve_uri(buf["uri"], path.parent, f"{path.name}: buffer {i}")
         elif i == 0 and bin_chunk is not None:
             content = bin_chunk
         else:
             raise BakeError(f"{path.name}: buffer {i} has no data")
-        if len(content) < buf.get("byteLength", 0):
-            raise BakeError(f"{path.name}: buffer {i} holds {len(content)} bytes, declares {buf['byteLength']}")
+        declared = integer(buf, "byteLength", f"{path.name}: buffer {i}", lo=1)
+        if len(content) < declared:
+            raise BakeError(f"{path.name}: buffer {i} holds {len(content)} bytes, declares {declared}")
         buffers.append(content)
     for i, img in enumerate(doc_json.get("images", [])):
-        if "uri" in img and not img["uri"].startswith("data:"):
+        if isinstance(img, dict) and "uri" in img and not str(img["uri"]).startswith("data:"):
             _resolve_uri(img["uri"], path.parent, f"{path.name}: image {i}")
     return Document(doc_json, buffers, path)
 

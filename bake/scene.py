@@ -80,13 +80,22 @@ def _quat_matrix(q) -> np.ndarray:
     ])
 
 
+def _numbers(node: dict, key: str, n: int, default: list[float]) -> np.ndarray:
+    value = node.get(key, default)
+    arr = np.asarray(value, dtype=np.float64) if isinstance(value, list) and len(value) == n and all(
+        isinstance(v, (int, float)) and not isinstance(v, bool) for v in value) else None
+    if arr is None or not np.all(np.isfinite(arr)):
+        raise BakeError(f"node '{node.get('name', '')}': '{key}' must be {n} finite numbers, got {value!r}")
+    return arr
+
+
 def node_matrix(node: dict) -> np.ndarray:
     """The node's local 4x4 transform (glTF: column-major `matrix`, or T * R * S)."""
     if "matrix" in node:
-        return np.array(node["matrix"], dtype=np.float64).reshape(4, 4).T
+        return _numbers(node, "matrix", 16, []).reshape(4, 4).T
     m = np.eye(4)
-    m[:3, :3] = _quat_matrix(node.get("rotation", [0, 0, 0, 1])) * np.array(node.get("scale", [1, 1, 1]))
-    m[:3, 3] = node.get("translation", [0, 0, 0])
+    m[:3, :3] = _quat_matrix(_numbers(node, "rotation", 4, [0, 0, 0, 1])) * _numbers(node, "scale", 3, [1, 1, 1])
+    m[:3, 3] = _numbers(node, "translation", 3, [0, 0, 0])
     return m
 
 
@@ -95,7 +104,7 @@ def world_matrices(doc_json: dict) -> dict[int, np.ndarray]:
     nodes = doc_json.get("nodes", [])
     scenes = doc_json.get("scenes", [])
     if scenes:
-        roots = scenes[doc_json.get("scene", 0)].get("nodes", [])
+        roots = scenes[gltf.integer(doc_json, "scene", "the level", 0, hi=len(scenes) - 1)].get("nodes", [])
     else:
         children = {c for n in nodes for c in n.get("children", [])}
         roots = [i for i in range(len(nodes)) if i not in children]
@@ -115,6 +124,8 @@ def _triangles(mode: int, idx: np.ndarray) -> np.ndarray:
     if mode == 4:
         return idx[: len(idx) // 3 * 3].reshape(-1, 3)
     n = max(len(idx) - 2, 0)
+    if n == 0:
+        return np.zeros((0, 3), np.int64)
     k = np.arange(n)
     if mode == 5:
         even = (k % 2) == 0
@@ -135,8 +146,11 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
 
 def _skin_matrices(doc: gltf.Document, skin_index: int, worlds: dict[int, np.ndarray], what: str) -> np.ndarray:
     """Joint matrices (J, 4, 4) = world(joint) @ inverseBindMatrix(joint): skinning at the level's pose."""
-    skin = doc.json["skins"][skin_index]
-    joints = skin["joints"]
+    skins = doc.json.get("skins", [])
+    if isinstance(skin_index, bool) or not isinstance(skin_index, int) or not 0 <= skin_index < len(skins):
+        raise BakeError(f"{what}: skin {skin_index!r} does not exist")
+    skin = skins[skin_index]
+    joints = skin.get("joints", [])
     if "inverseBindMatrices" in skin:
         ibm = gltf.accessor(doc, skin["inverseBindMatrices"], what).reshape(-1, 4, 4).transpose(0, 2, 1)
     else:
@@ -146,75 +160,121 @@ def _skin_matrices(doc: gltf.Document, skin_index: int, worlds: dict[int, np.nda
 
 def _object_name(doc_json: dict, i: int, used: set[str]) -> str:
     node = doc_json["nodes"][i]
-    name = node.get("name") or doc_json["meshes"][node["mesh"]].get("name") or f"node_{i}"
+    meshes = doc_json.get("meshes", [])
+    mesh = meshes[node["mesh"]] if isinstance(node["mesh"], int) and 0 <= node["mesh"] < len(meshes) else {}
+    name = node.get("name") or mesh.get("name") or f"node_{i}"
     if name in used:
         name = f"{name}#{i}"
     used.add(name)
     return name
 
 
+def _float_vec3(doc: gltf.Document, prim: dict, attr: str, what: str) -> np.ndarray:
+    """A primitive's POSITION or NORMAL: must be a float VEC3 accessor (glTF 2.0, 3.7.2.1)."""
+    index = prim["attributes"][attr]
+    acc = doc.json.get("accessors", [])[index] if isinstance(index, int) and 0 <= index < len(
+        doc.json.get("accessors", [])) else {}
+    if acc.get("componentType") != 5126 or acc.get("type") != "VEC3":
+        raise BakeError(f"{what}: {attr} is not a float VEC3 accessor")
+    return gltf.accessor(doc, index, what).astype(np.float64)
+
+
+def _read_primitive(doc: gltf.Document, prim: dict, name: str, p: int):
+    """(positions, normals or None, triangles) of one triangle primitive, or None for other modes."""
+    what = f"{name}: primitive {p}"
+    mode = prim.get("mode", 4)
+    if mode not in (4, 5, 6) or "POSITION" not in prim.get("attributes", {}):
+        return None
+    pos = _float_vec3(doc, prim, "POSITION", what)
+    if not np.all(np.isfinite(pos)):
+        bad = int(np.count_nonzero(~np.isfinite(pos).all(axis=1)))
+        raise BakeError(f"{name}: {bad} vertex position(s) are NaN or Inf")
+    if "indices" in prim:
+        idx = gltf.accessor(doc, prim["indices"], what)
+        if idx.dtype.kind != "u" or idx.ndim != 1:
+            raise BakeError(f"{what}: indices must be an unsigned integer SCALAR accessor")
+        idx = idx.astype(np.int64)
+    else:
+        idx = np.arange(len(pos))
+    if idx.size and idx.max() >= len(pos):
+        raise BakeError(f"{what}: indices reach past its {len(pos)} vertices")
+    nrm = _float_vec3(doc, prim, "NORMAL", what) if "NORMAL" in prim["attributes"] else None
+    if nrm is not None and nrm.shape != pos.shape:
+        raise BakeError(f"{what}: NORMAL count differs from POSITION count")
+    return pos, nrm, _triangles(mode, idx)
+
+
+def _missing_normals(prims: list[Primitive], raw: list, meshes: list) -> dict[int, np.ndarray]:
+    """Normals for primitives without NORMAL, computed once per POSITION accessor from the faces of every
+    primitive sharing it, so a vertex shared by two primitives gets one normal (and one AO value)."""
+    by_accessor: dict[int, list[int]] = {}
+    for k, (q, (_, nrm, _)) in enumerate(zip(prims, raw)):
+        if nrm is None:
+            by_accessor.setdefault(meshes[q.mesh]["primitives"][q.primitive]["attributes"]["POSITION"], []).append(k)
+    out = {}
+    for ks in by_accessor.values():
+        pos = raw[ks[0]][0]
+        normals = vertex_normals(pos, np.concatenate([raw[k][2] for k in ks]))
+        out.update({k: normals for k in ks})
+    return out
+
+
+def _skin_blend(doc: gltf.Document, node: dict, prims: list[Primitive], worlds, name: str, n: int) -> np.ndarray:
+    """Per-vertex skinning matrices (n, 4, 4) at the level's pose: sum_k w_k world(joint_k) IBM(joint_k)."""
+    mats = _skin_matrices(doc, node["skin"], worlds, name)
+    meshes = doc.json["meshes"]
+    blend = np.zeros((n, 4, 4))
+    for q in prims:
+        attrs = meshes[q.mesh]["primitives"][q.primitive]["attributes"]
+        if "WEIGHTS_0" not in attrs:
+            raise BakeError(f"{name}: skinned primitive {q.primitive} has JOINTS_0 but no WEIGHTS_0")
+        j = gltf.accessor(doc, attrs["JOINTS_0"], name).astype(np.int64).reshape(q.count, -1)
+        w = gltf.accessor(doc, attrs["WEIGHTS_0"], name).astype(np.float64).reshape(q.count, -1)
+        if j.shape != w.shape or j.max(initial=0) >= len(mats):
+            raise BakeError(f"{name}: JOINTS_0 names a joint the skin lacks, or does not match WEIGHTS_0")
+        blend[q.start:q.start + q.count] = np.einsum("vk,vkij->vij", w, mats[j])
+    weightless = np.abs(np.linalg.det(blend[:, :3, :3])) < 1e-12
+    if weightless.any():
+        raise BakeError(f"{name}: {int(weightless.sum())} vertices have zero skin weights or a singular pose")
+    return blend
+
+
 def _load_object(doc: gltf.Document, i: int, name: str, world: np.ndarray, worlds, warnings: list[str]):
-    """Concatenate a node's triangle primitives into one world-space object, checking everything."""
+    """Concatenate a node's triangle primitives into one world-space object, checking everything.
+
+    Returns None (with a warning) for objects there is nothing to bake on: points/lines, zero scale.
+    """
     node = doc.json["nodes"][i]
-    mesh_index = node["mesh"]
     meshes = doc.json.get("meshes", [])
-    if not 0 <= mesh_index < len(meshes):
-        raise BakeError(f"{name}: mesh {mesh_index} does not exist")
-    verts, norms, faces, prims, offset = [], [], [], [], 0
+    mesh_index = gltf.integer(node, "mesh", name, hi=len(meshes) - 1)
+    prims, raw, offset = [], [], 0
     for p, prim in enumerate(meshes[mesh_index].get("primitives", [])):
-        mode = prim.get("mode", 4)
-        if mode not in (4, 5, 6) or "POSITION" not in prim.get("attributes", {}):
-            continue
-        what = f"{name}: primitive {p}"
-        pos = gltf.accessor(doc, prim["attributes"]["POSITION"], what).astype(np.float64)
-        if pos.ndim != 2 or pos.shape[1] != 3:
-            raise BakeError(f"{what}: POSITION is not VEC3")
-        if not np.all(np.isfinite(pos)):
-            bad = int(np.count_nonzero(~np.isfinite(pos).all(axis=1)))
-            raise BakeError(f"{name}: {bad} vertex position(s) are NaN or Inf")
-        idx = (gltf.accessor(doc, prim["indices"], what).astype(np.int64).ravel()
-               if "indices" in prim else np.arange(len(pos)))
-        if idx.size and (idx.min() < 0 or idx.max() >= len(pos)):
-            raise BakeError(f"{what}: indices reach past its {len(pos)} vertices")
-        tri = _triangles(mode, idx)
-        nrm = None
-        if "NORMAL" in prim["attributes"]:
-            nrm = gltf.accessor(doc, prim["attributes"]["NORMAL"], what).astype(np.float64)
-            if nrm.shape != pos.shape:
-                raise BakeError(f"{what}: NORMAL count differs from POSITION count")
-        verts.append(pos)
-        norms.append(nrm)
-        faces.append(tri + offset)
-        prims.append(Primitive(mesh_index, p, offset, len(pos)))
-        offset += len(pos)
+        read = _read_primitive(doc, prim, name, p)
+        if read is not None and len(read[0]) and len(read[2]):
+            prims.append(Primitive(mesh_index, p, offset, len(read[0])))
+            raw.append(read)
+            offset += len(read[0])
     if not prims:
         if any(prim.get("mode", 4) in (0, 1, 2, 3) for prim in meshes[mesh_index].get("primitives", [])):
             warnings.append(f"{name}: skipped: points or lines only, no surface to bake")
             return None
         raise BakeError(f"{name}: empty mesh (no triangle primitives with positions)")
-    local = np.concatenate(verts)
-    faces_all = np.concatenate(faces)
+    computed = _missing_normals(prims, raw, meshes)
+    local = np.concatenate([r[0] for r in raw])
+    local_n = np.concatenate([r[1] if r[1] is not None else computed[k] for k, r in enumerate(raw)])
+    faces_all = np.concatenate([r[2] + q.start for r, q in zip(raw, prims)])
     skinned = "skin" in node and all("JOINTS_0" in meshes[mesh_index]["primitives"][q.primitive]["attributes"]
                                      for q in prims)
-    computed = vertex_normals(local, faces_all) if any(n is None for n in norms) else None
-    local_n = np.concatenate([n if n is not None else computed[q.start:q.start + q.count]
-                              for n, q in zip(norms, prims)])
     if skinned:
-        mats = _skin_matrices(doc, node["skin"], worlds, name)
-        blend = np.zeros((len(local), 4, 4))
-        for q in prims:
-            attrs = meshes[mesh_index]["primitives"][q.primitive]["attributes"]
-            j = gltf.accessor(doc, attrs["JOINTS_0"], name).astype(np.int64)
-            w = gltf.accessor(doc, attrs["WEIGHTS_0"], name).astype(np.float64)
-            if j.max(initial=0) >= len(mats):
-                raise BakeError(f"{name}: JOINTS_0 names a joint the skin lacks")
-            blend[q.start:q.start + q.count] = np.einsum("vk,vkij->vij", w, mats[j])
+        blend = _skin_blend(doc, node, prims, worlds, name, len(local))
         world_v = np.einsum("vij,vj->vi", blend[:, :3, :3], local) + blend[:, :3, 3]
-        inv_t = np.linalg.inv(blend[:, :3, :3]).transpose(0, 2, 1)
-        world_n = np.einsum("vij,vj->vi", inv_t, local_n)
+        world_n = np.einsum("vji,vj->vi", np.linalg.inv(blend[:, :3, :3]), local_n)
         linear = np.eye(3)
     else:
         linear = world[:3, :3]
+        if abs(np.linalg.det(linear)) <= 1e-12 * np.prod(np.linalg.norm(linear, axis=0)) or not linear.any():
+            warnings.append(f"{name}: skipped: zero scale (a hidden object)")
+            return None
         world_v = local @ linear.T + world[:3, 3]
         world_n = local_n @ np.linalg.inv(linear)
     if not np.all(np.isfinite(world_v)) or np.abs(world_v).max() > MAX_COORDINATE:
@@ -224,25 +284,32 @@ def _load_object(doc: gltf.Document, i: int, name: str, world: np.ndarray, world
     if broken.any():
         world_n[broken] = vertex_normals(world_v, faces_all)[broken]
         length[broken] = 1.0
-    world_n = world_n / length[:, None]
-    e0 = world_v[faces_all[:, 1]] - world_v[faces_all[:, 0]]
-    e1 = world_v[faces_all[:, 2]] - world_v[faces_all[:, 0]]
-    e2 = world_v[faces_all[:, 2]] - world_v[faces_all[:, 1]]
+    faces_all = _drop_degenerate(world_v, faces_all, name, warnings)
+    return SceneObject(name, i, mesh_index, world_v, world_n / length[:, None], faces_all, prims, frozenset(),
+                       linear=linear, skinned=skinned)
+
+
+def _drop_degenerate(vertices: np.ndarray, faces: np.ndarray, name: str, warnings: list[str]) -> np.ndarray:
+    """Faces without degenerate or zero-area triangles (warned with their count); none left is an error."""
+    e0 = vertices[faces[:, 1]] - vertices[faces[:, 0]]
+    e1 = vertices[faces[:, 2]] - vertices[faces[:, 0]]
+    e2 = vertices[faces[:, 2]] - vertices[faces[:, 1]]
     longest = np.max([np.einsum("ij,ij->i", e, e) for e in (e0, e1, e2)], axis=0)
-    area2 = np.linalg.norm(np.cross(e0, e1), axis=1)
-    degenerate = area2 <= DEGENERATE_RELATIVE_AREA * longest
+    degenerate = np.linalg.norm(np.cross(e0, e1), axis=1) <= DEGENERATE_RELATIVE_AREA * longest
     if degenerate.any():
         warnings.append(f"{name}: dropped {int(degenerate.sum())} degenerate or zero-area triangle(s)")
-        faces_all = faces_all[~degenerate]
-    if len(faces_all) == 0:
+        faces = faces[~degenerate]
+    if len(faces) == 0:
         raise BakeError(f"{name}: empty mesh (no triangles with area)")
-    return SceneObject(name, i, mesh_index, world_v, world_n, faces_all, prims, frozenset(),
-                       linear=linear, skinned=skinned)
+    return faces
 
 
 def _tags(extras_bake: dict, name: str, rules: dict[str, list[str]]) -> frozenset[str]:
     """Tags from extras.bake.tags and the pipeline's name-glob rules; untagged props become `rigid`."""
-    tags = set(extras_bake.get("tags", []))
+    given = extras_bake.get("tags", [])
+    if not isinstance(given, list) or not all(isinstance(t, str) for t in given):
+        raise BakeError(f"{name}: extras.bake.tags must be a list of tag names, got {given!r}")
+    tags = set(given)
     tags |= {tag for tag, globs in rules.items() for g in globs if fnmatch.fnmatchcase(name, g)}
     unknown = tags - KNOWN_TAGS
     if unknown:
@@ -263,6 +330,8 @@ def _obj_document(path: Path) -> gltf.Document:
         raise BakeError(f"{path.name}: cannot read OBJ ({e})") from None
     writer = gltf.Writer()
     for name, mesh in loaded.geometry.items():
+        if not isinstance(mesh, trimesh.Trimesh):
+            continue  # point clouds and paths have no surface
         add_mesh(writer, name, np.asarray(mesh.vertices), np.asarray(mesh.faces))
     return gltf.Document(writer.json, [b"".join(writer.chunks)], path)
 
@@ -300,29 +369,33 @@ def load_level(path: Path, tag_rules: dict[str, list[str]] | None = None) -> Lev
     if not path.is_file():
         raise BakeError(f"{path}: level file not found")
     suffix = path.suffix.lower()
-    if suffix in (".gltf", ".glb"):
-        doc = gltf.read(path)
-    elif suffix == ".obj":
-        doc = _obj_document(path)
-    else:
+    if suffix not in (".gltf", ".glb", ".obj"):
         raise BakeError(f"{path.name}: unsupported level format '{suffix}' (use .gltf, .glb or .obj)")
-    worlds = world_matrices(doc.json)
     warnings: list[str] = []
     objects, used = [], set()
-    for i in sorted(worlds):
-        node = doc.json["nodes"][i]
-        if "mesh" not in node:
-            continue
-        name = _object_name(doc.json, i, used)
-        extras = node.get("extras", {}).get("bake", {})
-        if not isinstance(extras, dict):
-            raise BakeError(f"{name}: extras.bake must be an object")
-        obj = _load_object(doc, i, name, worlds[i], worlds, warnings)
-        if obj is None:
-            continue
-        obj.tags = _tags(extras, name, tag_rules or {})
-        obj.settings = {k: v for k, v in extras.items() if k != "tags"}
-        objects.append(obj)
+    where = path.name
+    try:
+        doc = _obj_document(path) if suffix == ".obj" else gltf.read(path)
+        where = "the node hierarchy"
+        worlds = world_matrices(doc.json)
+        for i in sorted(worlds):
+            node = doc.json["nodes"][i]
+            if "mesh" not in node:
+                continue
+            name = where = _object_name(doc.json, i, used)
+            extras = node.get("extras", {})
+            extras = extras.get("bake", {}) if isinstance(extras, dict) else None
+            if not isinstance(extras, dict):
+                raise BakeError(f"{name}: extras.bake must be an object")
+            obj = _load_object(doc, i, name, worlds[i], worlds, warnings)
+            if obj is None:
+                continue
+            obj.tags = _tags(extras, name, tag_rules or {})
+            obj.settings = {k: v for k, v in extras.items() if k != "tags"}
+            objects.append(obj)
+    except (KeyError, IndexError, TypeError, ValueError, AttributeError, np.linalg.LinAlgError) as e:
+        # The last resort for structures the checks above do not name: still one line, still exit 2.
+        raise BakeError(f"{where}: malformed glTF in {path.name} ({type(e).__name__}: {e})") from None
     if not objects:
         raise BakeError(f"{path.name}: the level has no meshes")
     data = path.read_bytes() + b"".join(doc.buffers)

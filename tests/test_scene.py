@@ -160,3 +160,72 @@ def test_lines_only_mesh_is_skipped_with_a_warning(tmp_path):
     level = load_level(tmp_path / "m.glb")
     assert [o.name for o in level.objects] == ["floor"]
     assert level.warnings == ["spline: skipped: points or lines only, no surface to bake"]
+
+
+def _mutated(tmp_path, mutate) -> "Path":
+    """A valid one-quad level as .gltf JSON with an embedded buffer, changed by `mutate(json)`."""
+    import base64
+
+    doc = gltf.read(write_level(tmp_path / "base.glb", [_tri("quad")]))
+    js = json.loads(json.dumps(doc.json))
+    js["buffers"] = [{"byteLength": len(doc.buffers[0]),
+                      "uri": "data:application/octet-stream;base64," + base64.b64encode(doc.buffers[0]).decode()}]
+    mutate(js)
+    path = tmp_path / "m.gltf"
+    path.write_text(json.dumps(js))
+    return path
+
+
+def _set(path: str, value):
+    def mutate(js):
+        *keys, last = path.split(".")
+        target = js
+        for k in keys:
+            target = target[int(k)] if k.isdigit() else target[k]
+        target[last] = value
+    return mutate
+
+
+@pytest.mark.parametrize("mutate, message", [
+    (_set("nodes.0.matrix", [1, 0, 0]), r"^node 'quad': 'matrix' must be 16 finite numbers"),
+    (_set("nodes.0.mesh", 7), r"^quad: 'mesh' must be an integer \[0, 0\], got 7"),
+    (_set("nodes.0.extras", "oops"), r"^quad: extras.bake must be an object"),
+    (_set("scene", 4), r"^the level: 'scene' must be an integer"),
+    (_set("accessors.1.componentType", 5126), r"^quad: primitive 0: indices must be an unsigned integer"),
+    (_set("meshes.0.primitives.0.attributes.NORMAL", 1), r"^quad: primitive 0: NORMAL is not a float VEC3"),
+    (_set("nodes.0.skin", 3), r"^quad: skin 3 does not exist"),
+    (_set("nodes", {"0": {}}), r"^the node hierarchy: malformed glTF in m.gltf \(KeyError"),
+    (_set("buffers.0.uri", "data:application/octet-stream;base64,@@@"), r"data URI is not valid base64"),
+])
+def test_malformed_gltf_is_one_clear_error(tmp_path, mutate, message):
+    """Each structural defect is a BakeError naming the object and the problem, never a traceback."""
+    path = _mutated(tmp_path, mutate)
+    if "skin" in message:
+        js = json.loads(path.read_text())
+        js["meshes"][0]["primitives"][0]["attributes"]["JOINTS_0"] = 1
+        path.write_text(json.dumps(js))
+    with pytest.raises(BakeError, match=message):
+        load_level(path)
+
+
+def test_zero_scale_node_is_skipped_with_a_warning(tmp_path):
+    level = load_level(write_level(tmp_path / "l.glb", [_tri("kept"), _tri("hidden", matrix=np.diag([0, 0, 0, 1.0]))]))
+    assert [o.name for o in level.objects] == ["kept"]
+    assert level.warnings == ["hidden: skipped: zero scale (a hidden object)"]
+
+
+def test_primitives_sharing_positions_without_normals_get_one_normal(tmp_path):
+    """Two primitives (two materials) over one POSITION accessor of a bent sheet, no NORMAL: the vertices
+    on the material border get one normal from both primitives' faces, not one per primitive."""
+    v = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [2, 0, 1], [2, 1, 1]], float)
+    path = write_level(tmp_path / "l.glb", [{"name": "sheet", "vertices": v, "faces": [[0, 1, 2], [0, 2, 3]]}])
+    doc = gltf.read(path)
+    w = gltf.Writer(doc)
+    second = dict(w.json["meshes"][0]["primitives"][0])
+    second["indices"] = w.add_accessor(np.array([1, 4, 5, 1, 5, 2], np.uint32), target=gltf.ELEMENT_ARRAY_BUFFER)
+    w.json["meshes"][0]["primitives"].append(second)
+    (tmp_path / "two.glb").write_bytes(w.glb())
+    obj = load_level(tmp_path / "two.glb").objects[0]
+    first, again = obj.primitives
+    np.testing.assert_allclose(obj.normals[first.start:first.start + 6], obj.normals[again.start:again.start + 6])
+    assert not np.allclose(obj.normals[1], [0, 0, 1])  # the border vertex leans towards the bent half
