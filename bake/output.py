@@ -68,7 +68,7 @@ def _stage_stats(rows: list[tuple]) -> dict:
             "p95_se": float(np.percentile(se, 95)) if se.size else 0.0}
 
 
-def write_manifest(plan, results: dict[str, list[tuple]], version: str) -> None:
+def write_manifest(plan, results: dict[str, list[tuple]], version: str, stage_versions: dict[str, str]) -> None:
     """manifest.json: inputs and hashes, settings, code version, every baked file and its hash, stats.
 
     Holds no timings, so equal inputs and settings give a byte-identical manifest.
@@ -85,7 +85,8 @@ def write_manifest(plan, results: dict[str, list[tuple]], version: str) -> None:
                     "sha256": plan.level.input_hash}],
         "settings": {"tags": plan.config.tags,
                      "stages": {sp.name: as_dict(sp.settings) for sp in plan.stages if not sp.skipped}},
-        "stages": {sp.name: ({"skipped": sp.skipped} if sp.skipped else _stage_stats(results[sp.name]))
+        "stages": {sp.name: ({"skipped": sp.skipped} if sp.skipped else
+                             {"code_version": stage_versions[sp.name], **_stage_stats(results[sp.name])})
                    for sp in plan.stages},
         "files": files,
     }

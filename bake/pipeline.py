@@ -20,7 +20,7 @@ from .scene import Level, SceneObject, load_level
 
 #: Why a stage left out by `--only` did not run (its cached results are kept).
 NOT_SELECTED = "not selected (--only)"
-#: The stages in run order. Each has NAME, VERSION, Settings, tasks(level, settings_for), estimate_rays(task)
+#: The stages in run order. Each has NAME, CODE_VERSION, Settings, tasks(level, settings_for), estimate_rays(task)
 #: and bake_tasks(tasks, jobs, progress).
 STAGES = {vertex_ao.NAME: vertex_ao}
 
@@ -154,7 +154,7 @@ def run(plan: Plan, jobs: int = 1, progress: Callable[[str, int], Callable[[int]
     for name, data in files.items():
         atomic_write(out / name, data)
     prune_cache(plan)
-    output.write_manifest(plan, results, __version__)
+    output.write_manifest(plan, results, __version__, {name: st.CODE_VERSION for name, st in STAGES.items()})
     return rep
 
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import functools
 import math
+import sys
 import time
 from dataclasses import dataclass, field
 from typing import Callable
@@ -19,13 +20,15 @@ from typing import Callable
 import numpy as np
 
 from . import rays, sampling
-from .files import sha256_bytes
+from .files import code_version, sha256_bytes
 from .scene import Level, SceneObject
 from .settings import as_dict
 
 NAME = "vertex_ao"
-#: Bumped whenever the stage's results change for the same inputs (part of the cache key).
-VERSION = 1
+#: Hash of this stage's code and the libraries that shape its results (part of the cache key).
+CODE_VERSION = code_version([sys.modules[__name__], sampling, rays], ["embreex", "numpy", "scipy"])
+#: Rays per receiver beyond which more samples buy nothing a bake needs (and cost gigabytes of directions).
+MAX_SAMPLES = 1 << 16
 #: Rays per block handed to one thread: large enough for Embree's batching, small enough for memory.
 BLOCK_RAYS = 1 << 18
 
@@ -50,8 +53,8 @@ class Settings:
     seed: int = 0
 
     def __post_init__(self):
-        if self.samples < 1 or self.max_samples < 1:
-            raise ValueError("'samples' and 'max_samples' must be >= 1")
+        if not 1 <= self.samples <= MAX_SAMPLES or not 1 <= self.max_samples <= MAX_SAMPLES:
+            raise ValueError(f"'samples' and 'max_samples' must be in [1, {MAX_SAMPLES}]")
         if not self.distance >= 0:
             raise ValueError(f"'distance' must be >= 0 or inf, got {self.distance}")
         if not 0 <= self.falloff < math.inf:
@@ -153,8 +156,8 @@ class Task:
 
     @functools.cached_property
     def key(self) -> str:
-        """Cache key: stage version, settings, receiver geometry and occluder-set geometry."""
-        parts = [NAME, str(VERSION), repr(sorted(as_dict(self.settings).items())), self.name,
+        """Cache key: stage code version, settings, receiver geometry and occluder-set geometry."""
+        parts = [NAME, CODE_VERSION, repr(sorted(as_dict(self.settings).items())), self.name,
                  self.objects[0].geometry_hash()] + [o.geometry_hash() for o in self.occluders]
         return sha256_bytes("\0".join(parts).encode())
 
@@ -205,8 +208,12 @@ def tasks(level: Level, settings_for: Callable[[SceneObject], Settings]) -> list
 
 
 def unique_receivers(obj: SceneObject) -> tuple[np.ndarray, np.ndarray]:
-    """Indices of the first vertex of each distinct (position, normal) pair, and each vertex's pair index."""
-    rows = np.concatenate([obj.vertices, obj.normals], axis=1).astype(np.float32)
+    """Indices of the first vertex of each distinct (position, normal) pair, and each vertex's pair index.
+
+    Exact float64 equality: UV-split copies of one input vertex are bit-identical after the transform, and
+    rounding (to float32, say) would merge distinct vertices 3 mm apart 1e5 units from the origin.
+    """
+    rows = np.concatenate([obj.vertices, obj.normals], axis=1)
     _, first, inverse = np.unique(rows, axis=0, return_index=True, return_inverse=True)
     order = np.argsort(first)
     rank = np.empty_like(order)

@@ -6,7 +6,7 @@ import json
 import numpy as np
 import trimesh
 
-from bake import config, gltf, pipeline, sampling
+from bake import config, gltf, pipeline, sampling, vertex_ao
 from bake.files import sha256_file
 from bake.gltf_validator import validate
 from bake.scene import add_mesh, load_level
@@ -35,8 +35,12 @@ def _hashes(out):
 
 
 def test_outputs_are_byte_identical_across_job_counts(tmp_path):
-    """--jobs 1 and --jobs 2 give the same level.glb, manifest and cache, byte for byte (several blocks)."""
-    level = write_level(tmp_path / "level.glb", _scene())
+    """--jobs 1 and --jobs 2 give the same level.glb, manifest and cache, byte for byte. The floor is a big
+    task (threads split its blocks); the props are small ones (baked side by side, one thread each)."""
+    objs = _scene()
+    objs[0]["vertices"], objs[0]["faces"], objs[0]["normals"] = grid(100, -4.0, 4.0, -4.0, 4.0)
+    assert 101 * 101 * 256 >= vertex_ao.BIG_TASK_RAYS
+    level = write_level(tmp_path / "level.glb", objs)
     _bake(level, tmp_path / "j1", jobs=1)
     _bake(level, tmp_path / "j2", jobs=2)
     h1, h2 = _hashes(tmp_path / "j1"), _hashes(tmp_path / "j2")
@@ -172,3 +176,15 @@ def test_adaptive_passes_reach_the_target_or_the_cap(tmp_path):
     assert np.all((adapt.se <= 0.01) | (adapt.samples + per_pass > 1024))
     assert adapt.samples.min() == 64 and adapt.samples.max() > 64
     assert adapt.se.mean() < base.se.mean()
+
+
+def test_distinct_vertices_far_from_the_origin_stay_distinct(tmp_path):
+    """Three vertices 3 mm apart placed 1e5 units out by their node: three receivers (float32 rounding of
+    the world positions would merge two of them)."""
+    m = np.eye(4)
+    m[0, 3] = 1e5
+    v = np.array([[0, 0, 0], [0.003, 0, 0], [0, 1, 0]])
+    obj = load_level(write_level(tmp_path / "l.glb", [{"name": "t", "vertices": v, "faces": [[0, 1, 2]],
+                                                       "matrix": m}])).objects[0]
+    first, inverse = vertex_ao.unique_receivers(obj)
+    assert len(first) == 3 and list(inverse) == [0, 1, 2]
