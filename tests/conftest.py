@@ -5,8 +5,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from scipy import stats
 
-from bake import config, gltf, pipeline
+from bake import config, gltf, pipeline, sampling
 from bake.scene import add_mesh, load_level
 
 
@@ -78,23 +79,39 @@ def bake_objects(tmp: Path, objects: list[dict], jobs: int = 1, **settings) -> d
     return out
 
 
-#: Two-sided tail of 4 normal standard deviations: the confidence level of "4 SE".
-ALPHA_4SIGMA = 6.3e-5
+#: The chance that a correct baker fails one scene's check: each bound below is set at this family-wise level.
+FAMILY_ALPHA = 1e-3
 
 
 def assert_within_error(ao, se, samples, lo, hi, what: str):
-    """Each receiver's AO must lie in [lo - tol, hi + tol], tol = 4 SE + ln(1/alpha) / N.
+    """Receivers' AO against the exact value, known to lie in [lo, hi] (lo = hi unless the scene has a
+    representation error, such as tessellation, whose interval the test derives).
 
-    [lo, hi] is the exact value, widened by whatever representation error the scene has (tessellation).
-    4 SE: the estimator's own error. ln(1/alpha)/N (about 9.7/N): a count-based estimator cannot see what
-    its N rays miss; an occluded fraction p escapes all of them with probability about exp(-N p), so at the
-    same confidence as 4 SE (alpha = 6.3e-5) fractions up to ln(1/alpha)/N can go unseen with SE 0.
+    The reported SE comes from 16 replicate means, so (value - exact) / SE follows Student's t with 15
+    degrees of freedom, whose tails are heavier than the normal's. With n receivers and FAMILY_ALPHA:
+    1. every receiver with SE > 0 lies within q SE, q = t15 quantile at 1 - alpha / (2 n) (Bonferroni);
+       one with SE 0 (all replicates equal, typically no hit) within ln(n / alpha) / N: an occluded
+       fraction p escapes all N rays with probability about exp(-N p);
+    2. "4 SE": no more receivers lie beyond 4 SE than the binomial (1 - alpha) quantile of the t15 tail
+       2 P(t15 > 4) = 1.2e-3 allows;
+    3. no bias: the pooled error sum(value - target) / sqrt(sum SE^2) lies within the normal quantile.
     """
-    tol = 4.0 * se + np.log(1.0 / ALPHA_4SIGMA) / samples
+    n = len(ao)
+    df = sampling.REPLICATES - 1
     err = np.maximum(lo - ao, ao - hi)
+    q = stats.t.ppf(1 - FAMILY_ALPHA / (2 * n), df)
+    tol = np.where(se > 0, q * se, np.log(n / FAMILY_ALPHA) / samples)
+    beyond4 = int(np.count_nonzero((se > 0) & (err > 4 * se)))
+    allowed4 = int(stats.binom.ppf(1 - FAMILY_ALPHA, int(np.count_nonzero(se > 0)), 2 * stats.t.sf(4, df)))
+    pooled = np.sqrt(np.sum(se ** 2))
+    z_lo, z_hi = np.sum(ao - lo) / pooled, np.sum(ao - hi) / pooled
+    z_max = stats.norm.ppf(1 - FAMILY_ALPHA / 2)
     rmse = float(np.sqrt(np.mean(np.maximum(err, 0.0) ** 2)))
-    print(f"{what}: {len(ao)} receivers, RMSE {rmse:.5f} (beyond the tessellation interval), "
-          f"mean SE {se.mean():.5f}, max err/tol {np.max(err / tol):.2f}")
+    print(f"{what}: {n} receivers, RMSE {rmse:.5f} (beyond the exact interval), mean SE {se.mean():.5f}, "
+          f"max err/tol {np.max(err / tol):.2f} (q = {q:.2f}), beyond 4 SE {beyond4} (allowed {allowed4}), "
+          f"pooled bias z in [{z_hi:.2f}, {z_lo:.2f}]")
     bad = err > tol
-    assert not bad.any(), f"{what}: {bad.sum()} receivers outside the error bound, worst {np.argmax(err / tol)}"
+    assert not bad.any(), f"{what}: {bad.sum()} receivers outside their bound, worst {np.argmax(err / tol)}"
+    assert beyond4 <= allowed4, f"{what}: {beyond4} receivers beyond 4 SE, more than {allowed4}"
+    assert z_lo >= -z_max and z_hi <= z_max, f"{what}: biased, pooled z in [{z_hi:.2f}, {z_lo:.2f}]"
     return rmse

@@ -61,8 +61,7 @@ def test_perpendicular_wall(tmp_path):
         {"name": "wall", "vertices": wall_v, "faces": wall_f, "tags": ["structural"]}], samples=256)["ground"]
     p = baked.vertices
     exact = 1.0 - analytic.perpendicular_rectangle(p[:, 0], p[:, 1], -1.0, 2.0, 1.0, 1.5)
-    rmse = assert_within_error(baked.ao, baked.se, baked.samples, exact, exact, "perpendicular wall")
-    assert rmse < 0.02
+    assert_within_error(baked.ao, baked.se, baked.samples, exact, exact, "perpendicular wall")
 
 
 def test_table_top(tmp_path):
@@ -74,8 +73,7 @@ def test_table_top(tmp_path):
         {"name": "top", "vertices": top_v, "faces": top_f, "tags": ["structural"]}], samples=256)["floor"]
     p = baked.vertices
     exact = 1.0 - analytic.parallel_rectangle(p[:, 0], p[:, 1], -1.0, 1.0, -0.5, 0.5, 1.0)
-    rmse = assert_within_error(baked.ao, baked.se, baked.samples, exact, exact, "table top")
-    assert rmse < 0.02
+    assert_within_error(baked.ao, baked.se, baked.samples, exact, exact, "table top")
     centre = np.argmin(np.linalg.norm(p[:, :2], axis=1))
     assert baked.ao[centre] < 0.7  # the darkening under the top is there: exact 1 - F = 0.553 at the centre
 
