@@ -137,11 +137,14 @@ def estimate(scene: rays.RayScene, points: np.ndarray, normals: np.ndarray, key:
         if settings.target_error is None:
             break
         r = reps[active]
-        se_active = np.sqrt(np.maximum(s2[active] - s1[active] ** 2 / r, 0.0) / (r * (r - 1)))
+        se_active = _standard_error(s1[active], s2[active], r)
         active = active[(se_active > settings.target_error) & (r * m + per_pass <= settings.max_samples)]
-    mean_w = s1 / reps
-    se = np.sqrt(np.maximum(s2 - s1 * mean_w, 0.0) / (reps * (reps - 1)))
-    return Estimate(np.clip(1.0 - mean_w, 0.0, 1.0), se, reps * m, total_rays)
+    return Estimate(np.clip(1.0 - s1 / reps, 0.0, 1.0), _standard_error(s1, s2, reps), reps * m, total_rays)
+
+
+def _standard_error(s1: np.ndarray, s2: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """Standard error of the mean of r replicate means, from their sum s1 and sum of squares s2."""
+    return np.sqrt(np.maximum(s2 - s1 * s1 / r, 0.0) / (r * (r - 1)))
 
 
 @dataclass
