@@ -9,6 +9,15 @@ from pathlib import Path
 from typing import Any
 
 
+def _file_mode() -> int:
+    umask = os.umask(0)
+    os.umask(umask)
+    return 0o666 & ~umask
+
+
+_FILE_MODE = _file_mode()
+
+
 class BakeError(Exception):
     """Bad input or settings: one line naming the object (or file) and the problem. CLI exit code 2."""
 
@@ -57,6 +66,7 @@ def atomic_write(path: Path, data: bytes) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.fchmod(fd, _FILE_MODE)  # mkstemp makes 0600; outputs are ordinary files for the team to read
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()

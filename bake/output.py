@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import copy
-import io
 from pathlib import Path
 
 import numpy as np
@@ -13,13 +12,6 @@ from .settings import as_dict
 
 #: Files of the baked directory that hold measurements (timings), not baked data: not hashed in the manifest.
 MEASUREMENT_FILES = ("report.json", "report.html")
-
-
-def npy_bytes(array: np.ndarray) -> bytes:
-    """An array as .npy bytes (deterministic: header + raw data)."""
-    buf = io.BytesIO()
-    np.save(buf, array, allow_pickle=False)
-    return buf.getvalue()
 
 
 def level_glb(level, vertex_rows: list[tuple]) -> bytes:

@@ -12,8 +12,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
-import numpy as np
-
 from . import __version__, config as config_mod, output, report, settings as settings_mod, vertex_ao
 from .files import BakeError, atomic_write
 from .scene import Level, SceneObject, load_level
@@ -21,7 +19,7 @@ from .scene import Level, SceneObject, load_level
 #: Why a stage left out by `--only` did not run (its cached results are kept).
 NOT_SELECTED = "not selected (--only)"
 #: The stages in run order. Each has NAME, CODE_VERSION, Settings, tasks(level, settings_for), estimate_rays(task)
-#: and bake_tasks(tasks, jobs, progress).
+#: bake_tasks(tasks, jobs, progress), result_bytes(result) and load_result(task, data) for the cache.
 STAGES = {vertex_ao.NAME: vertex_ao}
 
 
@@ -102,12 +100,6 @@ def describe(plan: Plan) -> list[str]:
     return lines
 
 
-def _load_cached(path: Path) -> vertex_ao.Result:
-    data = np.load(path)
-    return vertex_ao.Result(data[:, 0].copy(), data[:, 1].copy(), data[:, 2].astype(np.int32),
-                            receivers=int(data.shape[0]), cached=True)
-
-
 def _thread_safe(tick: Callable[[int], None]) -> Callable[[int], None]:
     lock = threading.Lock()
 
@@ -140,10 +132,10 @@ def run(plan: Plan, jobs: int = 1, progress: Callable[[str, int], Callable[[int]
         for t in sp.tasks:
             path = cache_path(out, sp.name, t.key)
             if sp.cached[t.name]:
-                res = _load_cached(path)
+                res = stage.load_result(t, path.read_bytes())
             else:
                 res = baked[t.name]
-                atomic_write(path, output.npy_bytes(np.stack([res.ao, res.se, res.samples.astype(np.float32)], 1)))
+                atomic_write(path, stage.result_bytes(res))
             rows.append((t, res))
         results[sp.name] = rows
         walls[sp.name] = time.perf_counter() - stage_start

@@ -11,6 +11,7 @@ shape (equal metric L^T L of the world linear part) is baked once and keeps one 
 from __future__ import annotations
 
 import functools
+import io
 import math
 import sys
 import time
@@ -239,6 +240,20 @@ def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = Non
     est = estimate(scene, obj.vertices[first], obj.normals[first], key, task.settings, jobs, progress)
     return Result(est.ao[inverse].astype(np.float32), est.se[inverse].astype(np.float32),
                   est.samples[inverse].astype(np.int32), est.rays, time.perf_counter() - start, len(first))
+
+
+def result_bytes(result: Result) -> bytes:
+    """A result as cache bytes: .npy of float32 (vertices, 3) = AO, standard error, samples (no timings)."""
+    buf = io.BytesIO()
+    np.save(buf, np.stack([result.ao, result.se, result.samples.astype(np.float32)], 1), allow_pickle=False)
+    return buf.getvalue()
+
+
+def load_result(task: Task, data: bytes) -> Result:
+    """A cached result of `task` (0 rays and 0 s this run), from `result_bytes` output."""
+    arr = np.load(io.BytesIO(data), allow_pickle=False)
+    return Result(arr[:, 0].copy(), arr[:, 1].copy(), arr[:, 2].astype(np.int32),
+                  receivers=len(unique_receivers(task.objects[0])[0]), cached=True)
 
 
 def estimate_rays(task: Task) -> int:

@@ -14,13 +14,18 @@ from conftest import bake_objects, grid, quad, read_ao, write_level
 
 
 def _scene():
+    """Floor and table top (structural), a crate whose corners are stored twice (same position and normal,
+    as at UV seams), and a ring."""
     v, f, nrm = grid(60, -4.0, 4.0, -4.0, 4.0)
     top_v, top_f = quad((-1, -0.5, 1), (1, -0.5, 1), (1, 0.5, 1), (-1, 0.5, 1))
     box = trimesh.creation.box(extents=(0.5, 0.5, 0.5))
+    corners = np.concatenate([box.vertices, box.vertices])
+    box_faces = np.concatenate([box.faces[:6], box.faces[6:] + 8])
+    corner_normals = corners / np.linalg.norm(corners, axis=1)[:, None]
     cup = trimesh.creation.annulus(0.3, 0.5, 0.6, sections=24)
     return [{"name": "floor", "vertices": v, "faces": f, "normals": nrm, "tags": ["structural"]},
             {"name": "top", "vertices": top_v, "faces": top_f, "tags": ["structural"]},
-            {"name": "crate", "vertices": box.vertices, "faces": box.faces},
+            {"name": "crate", "vertices": corners, "faces": box_faces, "normals": corner_normals},
             {"name": "cup", "vertices": cup.vertices, "faces": cup.faces, "tags": ["field"]}]
 
 
@@ -56,6 +61,8 @@ def test_unchanged_second_bake_rebakes_nothing(tmp_path):
     assert first["stages"]["vertex_ao"]["totals"]["baked"] == 4
     assert totals["baked"] == 0 and totals["cached"] == 4 and totals["rays"] == 0
     assert all(o["cached"] for o in second["stages"]["vertex_ao"]["objects"])
+    assert [o["receivers"] for o in second["stages"]["vertex_ao"]["objects"]] == [
+        o["receivers"] for o in first["stages"]["vertex_ao"]["objects"]]
     assert _hashes(tmp_path / "out") == before
 
 
