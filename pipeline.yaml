@@ -23,3 +23,6 @@ stages:
     target_error: null  # adaptive: keep adding passes to receivers whose standard error exceeds this
     max_samples: 1024   # adaptive: cap on rays per receiver
     seed: 0             # Sobol scramble and per-receiver rotations; same seed, same bytes
+    inside_threshold: 0.5  # back-face fraction of 16 probe rays above which a vertex is buried inside
+                           # geometry: it is moved along its largest face until free, or filled from
+                           # its neighbours; null turns the test off

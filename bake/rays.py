@@ -29,29 +29,35 @@ MISS = np.float32(1e37)
 
 @dataclass
 class RayScene:
-    """An Embree scene of world-space triangles, stored relative to `centre` (world units, float64)."""
+    """An Embree scene of world-space triangles, stored relative to `centre` (world units, float64).
+
+    front: (triangles, 3) float32, each triangle's front direction (the sum of its vertex normals, so a
+    mesh whose winding disagrees with its normals is still judged by its normals); primID indexes it.
+    """
 
     embree: rtcs.EmbreeScene
     centre: np.ndarray
     triangles: int
+    front: np.ndarray
 
     def to_local(self, points: np.ndarray) -> np.ndarray:
         """World points (n, 3) float64 -> this scene's float32 frame."""
         return (np.asarray(points, np.float64) - self.centre).astype(np.float32)
 
 
-def build_scene(parts: Iterable[tuple[np.ndarray, np.ndarray]]) -> RayScene:
-    """One Embree scene from (vertices (n, 3) world float64, faces (m, 3) int) pairs, merged."""
+def build_scene(parts: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> RayScene:
+    """One Embree scene from (vertices (n, 3) world float64, faces (m, 3) int, unit normals (n, 3)), merged."""
     parts = list(parts)
-    lo = np.min([v.min(axis=0) for v, _ in parts], axis=0)
-    hi = np.max([v.max(axis=0) for v, _ in parts], axis=0)
+    lo = np.min([v.min(axis=0) for v, _, _ in parts], axis=0)
+    hi = np.max([v.max(axis=0) for v, _, _ in parts], axis=0)
     centre = (lo + hi) / 2.0
-    offsets = np.cumsum([0] + [len(v) for v, _ in parts[:-1]])
-    verts = np.concatenate([v for v, _ in parts]) - centre
-    faces = np.concatenate([f + o for (_, f), o in zip(parts, offsets)])
+    offsets = np.cumsum([0] + [len(v) for v, _, _ in parts[:-1]])
+    verts = np.concatenate([v for v, _, _ in parts]) - centre
+    faces = np.concatenate([f + o for (_, f, _), o in zip(parts, offsets)])
+    front = np.concatenate([n[f].sum(axis=1) for _, f, n in parts]).astype(np.float32)
     scene = rtcs.EmbreeScene()
     TriangleMesh(scene, verts.astype(np.float32), faces.astype(np.int32))
-    return RayScene(scene, centre, len(faces))
+    return RayScene(scene, centre, len(faces), front)
 
 
 def offset_origins(points: np.ndarray, normals: np.ndarray) -> np.ndarray:
@@ -83,6 +89,19 @@ def occluded(scene: RayScene, origins: np.ndarray, dirs: np.ndarray, limit: floa
     """Whether each ray hits anything within `limit` world units (Embree OCCLUDED query), bool (n,)."""
     tfar = np.full(len(origins), min(float(limit), float(MISS)), np.float32)
     return scene.embree.run(origins, dirs, dists=tfar, query="OCCLUDED") != -1
+
+
+def back_hits(scene: RayScene, origins: np.ndarray, dirs: np.ndarray, limit: float) -> np.ndarray:
+    """Whether each ray's first hit within `limit` is a triangle's back (dir . front > 0), bool (n,).
+
+    The test for a receiver buried inside geometry (lightmapper.h, Unity's backFaceTolerance).
+    """
+    tfar = np.full(len(origins), min(float(limit), float(MISS)), np.float32)
+    prim = scene.embree.run(origins, dirs, dists=tfar, query="INTERSECT")
+    hit = prim >= 0
+    out = np.zeros(len(prim), bool)
+    out[hit] = np.einsum("ij,ij->i", dirs[hit], scene.front[prim[hit]]) > 0
+    return out
 
 
 def parallel_map(fn: Callable[[T], R], items: Iterable[T], jobs: int) -> list[R]:

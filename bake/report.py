@@ -32,7 +32,7 @@ def build(plan, results: dict[str, list[tuple]], walls: dict[str, float], jobs: 
                 "rays": int(res.rays), "seconds": round(res.seconds, 6),
                 "rays_per_second": res.rays / res.seconds if res.seconds > 0 else 0.0,
                 "mean_ao": float(res.ao.mean()) if res.ao.size else 1.0,
-                "cached": res.cached, **_se_stats(res.se),
+                "inside_moved": res.moved, "inside_filled": res.inside, "cached": res.cached, **_se_stats(res.se),
             })
         rays = sum(o["rays"] for o in objects)
         secs = walls[sp.name]
@@ -41,6 +41,8 @@ def build(plan, results: dict[str, list[tuple]], walls: dict[str, float], jobs: 
             "status": "ran", "objects": objects,
             "totals": {"objects": len(objects), "baked": sum(not o["cached"] for o in objects),
                        "cached": sum(o["cached"] for o in objects), "rays": rays, "seconds": round(secs, 6),
+                       "inside_moved": sum(o["inside_moved"] for o in objects),
+                       "inside_filled": sum(o["inside_filled"] for o in objects),
                        "rays_per_second": rays / secs if secs > 0 else 0.0, **_se_stats(se_all)},
         }
     return {"level": plan.level.name, "input": str(plan.level.path), "out": str(plan.out), "jobs": jobs,
@@ -91,7 +93,7 @@ def html_bytes(report: dict) -> str:
         if st["status"] != "ran":
             continue
         cols = ["name", "receivers", "samples", "rays", "seconds", "rays_per_second", "mean_ao", "mean_se",
-                "p95_se", "cached"]
+                "p95_se", "inside_moved", "inside_filled", "cached"]
         rows = [cols] + [[o["name"]] + [f"{o[c]:.4g}" if isinstance(o[c], float) else o[c] for c in cols[1:]]
                          for o in st["objects"]]
         parts.append(f"<h2>{esc(name)}</h2>" + table(rows))

@@ -15,10 +15,11 @@ import io
 import math
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
+from scipy import sparse
 
 from . import rays, sampling
 from .files import code_version, sha256_bytes
@@ -30,6 +31,9 @@ NAME = "vertex_ao"
 CODE_VERSION = code_version([sys.modules[__name__], sampling, rays], ["embreex", "numpy", "scipy"])
 #: Rays per receiver beyond which more samples buy nothing a bake needs (and cost gigabytes of directions).
 MAX_SAMPLES = 1 << 16
+#: Probe rays per receiver for the buried-receiver test (one Sobol net, its own rotation stream).
+INSIDE_RAYS = 16
+_INSIDE_SALT = np.uint64(0x5EED_1A51DE)
 #: Rays per block handed to one thread: large enough for Embree's batching, small enough for memory.
 BLOCK_RAYS = 1 << 18
 
@@ -52,6 +56,9 @@ class Settings:
     max_samples: int = 1024
     #: Seed of the Sobol scramble and of every per-receiver rotation.
     seed: int = 0
+    #: A receiver whose probe rays hit back faces more often than this fraction is buried inside geometry
+    #: (a prop's part sunk into another); its AO is filled from its unburied neighbours. None: off.
+    inside_threshold: float | None = 0.5
 
     def __post_init__(self):
         if not 1 <= self.samples <= MAX_SAMPLES or not 1 <= self.max_samples <= MAX_SAMPLES:
@@ -60,6 +67,8 @@ class Settings:
             raise ValueError(f"'distance' must be >= 0 or inf, got {self.distance}")
         if not 0 <= self.falloff < math.inf:
             raise ValueError(f"'falloff' must be a finite number >= 0, got {self.falloff}")
+        if self.inside_threshold is not None and not 0 < self.inside_threshold <= 1:
+            raise ValueError(f"'inside_threshold' must be in (0, 1] or null, got {self.inside_threshold}")
         if self.target_error is not None and not self.target_error > 0:
             raise ValueError(f"'target_error' must be > 0 or null, got {self.target_error}")
 
@@ -71,12 +80,15 @@ class Settings:
 
 @dataclass
 class Estimate:
-    """AO per receiver: value in [0, 1], its standard error, and the rays it took."""
+    """AO per receiver: value in [0, 1], its standard error, the rays it took, which are still buried and
+    which were moved out of burial before baking."""
 
     ao: np.ndarray
     se: np.ndarray
     samples: np.ndarray
     rays: int
+    inside: np.ndarray
+    moved: np.ndarray
 
 
 def _weights(scene: rays.RayScene, origins: np.ndarray, dirs: np.ndarray, settings: Settings) -> np.ndarray:
@@ -100,12 +112,29 @@ def block_rays(origins: np.ndarray, normals: np.ndarray, net: np.ndarray, key: n
     return np.repeat(origins[chunk], len(replicate_ids) * len(net), axis=0), dirs
 
 
+def _buried(scene: rays.RayScene, origins: np.ndarray, normals: np.ndarray, key: np.uint64, settings: Settings,
+            idx: np.ndarray, jobs: int) -> np.ndarray:
+    """Whether receivers `idx` are buried: their probe rays hit back faces more often than the threshold."""
+    probe_net = sampling.sobol_net(INSIDE_RAYS, settings.seed + 1)
+
+    def probe(chunk: np.ndarray) -> np.ndarray:
+        org, dirs = block_rays(origins, normals, probe_net, key ^ _INSIDE_SALT, chunk, np.zeros(1, np.int64))
+        return rays.back_hits(scene, org, dirs, settings.distance).reshape(len(chunk), -1).mean(axis=1)
+
+    chunks = np.array_split(idx, max(1, math.ceil(len(idx) * INSIDE_RAYS / BLOCK_RAYS)))
+    return np.concatenate(rays.parallel_map(probe, chunks, jobs)) > settings.inside_threshold
+
+
 def estimate(scene: rays.RayScene, points: np.ndarray, normals: np.ndarray, key: np.uint64,
-             settings: Settings, jobs: int = 1, progress: Callable[[int], None] | None = None) -> Estimate:
+             settings: Settings, jobs: int = 1, progress: Callable[[int], None] | None = None,
+             toward: np.ndarray | None = None) -> Estimate:
     """AO at receivers (points (n, 3) world, unit normals (n, 3)) against `scene`.
 
     `key` (`sampling.object_key`) and the receiver's index select its random rotations, so a receiver's
     value depends on its identity and the settings only. Adaptive passes follow `target_error`.
+    Buried receivers (`inside_threshold`) are moved along the surface toward `toward` (n, 3) (points
+    inside their faces), in steps of a quarter, to the first spot that is not buried, and baked there
+    (Godot's "unocclude" and Bakery push samples out the same way); those still buried cast no AO rays.
     """
     n = len(points)
     m = settings.net_size
@@ -113,12 +142,26 @@ def estimate(scene: rays.RayScene, points: np.ndarray, normals: np.ndarray, key:
     net = sampling.sobol_net(m, settings.seed)
     s1, s2 = np.zeros(n), np.zeros(n)
     reps = np.zeros(n, np.int64)
+    inside, moved = np.zeros(n, bool), np.zeros(n, bool)
     if n == 0 or settings.distance == 0:
-        return Estimate(np.ones(n), np.zeros(n), reps, 0)
+        return Estimate(np.ones(n), np.zeros(n), reps, 0, inside, moved)
     origins = rays.offset_origins(scene.to_local(points), normals)
     block = max(1, BLOCK_RAYS // per_pass)
-    active = np.arange(n)
     total_rays = 0
+    if settings.inside_threshold is not None:
+        inside = _buried(scene, origins, normals, key, settings, np.arange(n), jobs)
+        total_rays += n * INSIDE_RAYS
+        for step in (0.25, 0.5, 0.75, 1.0) if toward is not None else ():
+            idx = np.flatnonzero(inside)
+            if not len(idx):
+                break
+            trial = origins.copy()
+            trial[idx] = rays.offset_origins(scene.to_local(points[idx] + step * (toward[idx] - points[idx])),
+                                             normals[idx])
+            free = idx[~_buried(scene, trial, normals, key, settings, idx, jobs)]
+            total_rays += len(idx) * INSIDE_RAYS
+            origins[free], inside[free], moved[free] = trial[free], False, True
+    active = np.flatnonzero(~inside)
     while len(active):
         first = reps[active[0]]
         replicate_ids = np.arange(first, first + sampling.REPLICATES)
@@ -140,7 +183,10 @@ def estimate(scene: rays.RayScene, points: np.ndarray, normals: np.ndarray, key:
         r = reps[active]
         se_active = _standard_error(s1[active], s2[active], r)
         active = active[(se_active > settings.target_error) & (r * m + per_pass <= settings.max_samples)]
-    return Estimate(np.clip(1.0 - s1 / reps, 0.0, 1.0), _standard_error(s1, s2, reps), reps * m, total_rays)
+    # Buried receivers cast no AO rays: they read as fully occluded until `bake` fills them.
+    done = np.maximum(reps, 2)
+    ao = np.where(reps > 0, np.clip(1.0 - s1 / done, 0.0, 1.0), 0.0)
+    return Estimate(ao, _standard_error(s1, s2, done), reps * m, total_rays, inside, moved)
 
 
 def _standard_error(s1: np.ndarray, s2: np.ndarray, r: np.ndarray) -> np.ndarray:
@@ -177,7 +223,8 @@ class Result:
     seconds: float = 0.0
     receivers: int = 0
     cached: bool = False
-    extra: dict = field(default_factory=dict)
+    inside: int = 0
+    moved: int = 0
 
 
 def _same_shape(a: SceneObject, b: SceneObject) -> bool:
@@ -234,31 +281,76 @@ def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = Non
     start = time.perf_counter()
     obj = task.objects[0]
     if scene is None:
-        scene = rays.build_scene((o.vertices, o.faces) for o in task.occluders)
+        scene = rays.build_scene((o.vertices, o.faces, o.normals) for o in task.occluders)
     first, inverse = unique_receivers(obj)
     key = sampling.object_key(task.settings.seed, task.name)
-    est = estimate(scene, obj.vertices[first], obj.normals[first], key, task.settings, jobs, progress)
-    return Result(est.ao[inverse].astype(np.float32), est.se[inverse].astype(np.float32),
-                  est.samples[inverse].astype(np.int32), est.rays, time.perf_counter() - start, len(first))
+    corners = inverse[obj.faces]
+    est = estimate(scene, obj.vertices[first], obj.normals[first], key, task.settings, jobs, progress,
+                   _largest_face_centroids(obj, corners, obj.vertices[first]))
+    ao, se = est.ao, est.se
+    if est.inside.any():
+        ao, se = (fill_from_neighbours(x, ~est.inside, corners) for x in (ao, se))
+    return Result(ao[inverse].astype(np.float32), se[inverse].astype(np.float32),
+                  est.samples[inverse].astype(np.int32), est.rays, time.perf_counter() - start, len(first),
+                  inside=int(est.inside.sum()), moved=int(est.moved.sum()))
+
+
+def _largest_face_centroids(obj: SceneObject, corners: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """For each receiver (points (n, 3)), the centroid of its largest adjacent face (ties: the first face,
+    no face: the receiver itself): the
+    direction a buried receiver is moved in. The mean of all adjacent centroids would not do: for a vertex
+    in the middle of a post piercing a plank it is the vertex itself."""
+    tri = obj.vertices[obj.faces]
+    area = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    rec = corners.ravel()
+    face = np.repeat(np.arange(len(obj.faces)), 3)
+    order = np.lexsort((face, -area[face], rec))
+    rec, face = rec[order], face[order]
+    firsts = np.flatnonzero(np.r_[True, rec[1:] != rec[:-1]])
+    out = points.copy()
+    out[rec[firsts]] = tri[face[firsts]].mean(axis=1)
+    return out
+
+
+def fill_from_neighbours(values: np.ndarray, valid: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Values (n,) where each invalid entry takes the mean of its valid neighbours along the edges of
+    `faces` (m, 3), ring by ring inward; entries with no valid vertex in their connected part keep theirs."""
+    n = len(values)
+    i = faces[:, [0, 1, 2, 1, 2, 0]].ravel()
+    j = faces[:, [1, 2, 0, 0, 1, 2]].ravel()
+    adjacency = sparse.csr_matrix((np.ones(len(i)), (i, j)), shape=(n, n))
+    adjacency.data[:] = 1.0
+    values, valid = values.astype(np.float64), valid.copy()
+    while True:
+        counts = adjacency @ valid.astype(np.float64)
+        grow = ~valid & (counts > 0)
+        if not grow.any():
+            return values
+        values[grow] = (adjacency @ np.where(valid, values, 0.0))[grow] / counts[grow]
+        valid |= grow
 
 
 def result_bytes(result: Result) -> bytes:
-    """A result as cache bytes: .npy of float32 (vertices, 3) = AO, standard error, samples (no timings)."""
+    """A result as cache bytes: .npy of float32 (vertices, 3) = AO, standard error, samples, after a header
+    row of the buried-receiver counts (filled, moved). No timings."""
     buf = io.BytesIO()
-    np.save(buf, np.stack([result.ao, result.se, result.samples.astype(np.float32)], 1), allow_pickle=False)
+    rows = np.stack([result.ao, result.se, result.samples.astype(np.float32)], 1)
+    np.save(buf, np.concatenate([[[result.inside, result.moved, 0]], rows]).astype(np.float32), allow_pickle=False)
     return buf.getvalue()
 
 
 def load_result(task: Task, data: bytes) -> Result:
     """A cached result of `task` (0 rays and 0 s this run), from `result_bytes` output."""
-    arr = np.load(io.BytesIO(data), allow_pickle=False)
+    head, arr = np.split(np.load(io.BytesIO(data), allow_pickle=False), [1])
     return Result(arr[:, 0].copy(), arr[:, 1].copy(), arr[:, 2].astype(np.int32),
-                  receivers=len(unique_receivers(task.objects[0])[0]), cached=True)
+                  receivers=len(unique_receivers(task.objects[0])[0]), cached=True, inside=int(head[0, 0]),
+                  moved=int(head[0, 1]))
 
 
 def estimate_rays(task: Task) -> int:
     """Rays the first pass of `task` will cast (for progress bars; adaptive passes add to it)."""
-    return len(unique_receivers(task.objects[0])[0]) * sampling.REPLICATES * task.settings.net_size
+    probe = INSIDE_RAYS if task.settings.inside_threshold is not None else 0
+    return len(unique_receivers(task.objects[0])[0]) * (sampling.REPLICATES * task.settings.net_size + probe)
 
 
 #: A task expected to cast at least this many rays is baked with all threads; smaller ones share them.
@@ -270,7 +362,7 @@ def bake_tasks(tasks: list[Task], jobs: int = 1, progress: Callable[[int], None]
     structural objects. Big tasks use every thread in turn; small ones (about one block of rays) run side
     by side, one thread each, so a level of many small props still keeps every core busy."""
     structural = next((t.occluders for t in tasks if t.structural), None)
-    shared = rays.build_scene((o.vertices, o.faces) for o in structural) if structural else None
+    shared = rays.build_scene((o.vertices, o.faces, o.normals) for o in structural) if structural else None
     results: dict[int, Result] = {}
     small = []
     for i, t in enumerate(tasks):

@@ -7,6 +7,7 @@ Usage: python benchmarks/vertex_ao_throughput.py [--level assets/market/market.g
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import time
 
@@ -27,11 +28,12 @@ def main() -> None:
 
     level = load_level(args.level)
     structural = [o for o in level.objects if "structural" in o.tags]
-    scene = rays.build_scene((o.vertices, o.faces) for o in structural)
+    scene = rays.build_scene((o.vertices, o.faces, o.normals) for o in structural)
     firsts = [vertex_ao.unique_receivers(o)[0] for o in structural]
     points = np.concatenate([o.vertices[f] for o, f in zip(structural, firsts)])
     normals = np.concatenate([o.normals[f] for o, f in zip(structural, firsts)])
-    settings = vertex_ao.Settings(samples=args.samples, distance=args.distance, falloff=0.0)
+    # The AO pass alone, so both sides trace exactly the same rays; the buried-receiver probe is timed apart.
+    settings = vertex_ao.Settings(samples=args.samples, distance=args.distance, falloff=0.0, inside_threshold=None)
     key = sampling.object_key(settings.seed, "benchmark")
     print(f"{args.level}: {scene.triangles:,} triangles, {len(points):,} receivers, "
           f"{settings.net_size * sampling.REPLICATES} rays each, D = {args.distance}, {args.jobs} thread(s)")
@@ -64,6 +66,10 @@ def main() -> None:
         baker, bare = n_rays / t_baker / 1e6, n_rays / t_raw / 1e6
         print(f"jobs {jobs}: baker {baker:6.2f} Mrays/s ({t_baker:.3f} s), raw OCCLUDED {bare:6.2f} Mrays/s "
               f"({t_raw:.3f} s), ratio {baker / bare:.3f}")
+        probed = dataclasses.replace(settings, inside_threshold=vertex_ao.Settings.inside_threshold)
+        t_probed = best(lambda: vertex_ao.estimate(scene, points, normals, key, probed, jobs))
+        print(f"         with the buried-receiver probe ({vertex_ao.INSIDE_RAYS} INTERSECT rays per receiver): "
+              f"{t_probed:.3f} s, {100 * (t_probed / t_baker - 1):+.1f}%")
 
 
 if __name__ == "__main__":

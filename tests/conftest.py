@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 from scipy import stats
 
-from bake import config, gltf, pipeline, sampling
+from bake import config, gltf, pipeline, sampling, vertex_ao
 from bake.scene import add_mesh, load_level
 
 
@@ -72,10 +72,10 @@ def bake_objects(tmp: Path, objects: list[dict], jobs: int = 1, **settings) -> d
     ao = read_ao(tmp / "out" / "level.glb")
     out = {}
     for task in plan.stages[0].tasks:
-        data = np.load(pipeline.cache_path(plan.out, "vertex_ao", task.key))
+        res = vertex_ao.load_result(task, pipeline.cache_path(plan.out, "vertex_ao", task.key).read_bytes())
         for obj in task.objects:
-            np.testing.assert_array_equal(ao[obj.name], data[:, 0])
-            out[obj.name] = Baked(obj.vertices, obj.normals, data[:, 0], data[:, 1], data[:, 2])
+            np.testing.assert_array_equal(ao[obj.name], res.ao)
+            out[obj.name] = Baked(obj.vertices, obj.normals, res.ao, res.se, res.samples)
     return out
 
 

@@ -1,11 +1,13 @@
 """vertex_ao against the exact form factors of REFERENCES.md, baked through the real pipeline from glTF."""
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import trimesh
 
-from bake import analytic
+from bake import analytic, vertex_ao
 from conftest import assert_within_error, bake_objects, grid, quad
 
 
@@ -197,3 +199,46 @@ def test_concave_corner(tmp_path):
     sel = np.concatenate([edge, edge]) & (np.abs(b.vertices[:, 0]) < 4)
     exact = np.full(sel.sum(), 1.0 / np.sqrt(2.0))
     assert_within_error(b.ao[sel], b.se[sel], b.samples[sel], exact, exact, "concave corner")
+
+
+def _post_in_plank():
+    """A plank (box) pierced by a square post whose middle ring of vertices lies inside the plank: those
+    four are buried, the post's end rings are not. Rigid: self AO."""
+    plank = trimesh.creation.box(extents=(2.0, 2.0, 0.2))
+    square = np.array([[-0.1, -0.1], [0.1, -0.1], [0.1, 0.1], [-0.1, 0.1]])
+    rings = np.concatenate([np.c_[square, np.full(4, z)] for z in (-1.0, 0.0, 1.0)])
+    sides = [[r * 4 + k, r * 4 + (k + 1) % 4, (r + 1) * 4 + (k + 1) % 4] for r in (0, 1) for k in range(4)]
+    sides += [[r * 4 + k, (r + 1) * 4 + (k + 1) % 4, (r + 1) * 4 + k] for r in (0, 1) for k in range(4)]
+    caps = [[0, 2, 1], [0, 3, 2], [8, 9, 10], [8, 10, 11]]
+    v = np.concatenate([plank.vertices, rings])
+    f = np.concatenate([plank.faces, np.array(sides + caps) + 8])
+    return {"name": "plank", "vertices": v, "faces": f}, np.arange(12, 16)
+
+
+def test_buried_vertices_are_moved_out_or_filled(tmp_path):
+    """The post's middle ring lies inside the plank: its probe rays hit back faces, so each is moved along
+    its faces to the first unburied spot and baked there, instead of reading black (AO 0) and darkening
+    the post. A collar wholly inside the plank has no unburied spot nor neighbour: it stays at the defined
+    value 0 (fully occluded; nobody sees it). Everything else is untouched."""
+    obj, ring = _post_in_plank()
+    collar = trimesh.creation.box(extents=(0.4, 0.4, 0.1))
+    collar_idx = np.arange(len(obj["vertices"]), len(obj["vertices"]) + 8)
+    obj = {**obj, "vertices": np.concatenate([obj["vertices"], collar.vertices]),
+           "faces": np.concatenate([obj["faces"], collar.faces + len(obj["vertices"])])}
+    on = bake_objects(tmp_path / "on", [obj], samples=64)["plank"]
+    off = bake_objects(tmp_path / "off", [obj], samples=64, inside_threshold=None)["plank"]
+    report = json.loads((tmp_path / "on" / "out" / "report.json").read_text())["stages"]["vertex_ao"]["objects"][0]
+    assert (report["inside_moved"], report["inside_filled"]) == (4, 8)
+    assert np.all(off.ao[ring] < 0.05)  # without the test they read (nearly) fully occluded
+    assert np.all(on.ao[ring] > 0.3)
+    assert np.all(on.ao[collar_idx] == 0.0)
+    rest = np.setdiff1d(np.arange(len(on.ao)), np.concatenate([ring, collar_idx]))
+    np.testing.assert_array_equal(on.ao[rest], off.ao[rest])
+
+
+def test_fill_from_neighbours_grows_ring_by_ring():
+    """A path 0-1-2-3-4, 1 to 3 invalid: 1 takes 0's value and 3 takes 4's, then 2 the mean of 1 and 3."""
+    faces = np.array([[0, 1, 1], [1, 2, 2], [2, 3, 3], [3, 4, 4]])
+    valid = np.array([True, False, False, False, True])
+    out = vertex_ao.fill_from_neighbours(np.array([1.0, 0.0, 0.0, 0.0, 0.5]), valid, faces)
+    np.testing.assert_allclose(out, [1.0, 1.0, 0.75, 0.5, 0.5])
