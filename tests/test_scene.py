@@ -162,7 +162,7 @@ def test_lines_only_mesh_is_skipped_with_a_warning(tmp_path):
     assert level.warnings == ["spline: skipped: points or lines only, no surface to bake"]
 
 
-def _mutated(tmp_path, mutate) -> "Path":
+def _mutated(tmp_path, mutate):
     """A valid one-quad level as .gltf JSON with an embedded buffer, changed by `mutate(json)`."""
     import base64
 
