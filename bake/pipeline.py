@@ -160,6 +160,9 @@ def prune_cache(plan: Plan) -> None:
         for path in sorted(folder.glob("*.npy")) if folder.is_dir() else []:
             if path not in keep:
                 path.unlink()
+        for empty in (folder, folder.parent):  # a stage that no longer runs leaves no empty folders
+            if empty.is_dir() and not any(empty.iterdir()):
+                empty.rmdir()
 
 
 def bake_level(level_path: Path, cfg: config_mod.Config, out: Path, only: tuple[str, ...] = (), jobs: int = 1,

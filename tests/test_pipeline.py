@@ -85,8 +85,10 @@ def test_changed_object_rebakes_only_what_depends_on_it(tmp_path):
 
 
 def test_stage_without_inputs_is_left_out_and_writes_nothing(tmp_path):
-    """No receivers tagged for vertex_ao: the plan says why, no cache folder, no _AO in the output."""
+    """No receivers tagged for vertex_ao: the plan says why, no cache folder (an earlier bake's is removed),
+    no _AO in the output."""
     level = write_level(tmp_path / "level.glb", _scene())
+    _bake(level, tmp_path / "out")
     rep = _bake(level, tmp_path / "out", receivers=["character"])
     assert rep["stages"]["vertex_ao"] == {"status": "skipped", "reason": "no objects tagged character"}
     assert not (tmp_path / "out" / "cache").exists()
