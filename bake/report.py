@@ -7,6 +7,10 @@ import json
 import numpy as np
 
 
+#: Per object counts of buried receivers: moved out and baked, filled from neighbours, left at 0.
+BURIED = ("buried_moved", "buried_filled", "buried_unresolved")
+
+
 def _se_stats(se: np.ndarray) -> dict:
     return {"mean_se": float(se.mean()) if se.size else 0.0,
             "p95_se": float(np.percentile(se, 95)) if se.size else 0.0}
@@ -32,7 +36,8 @@ def build(plan, results: dict[str, list[tuple]], walls: dict[str, float], jobs: 
                 "rays": int(res.rays), "seconds": round(res.seconds, 6),
                 "rays_per_second": res.rays / res.seconds if res.seconds > 0 else 0.0,
                 "mean_ao": float(res.ao.mean()) if res.ao.size else 1.0,
-                "inside_moved": res.moved, "inside_filled": res.inside, "cached": res.cached, **_se_stats(res.se),
+                "buried_moved": res.moved, "buried_filled": res.filled, "buried_unresolved": res.unresolved,
+                "cached": res.cached, **_se_stats(res.se),
             })
         rays = sum(o["rays"] for o in objects)
         secs = walls[sp.name]
@@ -41,8 +46,7 @@ def build(plan, results: dict[str, list[tuple]], walls: dict[str, float], jobs: 
             "status": "ran", "objects": objects,
             "totals": {"objects": len(objects), "baked": sum(not o["cached"] for o in objects),
                        "cached": sum(o["cached"] for o in objects), "rays": rays, "seconds": round(secs, 6),
-                       "inside_moved": sum(o["inside_moved"] for o in objects),
-                       "inside_filled": sum(o["inside_filled"] for o in objects),
+                       **{k: sum(o[k] for o in objects) for k in BURIED},
                        "rays_per_second": rays / secs if secs > 0 else 0.0, **_se_stats(se_all)},
         }
     return {"level": plan.level.name, "input": str(plan.level.path), "out": str(plan.out), "jobs": jobs,
@@ -93,7 +97,7 @@ def html_bytes(report: dict) -> str:
         if st["status"] != "ran":
             continue
         cols = ["name", "receivers", "samples", "rays", "seconds", "rays_per_second", "mean_ao", "mean_se",
-                "p95_se", "inside_moved", "inside_filled", "cached"]
+                "p95_se", *BURIED, "cached"]
         rows = [cols] + [[o["name"]] + [f"{o[c]:.4g}" if isinstance(o[c], float) else o[c] for c in cols[1:]]
                          for o in st["objects"]]
         parts.append(f"<h2>{esc(name)}</h2>" + table(rows))

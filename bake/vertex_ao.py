@@ -22,7 +22,7 @@ import numpy as np
 from scipy import sparse
 
 from . import rays, sampling
-from .files import code_version, sha256_bytes
+from .files import BakeError, code_version, sha256_bytes
 from .scene import Level, SceneObject
 from .settings import as_dict
 
@@ -56,8 +56,11 @@ class Settings:
     max_samples: int = 1024
     #: Seed of the Sobol scramble and of every per-receiver rotation.
     seed: int = 0
-    #: A receiver whose probe rays hit back faces more often than this fraction is buried inside geometry
-    #: (a prop's part sunk into another); its AO is filled from its unburied neighbours. None: off.
+    #: A receiver whose 16 probe rays (unbounded, whatever D) hit back faces more often than this fraction
+    #: is buried inside geometry (a prop's part sunk into another). It is moved along its largest face, with
+    #: that face's normal, to the first spot whose back fraction is at most half this, and baked there; with
+    #: no such spot it takes the mean of its unburied neighbours; in a part with none it stays 0 (fully
+    #: occluded: nobody sees it). None: off.
     inside_threshold: float | None = 0.5
 
     def __post_init__(self):
@@ -80,8 +83,8 @@ class Settings:
 
 @dataclass
 class Estimate:
-    """AO per receiver: value in [0, 1], its standard error, the rays it took, which are still buried and
-    which were moved out of burial before baking."""
+    """AO per receiver: value in [0, 1], its standard error, the rays it took; which receivers are still
+    buried (AO 0, SE 0, no AO rays) and which were moved out of burial and baked at the new spot."""
 
     ao: np.ndarray
     se: np.ndarray
@@ -112,29 +115,33 @@ def block_rays(origins: np.ndarray, normals: np.ndarray, net: np.ndarray, key: n
     return np.repeat(origins[chunk], len(replicate_ids) * len(net), axis=0), dirs
 
 
-def _buried(scene: rays.RayScene, origins: np.ndarray, normals: np.ndarray, key: np.uint64, settings: Settings,
-            idx: np.ndarray, jobs: int) -> np.ndarray:
-    """Whether receivers `idx` are buried: their probe rays hit back faces more often than the threshold."""
+def _back_fraction(scene: rays.RayScene, origins: np.ndarray, normals: np.ndarray, key: np.uint64,
+                   settings: Settings, idx: np.ndarray, jobs: int, progress) -> np.ndarray:
+    """Fraction of receivers `idx`'s probe rays whose first hit, at any distance, is a back face."""
     probe_net = sampling.sobol_net(INSIDE_RAYS, settings.seed + 1)
 
     def probe(chunk: np.ndarray) -> np.ndarray:
         org, dirs = block_rays(origins, normals, probe_net, key ^ _INSIDE_SALT, chunk, np.zeros(1, np.int64))
-        return rays.back_hits(scene, org, dirs, settings.distance).reshape(len(chunk), -1).mean(axis=1)
+        back = rays.back_hits(scene, org, dirs, math.inf)
+        if progress:
+            progress(len(back))
+        return back.reshape(len(chunk), -1).mean(axis=1)
 
     chunks = np.array_split(idx, max(1, math.ceil(len(idx) * INSIDE_RAYS / BLOCK_RAYS)))
-    return np.concatenate(rays.parallel_map(probe, chunks, jobs)) > settings.inside_threshold
+    return np.concatenate(rays.parallel_map(probe, chunks, jobs))
 
 
 def estimate(scene: rays.RayScene, points: np.ndarray, normals: np.ndarray, key: np.uint64,
              settings: Settings, jobs: int = 1, progress: Callable[[int], None] | None = None,
-             toward: np.ndarray | None = None) -> Estimate:
+             toward: tuple[np.ndarray, np.ndarray] | None = None) -> Estimate:
     """AO at receivers (points (n, 3) world, unit normals (n, 3)) against `scene`.
 
     `key` (`sampling.object_key`) and the receiver's index select its random rotations, so a receiver's
     value depends on its identity and the settings only. Adaptive passes follow `target_error`.
-    Buried receivers (`inside_threshold`) are moved along the surface toward `toward` (n, 3) (points
-    inside their faces), in steps of a quarter, to the first spot that is not buried, and baked there
-    (Godot's "unocclude" and Bakery push samples out the same way); those still buried cast no AO rays.
+    Buried receivers (`inside_threshold`) are moved along the surface toward `toward` = (points (n, 3)
+    inside a face of theirs, that face's unit normals (n, 3)) in steps of a quarter, to the first spot
+    whose back fraction is at most half the threshold, and baked there with that normal (Godot's
+    "unocclude" and Bakery push samples out the same way); those still buried cast no AO rays.
     """
     n = len(points)
     m = settings.net_size
@@ -146,21 +153,24 @@ def estimate(scene: rays.RayScene, points: np.ndarray, normals: np.ndarray, key:
     if n == 0 or settings.distance == 0:
         return Estimate(np.ones(n), np.zeros(n), reps, 0, inside, moved)
     origins = rays.offset_origins(scene.to_local(points), normals)
+    normals = np.array(normals, np.float64)
     block = max(1, BLOCK_RAYS // per_pass)
     total_rays = 0
     if settings.inside_threshold is not None:
-        inside = _buried(scene, origins, normals, key, settings, np.arange(n), jobs)
+        inside = _back_fraction(scene, origins, normals, key, settings, np.arange(n), jobs, progress) > \
+            settings.inside_threshold
         total_rays += n * INSIDE_RAYS
         for step in (0.25, 0.5, 0.75, 1.0) if toward is not None else ():
             idx = np.flatnonzero(inside)
             if not len(idx):
                 break
-            trial = origins.copy()
-            trial[idx] = rays.offset_origins(scene.to_local(points[idx] + step * (toward[idx] - points[idx])),
-                                             normals[idx])
-            free = idx[~_buried(scene, trial, normals, key, settings, idx, jobs)]
+            spot, spot_n = points[idx] + step * (toward[0][idx] - points[idx]), toward[1][idx]
+            trial, trial_n = origins.copy(), normals.copy()
+            trial[idx], trial_n[idx] = rays.offset_origins(scene.to_local(spot), spot_n), spot_n
+            fraction = _back_fraction(scene, trial, trial_n, key, settings, idx, jobs, progress)
+            free = idx[fraction <= settings.inside_threshold / 2]
             total_rays += len(idx) * INSIDE_RAYS
-            origins[free], inside[free], moved[free] = trial[free], False, True
+            origins[free], normals[free], inside[free], moved[free] = trial[free], trial_n[free], False, True
     active = np.flatnonzero(~inside)
     while len(active):
         first = reps[active[0]]
@@ -214,7 +224,11 @@ class Task:
 
 @dataclass
 class Result:
-    """A task's output: per-vertex AO and standard error of its first object (float32), and its cost."""
+    """A task's output: per-vertex AO and standard error of its first object (float32), and its cost.
+
+    Buried receivers: `moved` were baked at a spot moved along their face; `filled` took the mean of their
+    unburied neighbours (value and SE both borrowed, samples 0); `unresolved` had neither and read 0.
+    """
 
     ao: np.ndarray
     se: np.ndarray
@@ -223,8 +237,9 @@ class Result:
     seconds: float = 0.0
     receivers: int = 0
     cached: bool = False
-    inside: int = 0
     moved: int = 0
+    filled: int = 0
+    unresolved: int = 0
 
 
 def _same_shape(a: SceneObject, b: SceneObject) -> bool:
@@ -285,21 +300,22 @@ def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = Non
     first, inverse = unique_receivers(obj)
     key = sampling.object_key(task.settings.seed, task.name)
     corners = inverse[obj.faces]
-    est = estimate(scene, obj.vertices[first], obj.normals[first], key, task.settings, jobs, progress,
-                   _largest_face_centroids(obj, corners, obj.vertices[first]))
-    ao, se = est.ao, est.se
-    if est.inside.any():
-        ao, se = (fill_from_neighbours(x, ~est.inside, corners) for x in (ao, se))
+    points, normals = obj.vertices[first], obj.normals[first]
+    est = estimate(scene, points, normals, key, task.settings, jobs, progress,
+                   _largest_faces(obj, corners, points, normals))
+    (ao, resolved), (se, _) = (fill_from_neighbours(x, ~est.inside, corners) for x in (est.ao, est.se))
     return Result(ao[inverse].astype(np.float32), se[inverse].astype(np.float32),
                   est.samples[inverse].astype(np.int32), est.rays, time.perf_counter() - start, len(first),
-                  inside=int(est.inside.sum()), moved=int(est.moved.sum()))
+                  moved=int(est.moved.sum()), filled=int((est.inside & resolved).sum()),
+                  unresolved=int((~resolved).sum()))
 
 
-def _largest_face_centroids(obj: SceneObject, corners: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """For each receiver (points (n, 3)), the centroid of its largest adjacent face (ties: the first face,
-    no face: the receiver itself): the
-    direction a buried receiver is moved in. The mean of all adjacent centroids would not do: for a vertex
-    in the middle of a post piercing a plank it is the vertex itself."""
+def _largest_faces(obj: SceneObject, corners: np.ndarray, points: np.ndarray,
+                   normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For each receiver (points, normals (n, 3)), the centroid and unit normal (the direction of the sum of
+    its vertex normals) of its largest adjacent face; ties: the first face; no face: the receiver's own.
+    Where a buried receiver is moved to. The mean of all adjacent centroids would not do: for a vertex in
+    the middle of a post piercing a plank it is the vertex itself."""
     tri = obj.vertices[obj.faces]
     area = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
     rec = corners.ravel()
@@ -307,14 +323,19 @@ def _largest_face_centroids(obj: SceneObject, corners: np.ndarray, points: np.nd
     order = np.lexsort((face, -area[face], rec))
     rec, face = rec[order], face[order]
     firsts = np.flatnonzero(np.r_[True, rec[1:] != rec[:-1]])
-    out = points.copy()
-    out[rec[firsts]] = tri[face[firsts]].mean(axis=1)
-    return out
+    rec, face = rec[firsts], face[firsts]
+    front = obj.normals[obj.faces[face]].sum(axis=1)
+    length = np.linalg.norm(front, axis=1, keepdims=True)
+    centroids, face_normals = points.copy(), np.array(normals, np.float64)
+    centroids[rec] = tri[face].mean(axis=1)
+    face_normals[rec] = np.where(length > 0, front / np.where(length > 0, length, 1.0), normals[rec])
+    return centroids, face_normals
 
 
-def fill_from_neighbours(values: np.ndarray, valid: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Values (n,) where each invalid entry takes the mean of its valid neighbours along the edges of
-    `faces` (m, 3), ring by ring inward; entries with no valid vertex in their connected part keep theirs."""
+def fill_from_neighbours(values: np.ndarray, valid: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(values (n,), valid (n,)) where each invalid entry took the mean of its valid neighbours along the
+    edges of `faces` (m, 3), ring by ring inward; entries with no valid vertex in their part keep theirs
+    and stay invalid."""
     n = len(values)
     i = faces[:, [0, 1, 2, 1, 2, 0]].ravel()
     j = faces[:, [1, 2, 0, 0, 1, 2]].ravel()
@@ -325,26 +346,29 @@ def fill_from_neighbours(values: np.ndarray, valid: np.ndarray, faces: np.ndarra
         counts = adjacency @ valid.astype(np.float64)
         grow = ~valid & (counts > 0)
         if not grow.any():
-            return values
+            return values, valid
         values[grow] = (adjacency @ np.where(valid, values, 0.0))[grow] / counts[grow]
         valid |= grow
 
 
 def result_bytes(result: Result) -> bytes:
-    """A result as cache bytes: .npy of float32 (vertices, 3) = AO, standard error, samples, after a header
-    row of the buried-receiver counts (filled, moved). No timings."""
+    """A result as cache bytes: .npy of float64 (1 + vertices, 3): a header row of the buried-receiver
+    counts (moved, filled, unresolved), then AO, standard error, samples per vertex. No timings."""
     buf = io.BytesIO()
-    rows = np.stack([result.ao, result.se, result.samples.astype(np.float32)], 1)
-    np.save(buf, np.concatenate([[[result.inside, result.moved, 0]], rows]).astype(np.float32), allow_pickle=False)
+    rows = np.stack([result.ao, result.se, result.samples], 1).astype(np.float64)
+    np.save(buf, np.concatenate([[[result.moved, result.filled, result.unresolved]], rows]), allow_pickle=False)
     return buf.getvalue()
 
 
 def load_result(task: Task, data: bytes) -> Result:
     """A cached result of `task` (0 rays and 0 s this run), from `result_bytes` output."""
     head, arr = np.split(np.load(io.BytesIO(data), allow_pickle=False), [1])
-    return Result(arr[:, 0].copy(), arr[:, 1].copy(), arr[:, 2].astype(np.int32),
-                  receivers=len(unique_receivers(task.objects[0])[0]), cached=True, inside=int(head[0, 0]),
-                  moved=int(head[0, 1]))
+    if arr.shape != (len(task.objects[0].vertices), 3):
+        raise BakeError(f"{task.name}: cached result does not match the object; delete OUT/cache and re-bake")
+    moved, filled, unresolved = (int(c) for c in head[0])
+    return Result(arr[:, 0].astype(np.float32), arr[:, 1].astype(np.float32), arr[:, 2].astype(np.int32),
+                  receivers=len(unique_receivers(task.objects[0])[0]), cached=True, moved=moved, filled=filled,
+                  unresolved=unresolved)
 
 
 def estimate_rays(task: Task) -> int:

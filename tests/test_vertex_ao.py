@@ -228,7 +228,7 @@ def test_buried_vertices_are_moved_out_or_filled(tmp_path):
     on = bake_objects(tmp_path / "on", [obj], samples=64)["plank"]
     off = bake_objects(tmp_path / "off", [obj], samples=64, inside_threshold=None)["plank"]
     report = json.loads((tmp_path / "on" / "out" / "report.json").read_text())["stages"]["vertex_ao"]["objects"][0]
-    assert (report["inside_moved"], report["inside_filled"]) == (4, 8)
+    assert (report["buried_moved"], report["buried_filled"], report["buried_unresolved"]) == (4, 0, 8)
     assert np.all(off.ao[ring] < 0.05)  # without the test they read (nearly) fully occluded
     assert np.all(on.ao[ring] > 0.3)
     assert np.all(on.ao[collar_idx] == 0.0)
@@ -240,5 +240,6 @@ def test_fill_from_neighbours_grows_ring_by_ring():
     """A path 0-1-2-3-4, 1 to 3 invalid: 1 takes 0's value and 3 takes 4's, then 2 the mean of 1 and 3."""
     faces = np.array([[0, 1, 1], [1, 2, 2], [2, 3, 3], [3, 4, 4]])
     valid = np.array([True, False, False, False, True])
-    out = vertex_ao.fill_from_neighbours(np.array([1.0, 0.0, 0.0, 0.0, 0.5]), valid, faces)
+    out, now_valid = vertex_ao.fill_from_neighbours(np.array([1.0, 0.0, 0.0, 0.0, 0.5]), valid, faces)
     np.testing.assert_allclose(out, [1.0, 1.0, 0.75, 0.5, 0.5])
+    assert now_valid.all()
