@@ -1,4 +1,4 @@
-"""Write a baked level directory: level.glb with `_AO` vertex attributes, manifest.json, cache upkeep."""
+"""Write a baked level directory: level.glb with `_AO` vertex attributes, and manifest.json."""
 from __future__ import annotations
 
 import copy
@@ -7,6 +7,7 @@ import numpy as np
 
 from . import gltf
 from .files import atomic_write, canonical_json, sha256_file
+from .report import error_stats
 from .settings import as_dict
 
 #: Files of the baked directory that hold measurements (timings), not baked data: not hashed in the manifest.
@@ -27,12 +28,8 @@ def level_glb(level, vertex_rows: list[tuple]) -> bytes:
     for obj in level.objects:
         by_mesh.setdefault(obj.mesh, []).append(obj)
     for mesh, objs in sorted(by_mesh.items()):
-        groups: list = []
-        for o in objs:
-            g = ao_of.get(o.node, (None, None))[0]
-            if g not in groups:
-                groups.append(g)
-        groups.sort(key=lambda g: g is not None)
+        # Distinct tasks in first-seen order, unbaked nodes (None) first so they keep the original mesh.
+        groups = sorted(dict.fromkeys(ao_of.get(o.node, (None,))[0] for o in objs), key=lambda g: g is not None)
         for gi, g in enumerate(groups):
             if g is None:
                 continue
@@ -54,9 +51,7 @@ def level_glb(level, vertex_rows: list[tuple]) -> bytes:
 def _stage_stats(rows: list[tuple]) -> dict:
     se = np.concatenate([r.se for _, r in rows]) if rows else np.zeros(0)
     return {"tasks": len(rows), "objects": sum(len(t.objects) for t, _ in rows),
-            "receivers": int(sum(r.receivers for _, r in rows)),
-            "mean_se": float(se.mean()) if se.size else 0.0,
-            "p95_se": float(np.percentile(se, 95)) if se.size else 0.0}
+            "receivers": int(sum(r.receivers for _, r in rows)), **error_stats(se)}
 
 
 def write_manifest(plan, results: dict[str, list[tuple]], version: str, stage_versions: dict[str, str]) -> None:

@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Callable
 
 from . import __version__, config as config_mod, output, report, settings as settings_mod, vertex_ao
-from .files import BakeError, atomic_write
+from .files import BakeError, atomic_write, canonical_json
 from .scene import Level, SceneObject, load_level
 
 #: Why a stage left out by `--only` did not run (its cached results are kept).
@@ -47,9 +47,10 @@ def cache_path(out: Path, stage: str, key: str) -> Path:
     return out / "cache" / stage / f"{key}.npy"
 
 
-def _settings_for(stage, cfg: config_mod.Config) -> Callable[[SceneObject], object]:
+def _settings_for(stage, cfg: config_mod.Config) -> tuple[object, Callable[[SceneObject], object]]:
+    """The stage's settings from the pipeline file, and a function giving an object's (with its overrides)."""
     base = cfg.stages.get(stage.NAME, {})
-    settings_mod.parse(stage.Settings, base, f"stages.{stage.NAME}")
+    parsed = settings_mod.parse(stage.Settings, base, f"stages.{stage.NAME}")
 
     def settings_for(obj: SceneObject):
         own = obj.settings.get(stage.NAME, {})
@@ -57,7 +58,7 @@ def _settings_for(stage, cfg: config_mod.Config) -> Callable[[SceneObject], obje
             raise BakeError(f"{obj.name}: extras.bake.{stage.NAME} must be a mapping")
         return settings_mod.parse(stage.Settings, {**base, **own}, f"{obj.name}: extras.bake.{stage.NAME}")
 
-    return settings_for
+    return parsed, settings_for
 
 
 def make_plan(level: Level, cfg: config_mod.Config, out: Path, only: tuple[str, ...] = ()) -> Plan:
@@ -67,8 +68,7 @@ def make_plan(level: Level, cfg: config_mod.Config, out: Path, only: tuple[str, 
         raise BakeError(f"--only: unknown stage(s) {unknown} (known: {sorted(STAGES)})")
     stages = []
     for name, stage in STAGES.items():
-        settings_for = _settings_for(stage, cfg)
-        base = settings_mod.parse(stage.Settings, cfg.stages.get(name, {}), f"stages.{name}")
+        base, settings_for = _settings_for(stage, cfg)
         sp = StagePlan(name, base)
         if only and name not in only:
             sp.skipped = NOT_SELECTED
@@ -141,7 +141,7 @@ def run(plan: Plan, jobs: int = 1, progress: Callable[[str, int], Callable[[int]
         walls[sp.name] = time.perf_counter() - stage_start
     files = {"level.glb": output.level_glb(plan.level, results.get(vertex_ao.NAME, []))}
     rep = report.build(plan, results, walls, jobs, time.perf_counter() - start)
-    files["report.json"] = report.json_bytes(rep)
+    files["report.json"] = canonical_json(rep)
     files["report.html"] = report.html_bytes(rep).encode()
     for name, data in files.items():
         atomic_write(out / name, data)

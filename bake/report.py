@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import html
-import json
 
 import numpy as np
 
@@ -11,7 +10,8 @@ import numpy as np
 BURIED = ("buried_moved", "buried_filled", "buried_unresolved")
 
 
-def _se_stats(se: np.ndarray) -> dict:
+def error_stats(se: np.ndarray) -> dict:
+    """Mean and 95th percentile of standard errors (0 for none)."""
     return {"mean_se": float(se.mean()) if se.size else 0.0,
             "p95_se": float(np.percentile(se, 95)) if se.size else 0.0}
 
@@ -37,7 +37,7 @@ def build(plan, results: dict[str, list[tuple]], walls: dict[str, float], jobs: 
                 "rays_per_second": res.rays / res.seconds if res.seconds > 0 else 0.0,
                 "mean_ao": float(res.ao.mean()) if res.ao.size else 1.0,
                 "buried_moved": res.moved, "buried_filled": res.filled, "buried_unresolved": res.unresolved,
-                "cached": res.cached, **_se_stats(res.se),
+                "cached": res.cached, **error_stats(res.se),
             })
         rays = sum(o["rays"] for o in objects)
         secs = walls[sp.name]
@@ -47,14 +47,10 @@ def build(plan, results: dict[str, list[tuple]], walls: dict[str, float], jobs: 
             "totals": {"objects": len(objects), "baked": sum(not o["cached"] for o in objects),
                        "cached": sum(o["cached"] for o in objects), "rays": rays, "seconds": round(secs, 6),
                        **{k: sum(o[k] for o in objects) for k in BURIED},
-                       "rays_per_second": rays / secs if secs > 0 else 0.0, **_se_stats(se_all)},
+                       "rays_per_second": rays / secs if secs > 0 else 0.0, **error_stats(se_all)},
         }
     return {"level": plan.level.name, "input": str(plan.level.path), "out": str(plan.out), "jobs": jobs,
             "seconds": round(seconds, 6), "warnings": list(plan.level.warnings), "stages": stages}
-
-
-def json_bytes(report: dict) -> bytes:
-    return (json.dumps(report, indent=1, sort_keys=True) + "\n").encode()
 
 
 def summary_rows(report: dict) -> list[list[str]]:

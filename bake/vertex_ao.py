@@ -221,6 +221,11 @@ class Task:
                  self.objects[0].geometry_hash()] + [o.geometry_hash() for o in self.occluders]
         return sha256_bytes("\0".join(parts).encode())
 
+    @functools.cached_property
+    def receivers(self) -> tuple[np.ndarray, np.ndarray]:
+        """`unique_receivers` of the first object, computed once per task (plan, bake and cache all ask)."""
+        return unique_receivers(self.objects[0])
+
 
 @dataclass
 class Result:
@@ -287,6 +292,11 @@ def unique_receivers(obj: SceneObject) -> tuple[np.ndarray, np.ndarray]:
     return first[order], rank[inverse.ravel()]
 
 
+def occluder_scene(objects: list[SceneObject]) -> rays.RayScene:
+    """One Embree scene of `objects`' world geometry, with their normals deciding front and back."""
+    return rays.build_scene((o.vertices, o.faces, o.normals) for o in objects)
+
+
 def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = None,
          scene: rays.RayScene | None = None) -> Result:
     """Bake one task: estimate AO at its unique receivers against its occluder scene, expand to vertices.
@@ -295,15 +305,15 @@ def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = Non
     """
     start = time.perf_counter()
     obj = task.objects[0]
-    if scene is None:
-        scene = rays.build_scene((o.vertices, o.faces, o.normals) for o in task.occluders)
-    first, inverse = unique_receivers(obj)
+    scene = scene or occluder_scene(task.occluders)
+    first, inverse = task.receivers
     key = sampling.object_key(task.settings.seed, task.name)
     corners = inverse[obj.faces]
     points, normals = obj.vertices[first], obj.normals[first]
     est = estimate(scene, points, normals, key, task.settings, jobs, progress,
                    _largest_faces(obj, corners, points, normals))
-    (ao, resolved), (se, _) = (fill_from_neighbours(x, ~est.inside, corners) for x in (est.ao, est.se))
+    filled, resolved = fill_from_neighbours(np.stack([est.ao, est.se], 1), ~est.inside, corners)
+    ao, se = filled[:, 0], filled[:, 1]
     return Result(ao[inverse].astype(np.float32), se[inverse].astype(np.float32),
                   est.samples[inverse].astype(np.int32), est.rays, time.perf_counter() - start, len(first),
                   moved=int(est.moved.sum()), filled=int((est.inside & resolved).sum()),
@@ -333,9 +343,11 @@ def _largest_faces(obj: SceneObject, corners: np.ndarray, points: np.ndarray,
 
 
 def fill_from_neighbours(values: np.ndarray, valid: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(values (n,), valid (n,)) where each invalid entry took the mean of its valid neighbours along the
-    edges of `faces` (m, 3), ring by ring inward; entries with no valid vertex in their part keep theirs
+    """(values (n, k), valid (n,)) where each invalid row took the mean of its valid neighbours' rows along
+    the edges of `faces` (m, 3), ring by ring inward; rows with no valid vertex in their part keep theirs
     and stay invalid."""
+    if valid.all():
+        return values, valid
     n = len(values)
     i = faces[:, [0, 1, 2, 1, 2, 0]].ravel()
     j = faces[:, [1, 2, 0, 0, 1, 2]].ravel()
@@ -347,7 +359,7 @@ def fill_from_neighbours(values: np.ndarray, valid: np.ndarray, faces: np.ndarra
         grow = ~valid & (counts > 0)
         if not grow.any():
             return values, valid
-        values[grow] = (adjacency @ np.where(valid, values, 0.0))[grow] / counts[grow]
+        values[grow] = (adjacency @ np.where(valid[:, None], values, 0.0))[grow] / counts[grow, None]
         valid |= grow
 
 
@@ -367,14 +379,14 @@ def load_result(task: Task, data: bytes) -> Result:
         raise BakeError(f"{task.name}: cached result does not match the object; delete OUT/cache and re-bake")
     moved, filled, unresolved = (int(c) for c in head[0])
     return Result(arr[:, 0].astype(np.float32), arr[:, 1].astype(np.float32), arr[:, 2].astype(np.int32),
-                  receivers=len(unique_receivers(task.objects[0])[0]), cached=True, moved=moved, filled=filled,
+                  receivers=len(task.receivers[0]), cached=True, moved=moved, filled=filled,
                   unresolved=unresolved)
 
 
 def estimate_rays(task: Task) -> int:
     """Rays the first pass of `task` will cast (for progress bars; adaptive passes add to it)."""
     probe = INSIDE_RAYS if task.settings.inside_threshold is not None else 0
-    return len(unique_receivers(task.objects[0])[0]) * (sampling.REPLICATES * task.settings.net_size + probe)
+    return len(task.receivers[0]) * (sampling.REPLICATES * task.settings.net_size + probe)
 
 
 #: A task expected to cast at least this many rays is baked with all threads; smaller ones share them.
@@ -386,7 +398,7 @@ def bake_tasks(tasks: list[Task], jobs: int = 1, progress: Callable[[int], None]
     structural objects. Big tasks use every thread in turn; small ones (about one block of rays) run side
     by side, one thread each, so a level of many small props still keeps every core busy."""
     structural = next((t.occluders for t in tasks if t.structural), None)
-    shared = rays.build_scene((o.vertices, o.faces, o.normals) for o in structural) if structural else None
+    shared = occluder_scene(structural) if structural else None
     results: dict[int, Result] = {}
     small = []
     for i, t in enumerate(tasks):

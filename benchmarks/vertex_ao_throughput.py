@@ -28,7 +28,7 @@ def main() -> None:
 
     level = load_level(args.level)
     structural = [o for o in level.objects if "structural" in o.tags]
-    scene = rays.build_scene((o.vertices, o.faces, o.normals) for o in structural)
+    scene = vertex_ao.occluder_scene(structural)
     firsts = [vertex_ao.unique_receivers(o)[0] for o in structural]
     points = np.concatenate([o.vertices[f] for o, f in zip(structural, firsts)])
     normals = np.concatenate([o.normals[f] for o, f in zip(structural, firsts)])

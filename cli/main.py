@@ -1,7 +1,6 @@
 """The `bake` command: parses, calls the `bake` library, prints. Exit codes: 0 clean, 2 bad input or usage."""
 from __future__ import annotations
 
-import json
 import os
 import sys
 from pathlib import Path
@@ -9,7 +8,7 @@ from pathlib import Path
 import click
 
 from bake import config as config_mod, pipeline, report
-from bake.files import BakeError
+from bake.files import BakeError, canonical_json
 from bake.scene import load_level
 
 DEFAULT_CONFIG = Path("pipeline.yaml")
@@ -87,7 +86,7 @@ def level(level: Path, config_path, out, sets, only, jobs, as_json) -> None:
     except BakeError as e:
         _fail(str(e))
     if as_json:
-        click.echo(json.dumps(rep, indent=1, sort_keys=True))
+        click.echo(canonical_json(rep).decode(), nl=False)
     else:
         click.echo(report.format_table(report.summary_rows(rep)))
         click.echo(f"wrote {the_plan.out} in {rep['seconds']:.2f} s")
