@@ -36,20 +36,23 @@ def _mix(x: np.ndarray) -> np.ndarray:
     return x ^ (x >> np.uint64(31))
 
 
-def receiver_shifts(key: np.uint64, receivers: np.ndarray, replicates: np.ndarray) -> np.ndarray:
-    """Uniform shifts in [0, 1)^2, shape (len(receivers), len(replicates), 2), from receiver identity only."""
+def receiver_shifts(key: np.uint64, receivers: np.ndarray, replicates: np.ndarray, dims: int = 2) -> np.ndarray:
+    """Uniform shifts in [0, 1)^dims, shape (len(receivers), len(replicates), dims), from receiver identity
+    only. The first two components do not depend on `dims`."""
     r = receivers.astype(np.uint64)[:, None, None]
     k = replicates.astype(np.uint64)[None, :, None]
-    c = np.arange(2, dtype=np.uint64)[None, None, :]
+    c = np.arange(dims, dtype=np.uint64)[None, None, :]
+    # Components 0 and 1 keep the stream of the original 2D form (2k + c + 1); further ones get their own.
+    stream = np.where(c < 2, k * np.uint64(2) + c + np.uint64(1), (k << np.uint64(32)) + c + np.uint64(1 << 31))
     with np.errstate(over="ignore"):
-        x = _mix(_mix(key ^ (r * _GOLDEN)) ^ ((k * np.uint64(2) + c + np.uint64(1)) * _GOLDEN))
+        x = _mix(_mix(key ^ (r * _GOLDEN)) ^ (stream * _GOLDEN))
     return (x >> np.uint64(11)).astype(np.float64) * (1.0 / (1 << 53))
 
 
-def sobol_net(m: int, seed: int) -> np.ndarray:
-    """The first m points (m rounded up to a power of two) of a 2D Owen-scrambled Sobol sequence, (m, 2)."""
+def sobol_net(m: int, seed: int, dims: int = 2) -> np.ndarray:
+    """The first m points (m rounded up to a power of two) of an Owen-scrambled Sobol sequence, (m, dims)."""
     m2 = 1 << max(0, int(np.ceil(np.log2(max(m, 1)))))
-    return qmc.Sobol(d=2, scramble=True, seed=np.random.default_rng(seed)).random(m2)
+    return qmc.Sobol(d=dims, scramble=True, seed=np.random.default_rng(seed)).random(m2)
 
 
 def tangent_frames(normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -69,7 +72,8 @@ def tangent_frames(normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def hemisphere_directions(normals: np.ndarray, net: np.ndarray, shifts: np.ndarray) -> np.ndarray:
     """World directions, float32 (n * R * m, 3), cosine-distributed about each unit normal (n, 3).
 
-    net: (m, 2) points of [0, 1)^2; shifts: (n, R, 2) per receiver and replicate. The point u, shifted to
+    net: (m, >= 2) points of [0, 1)^d, its first two coordinates used; shifts: (n, R, >= 2) per receiver and
+    replicate; normals (n, 3) per receiver or (n, R * m, 3) per ray. The point u, shifted to
     frac(u + s), maps to r = sqrt(u1), phi = 2 pi u2, z = sqrt(1 - u1) (density cos(theta)/pi). The shift
     of u2 is a rotation by 2 pi s2 about the normal, so phi's cosine and sine come from angle sums of the
     net's and the shift's (a few float32 multiplies per ray instead of trigonometry per ray).
@@ -86,6 +90,11 @@ def hemisphere_directions(normals: np.ndarray, net: np.ndarray, shifts: np.ndarr
     np.multiply(r, c0 * c1 - s0 * s1, out=local[..., 0])
     np.multiply(r, s0 * c1 + c0 * s1, out=local[..., 1])
     np.sqrt(np.maximum(np.float32(1.0) - u, np.float32(0.0)), out=local[..., 2])
+    if normals.ndim == 3:
+        flat = normals.reshape(-1, 3)
+        t, b = tangent_frames(flat)
+        frames = np.stack([t, b, flat], axis=1).astype(np.float32)
+        return np.einsum("ki,kij->kj", local.reshape(-1, 3), frames)
     t, b = tangent_frames(normals)
     frame = np.stack([t, b, normals], axis=1).astype(np.float32)
     return np.matmul(local.reshape(n, reps * m, 3), frame).reshape(-1, 3)

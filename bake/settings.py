@@ -20,6 +20,10 @@ def _coerce(value: Any, kind: Any, key: str) -> Any:
             return None
         kind = next(a for a in args if a is not type(None))
         return _coerce(value, kind, key)
+    if kind is bool:
+        if not isinstance(value, bool):
+            raise ValueError(f"'{key}' must be true or false, got {value!r}")
+        return value
     if kind is float:
         if isinstance(value, str) and value.strip().lower() in ("inf", "infinity", ".inf"):
             return math.inf

@@ -13,7 +13,7 @@ import time
 
 import numpy as np
 
-from bake import rays, sampling, vertex_ao
+from bake import estimator, rays, sampling, tasks, vertex_ao
 from bake.scene import load_level
 
 
@@ -28,8 +28,8 @@ def main() -> None:
 
     level = load_level(args.level)
     structural = [o for o in level.objects if "structural" in o.tags]
-    scene = vertex_ao.occluder_scene(structural)
-    firsts = [vertex_ao.unique_receivers(o)[0] for o in structural]
+    scene = tasks.occluder_scene(structural)
+    firsts = [tasks.unique_vertices(o)[0] for o in structural]
     points = np.concatenate([o.vertices[f] for o, f in zip(structural, firsts)])
     normals = np.concatenate([o.normals[f] for o, f in zip(structural, firsts)])
     # The AO pass alone, so both sides trace exactly the same rays; the buried-receiver probe is timed apart.
@@ -52,7 +52,7 @@ def main() -> None:
         n_rays = est["e"].rays
         origins = rays.offset_origins(scene.to_local(points), normals)
         net = sampling.sobol_net(settings.net_size, settings.seed)
-        block = max(1, vertex_ao.BLOCK_RAYS // (sampling.REPLICATES * settings.net_size))
+        block = max(1, estimator.BLOCK_RAYS // (sampling.REPLICATES * settings.net_size))
         chunks = np.array_split(np.arange(len(points)), math.ceil(len(points) / block))
         reps = np.arange(sampling.REPLICATES)
         batches = [vertex_ao.block_rays(origins, normals, net, key, c, reps) for c in chunks]

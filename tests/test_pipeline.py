@@ -6,7 +6,7 @@ import json
 import numpy as np
 import trimesh
 
-from bake import config, gltf, pipeline, sampling, vertex_ao
+from bake import config, gltf, pipeline, sampling, tasks
 from bake.files import sha256_file
 from bake.gltf_validator import validate
 from bake.scene import add_mesh, load_level
@@ -44,7 +44,7 @@ def test_outputs_are_byte_identical_across_job_counts(tmp_path):
     task (threads split its blocks); the props are small ones (baked side by side, one thread each)."""
     objs = _scene()
     objs[0]["vertices"], objs[0]["faces"], objs[0]["normals"] = grid(100, -4.0, 4.0, -4.0, 4.0)
-    assert 101 * 101 * 256 >= vertex_ao.BIG_TASK_RAYS
+    assert 101 * 101 * 256 >= tasks.BIG_TASK_RAYS
     level = write_level(tmp_path / "level.glb", objs)
     _bake(level, tmp_path / "j1", jobs=1)
     _bake(level, tmp_path / "j2", jobs=2)
@@ -195,5 +195,5 @@ def test_distinct_vertices_far_from_the_origin_stay_distinct(tmp_path):
     v = np.array([[0, 0, 0], [0.003, 0, 0], [0, 1, 0]])
     obj = load_level(write_level(tmp_path / "l.glb", [{"name": "t", "vertices": v, "faces": [[0, 1, 2]],
                                                        "matrix": m}])).objects[0]
-    first, inverse = vertex_ao.unique_receivers(obj)
+    first, inverse = tasks.unique_vertices(obj)
     assert len(first) == 3 and list(inverse) == [0, 1, 2]

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from bake import analytic, vertex_ao
+from bake import analytic, tasks
 from conftest import assert_within_error, bake_objects, grid, quad
 
 
@@ -238,8 +238,8 @@ def test_buried_vertices_are_moved_out_or_filled(tmp_path):
 
 def test_fill_from_neighbours_grows_ring_by_ring():
     """A path 0-1-2-3-4, 1 to 3 invalid: 1 takes 0's value and 3 takes 4's, then 2 the mean of 1 and 3."""
-    faces = np.array([[0, 1, 1], [1, 2, 2], [2, 3, 3], [3, 4, 4]])
+    edges = np.array([[0, 1], [1, 2], [2, 3], [3, 4]])
     valid = np.array([True, False, False, False, True])
-    out, now_valid = vertex_ao.fill_from_neighbours(np.array([[1.0], [0.0], [0.0], [0.0], [0.5]]), valid, faces)
+    out, now_valid = tasks.fill_from_neighbours(np.array([[1.0], [0.0], [0.0], [0.0], [0.5]]), valid, edges)
     np.testing.assert_allclose(out[:, 0], [1.0, 1.0, 0.75, 0.5, 0.5])
     assert now_valid.all()

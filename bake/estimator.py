@@ -1,0 +1,149 @@
+"""The RQMC AO estimator both ray stages share: ray settings, occlusion weights, adaptive passes, back-face probes.
+
+AO(x) = 1 - (1/pi) * integral over the hemisphere of w(t(x, w)) (n.w) dw, with w(t) = (1 - t/D)^p for
+t < D, else 0 (p = 0: binary within D) (DESIGN.md, "The AO quantity"). Each pass casts 16 replicates of an
+m-point scrambled Sobol net per receiver (`bake.sampling`); a receiver's estimate is 1 - the mean of its
+replicate means, and its standard error the spread of those means. A stage supplies the rays of a block of
+receivers for given replicates (`RaysFor`): fixed origins for vertices, points spread over a texel's
+footprint for lightmaps.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from . import rays, sampling
+
+#: Rays per receiver beyond which more samples buy nothing a bake needs (and cost gigabytes of directions).
+MAX_SAMPLES = 1 << 16
+#: Probe rays per receiver for the inside-geometry test (one Sobol net, its own rotation stream).
+INSIDE_RAYS = 16
+INSIDE_SALT = np.uint64(0x5EED_1A51DE)
+#: Rays per block handed to one thread: large enough for Embree's batching, small enough for memory.
+BLOCK_RAYS = 1 << 18
+
+#: (receiver indices (k,), replicate ids (R,)) -> float32 ray origins (scene frame) and unit directions,
+#: (k * R * m, 3) each, receiver-major, then replicate, then net point.
+RaysFor = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
+
+
+@dataclass(frozen=True)
+class RaySettings:
+    """Parameters every ray-baked AO stage has (pipeline.yaml `stages.<stage>`, or per object in extras)."""
+
+    #: Rays per receiver per pass; rounded up to 16 replicates x a power of two (>= 16).
+    samples: int = 256
+    #: Cutoff distance D in world units (> 0, or inf): hits farther than D do not occlude.
+    distance: float = math.inf
+    #: Falloff exponent p >= 0 of w(t) = (1 - t/D)^p; 0 is binary occlusion within D.
+    falloff: float = 0.0
+    #: Adaptive mode: add passes to receivers whose standard error is above this (None: one pass).
+    target_error: float | None = None
+    #: Adaptive mode's cap on rays per receiver.
+    max_samples: int = 1024
+    #: Seed of the Sobol scramble and of every per-receiver rotation.
+    seed: int = 0
+    #: A receiver whose 16 probe rays (unbounded, whatever D) hit back faces more often than this fraction
+    #: is inside geometry; what a stage then does is its own (None: no test).
+    inside_threshold: float | None = 0.5
+
+    def __post_init__(self):
+        if not 1 <= self.samples <= MAX_SAMPLES or not 1 <= self.max_samples <= MAX_SAMPLES:
+            raise ValueError(f"'samples' and 'max_samples' must be in [1, {MAX_SAMPLES}]")
+        if not self.distance >= 0:
+            raise ValueError(f"'distance' must be >= 0 or inf, got {self.distance}")
+        if not 0 <= self.falloff < math.inf:
+            raise ValueError(f"'falloff' must be a finite number >= 0, got {self.falloff}")
+        if self.inside_threshold is not None and not 0 < self.inside_threshold <= 1:
+            raise ValueError(f"'inside_threshold' must be in (0, 1] or null, got {self.inside_threshold}")
+        if self.target_error is not None and not self.target_error > 0:
+            raise ValueError(f"'target_error' must be > 0 or null, got {self.target_error}")
+
+    @property
+    def net_size(self) -> int:
+        """Points per replicate: samples / 16, rounded up to a power of two."""
+        return 1 << max(0, math.ceil(math.log2(max(1, math.ceil(self.samples / sampling.REPLICATES)))))
+
+
+def weights(scene: rays.RayScene, origins: np.ndarray, dirs: np.ndarray, settings: RaySettings) -> np.ndarray:
+    """Occlusion weight w(t) in [0, 1] per ray: OCCLUDED queries (bool) when binary, distances otherwise."""
+    d, p = settings.distance, settings.falloff
+    if p == 0 or math.isinf(d):
+        return rays.occluded(scene, origins, dirs, d)
+    t = rays.first_hit(scene, origins, dirs, d).astype(np.float64)
+    return np.where(t < d, np.power(np.clip(1.0 - t / d, 0.0, 1.0), p), 0.0)
+
+
+def standard_error(s1: np.ndarray, s2: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """Standard error of the mean of r replicate means, from their sum s1 and sum of squares s2."""
+    return np.sqrt(np.maximum(s2 - s1 * s1 / r, 0.0) / (r * (r - 1)))
+
+
+def _blocks(idx: np.ndarray, rays_each: int) -> list[np.ndarray]:
+    return np.array_split(idx, max(1, math.ceil(len(idx) * rays_each / BLOCK_RAYS)))
+
+
+def back_fraction(scene: rays.RayScene, probe_rays: RaysFor, idx: np.ndarray, jobs: int,
+                  progress: Callable[[int], None] | None) -> np.ndarray:
+    """Fraction of receivers `idx`'s probe rays (one replicate of INSIDE_RAYS from `probe_rays`) whose first
+    hit, at any distance, is a back face (lightmapper.h, Unity's backFaceTolerance)."""
+
+    def probe(chunk: np.ndarray) -> np.ndarray:
+        org, dirs = probe_rays(chunk, np.zeros(1, np.int64))
+        back = rays.back_hits(scene, org, dirs, math.inf)
+        if progress:
+            progress(len(back))
+        return back.reshape(len(chunk), -1).mean(axis=1)
+
+    return np.concatenate(rays.parallel_map(probe, _blocks(idx, INSIDE_RAYS), jobs))
+
+
+@dataclass
+class Passes:
+    """Accumulated replicate means per receiver: sums, sums of squares, replicate counts, rays cast."""
+
+    s1: np.ndarray
+    s2: np.ndarray
+    reps: np.ndarray
+    rays: int = 0
+
+    def finish(self, m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(AO in [0, 1], standard error, samples) per receiver; one without passes reads AO 0, SE 0."""
+        done = np.maximum(self.reps, 2)
+        ao = np.where(self.reps > 0, np.clip(1.0 - self.s1 / done, 0.0, 1.0), 0.0)
+        return ao, standard_error(self.s1, self.s2, done), self.reps * m
+
+
+def run_passes(scene: rays.RayScene, n: int, rays_for: RaysFor, active: np.ndarray, settings: RaySettings,
+               jobs: int = 1, progress: Callable[[int], None] | None = None) -> Passes:
+    """RQMC passes over receivers `active` of n: one pass, or adaptive passes while their standard error is
+    above `target_error` and another pass fits `max_samples`. Blocks of receivers run on `jobs` threads;
+    a receiver's rays depend only on its identity, so results do not depend on the blocking."""
+    m = settings.net_size
+    per_pass = sampling.REPLICATES * m
+    acc = Passes(np.zeros(n), np.zeros(n), np.zeros(n, np.int64))
+    while len(active):
+        first = acc.reps[active[0]]
+        replicate_ids = np.arange(first, first + sampling.REPLICATES)
+
+        def run(chunk: np.ndarray) -> np.ndarray:
+            org, dirs = rays_for(chunk, replicate_ids)
+            w = weights(scene, org, dirs, settings)
+            if progress:
+                progress(len(w))
+            return w.reshape(len(chunk), sampling.REPLICATES, m).mean(axis=2)
+
+        means = np.concatenate(rays.parallel_map(run, _blocks(active, per_pass), jobs))
+        acc.s1[active] += means.sum(axis=1)
+        acc.s2[active] += np.square(means).sum(axis=1)
+        acc.reps[active] += sampling.REPLICATES
+        acc.rays += len(active) * per_pass
+        if settings.target_error is None:
+            break
+        r = acc.reps[active]
+        se = standard_error(acc.s1[active], acc.s2[active], r)
+        active = active[(se > settings.target_error) & (r * m + per_pass <= settings.max_samples)]
+    return acc

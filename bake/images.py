@@ -1,0 +1,73 @@
+"""Image files the bake writes: OpenEXR (half-float data, lossless ZIP) and 16-bit grayscale PNG.
+
+EXR conventions (REFERENCES.md, "Ecosystem conventions"): reserved channel names (Y for a single value),
+ZIP compression, bake parameters and input hashes as custom string header attributes. Row 0 is the top of
+the image in both formats, which is also glTF's UV origin (v = 0 at the first row).
+"""
+from __future__ import annotations
+
+import os
+import struct
+import tempfile
+import zlib
+from pathlib import Path
+
+import numpy as np
+import OpenEXR
+
+
+def exr_bytes(channels: dict[str, np.ndarray], attributes: dict[str, str]) -> bytes:
+    """A scanline EXR of `channels` (name -> (h, w) array, stored as half), ZIP-compressed, with string
+    header `attributes`. Equal inputs give equal bytes."""
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage, **attributes}
+    pixels = {k: np.ascontiguousarray(v, np.float16) for k, v in channels.items()}
+    fd, tmp = tempfile.mkstemp(suffix=".exr")
+    os.close(fd)
+    try:
+        with OpenEXR.File(header, pixels) as f:
+            f.write(tmp)
+        return Path(tmp).read_bytes()
+    finally:
+        os.unlink(tmp)
+
+
+def read_exr(path: Path) -> tuple[dict[str, np.ndarray], dict]:
+    """(channel name -> pixels, header) of an EXR file."""
+    with OpenEXR.File(str(path)) as f:
+        return {k: np.array(c.pixels) for k, c in f.channels().items()}, dict(f.header())
+
+
+def _chunk(kind: bytes, data: bytes) -> bytes:
+    return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+
+
+def png16_bytes(values: np.ndarray) -> bytes:
+    """A 16-bit grayscale PNG of values (h, w) in [0, 1] (clipped), round(v * 65535) per pixel.
+
+    PNG is the lossless format core glTF allows for an occlusionTexture; the encoder is the format's own
+    few chunks (signature, IHDR, IDAT of filter-0 rows, IEND) with zlib at a fixed level, so bytes are stable.
+    """
+    h, w = values.shape
+    q = np.round(np.clip(np.nan_to_num(values, nan=0.0), 0.0, 1.0) * 65535.0).astype(">u2")
+    rows = np.concatenate([np.zeros((h, 1), np.uint8), q.view(np.uint8).reshape(h, 2 * w)], axis=1)
+    header = struct.pack(">IIBBBBB", w, h, 16, 0, 0, 0, 0)
+    return (b"\x89PNG\r\n\x1a\n" + _chunk(b"IHDR", header) + _chunk(b"IDAT", zlib.compress(rows.tobytes(), 9))
+            + _chunk(b"IEND", b""))
+
+
+def read_png16(data: bytes) -> np.ndarray:
+    """Values in [0, 1] (h, w) of a 16-bit grayscale, filter-0 PNG as `png16_bytes` writes it."""
+    pos, idat, size = 8, b"", None
+    while pos < len(data):
+        n, kind = struct.unpack(">I4s", data[pos:pos + 8])
+        body = data[pos + 8:pos + 8 + n]
+        if kind == b"IHDR":
+            size = struct.unpack(">II", body[:8])
+        elif kind == b"IDAT":
+            idat += body
+        pos += 12 + n
+    w, h = size
+    rows = np.frombuffer(zlib.decompress(idat), np.uint8).reshape(h, 2 * w + 1)
+    if rows[:, 0].any():
+        raise ValueError("PNG rows use a filter other than 0")
+    return rows[:, 1:].copy().view(">u2").astype(np.float64) / 65535.0

@@ -1,0 +1,92 @@
+"""Lightmap charts: xatlas segments an object into charts and packs them into the object's own texel rectangle.
+
+Each object gets its own rectangle (its charts packed by xatlas at the object's texel density, plus a
+margin of `padding` texels on every side); `bake.lightmaps.pages` then packs the rectangles of all receiver
+objects into shared pages. A rectangle depends only on its object's geometry and settings, so an unchanged
+object keeps its baked texels when other objects change (the cache stays valid), and moving a rectangle by
+whole texels on a page leaves every texel value exact.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import xatlas
+
+from ..scene import SceneObject
+
+#: Tries at shrinking an object's density until its rectangle fits `max_resolution`.
+_FIT_TRIES = 8
+
+
+@dataclass
+class Layout:
+    """An object's lightmap layout in its own texel rectangle (texel units: x right, y down, texel (i, j)
+    covers [i, i + 1) x [j, j + 1)).
+
+    vmap: (k,) object vertex of each lightmap vertex (xatlas splits vertices along chart seams);
+    faces: (m, 3) lightmap vertices of each object face, in the object's face order; uv: (k, 2) float64;
+    chart: (m,) chart of each face (-1: xatlas left it out); density: texels per world unit used.
+    """
+
+    vmap: np.ndarray
+    faces: np.ndarray
+    uv: np.ndarray
+    chart: np.ndarray
+    width: int
+    height: int
+    density: float
+
+
+def _xatlas(obj: SceneObject, density: float, padding: int) -> xatlas.Atlas:
+    """Charts of `obj` packed at `density` texels per world unit into one xatlas atlas."""
+    centre = (obj.vertices.min(axis=0) + obj.vertices.max(axis=0)) / 2
+    # Positions in texel units, relative to the object's centre: float32 keeps its precision far from the
+    # origin, and xatlas packs at 1 texel per unit.
+    atlas = xatlas.Atlas()
+    atlas.add_mesh(((obj.vertices - centre) * density).astype(np.float32), obj.faces.astype(np.uint32),
+                   obj.normals.astype(np.float32))
+    pack = xatlas.PackOptions()
+    pack.texels_per_unit = 1.0
+    pack.resolution = 0
+    pack.padding = padding
+    pack.bilinear = True  # a texel of space around every chart, for bilinear taps and dilation
+    pack.rotate_charts = True
+    atlas.generate(xatlas.ChartOptions(), pack)
+    return atlas
+
+
+def surface_area(obj: SceneObject) -> float:
+    """World surface area of the object's faces (world units squared)."""
+    tri = obj.vertices[obj.faces]
+    return float(np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum() / 2)
+
+
+def layout(obj: SceneObject, texels_per_unit: float, max_resolution: int, padding: int) -> tuple[Layout, list[str]]:
+    """Chart and pack `obj` at `texels_per_unit`; a rectangle wider or taller than `max_resolution` texels
+    (margins included) is refitted at a lower density, with a warning naming the object. Returns the
+    layout and the warnings."""
+    warnings = []
+    density = float(texels_per_unit)
+    # A first guess from the area keeps a huge mesh from asking xatlas for a gigapixel atlas.
+    area = surface_area(obj)
+    if math.sqrt(area) * density > 4 * max_resolution:
+        density = 2 * max_resolution / math.sqrt(area)
+    for _ in range(_FIT_TRIES):
+        atlas = _xatlas(obj, density, padding)
+        w, h = atlas.width + 2 * padding, atlas.height + 2 * padding
+        if max(w, h) <= max_resolution:
+            break
+        density *= 0.97 * (max_resolution - 2 * padding) / max(atlas.width, atlas.height)
+    else:
+        raise ValueError(f"{obj.name}: charts do not fit max_resolution {max_resolution} texels")
+    if density < texels_per_unit:
+        warnings.append(f"{obj.name}: lightmap at {texels_per_unit:g} texels/unit would exceed max_resolution "
+                        f"{max_resolution}: density clamped to {density:.4g} texels/unit ({w}x{h} texels)")
+    vmap, faces, uv = atlas.get_mesh(0)
+    _, charts = atlas.get_mesh_vertex_assignment(0)
+    uv = uv.astype(np.float64) * [atlas.width, atlas.height] + padding
+    chart = charts.astype(np.int64)[faces[:, 0]]
+    chart[chart == np.iinfo(np.uint32).max] = -1  # xatlas's "no chart"
+    return Layout(vmap.astype(np.int64), faces.astype(np.int64), uv, chart, int(w), int(h), density), warnings

@@ -1,0 +1,192 @@
+"""Conservative texel rasterization and sampling of a texel's footprint on the surface.
+
+Every texel a UV triangle touches with nonzero area is a receiver. Its footprint is the texel square
+clipped against each UV triangle touching it (Sutherland-Hodgman, as lightmapper.h does; REFERENCES.md,
+"Texels"): a union of convex polygons, kept as fan sub-triangles. A sample (u1, u2) in [0, 1)^2 picks a
+sub-triangle by area with u1 (the remainder of u1 rescaled, so stratification survives) and a uniform point
+in it, then maps it through the face's barycentrics to the world point and interpolated normal there.
+Everything is vectorised over (triangle, texel) pairs, in blocks.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..scene import SceneObject
+from .charts import Layout
+
+#: A UV triangle or clipped fragment with less area than this (texels squared) covers nothing.
+MIN_AREA = 1e-9
+#: (triangle, texel) candidate pairs clipped per block (memory: about 1 kB each).
+_BLOCK = 1 << 18
+
+
+@dataclass
+class Footprint:
+    """The receivers (covered texels) of one layout and the sub-triangles of their footprints.
+
+    texels: (T,) covered texel ids (y * width + x), ascending; area: (T,) covered area in texels^2 (<= 1);
+    chart: (T,) the chart covering most of each texel; first: (T + 1,) each texel's sub-triangles are
+    first[t]:first[t + 1]. Per sub-triangle: face (S,), corners (S, 3, 2) UV, cdf (S,) the cumulative share
+    of its texel's area up to and including it, and search = its texel's index + cdf (ascending, for
+`sample`). zero_area_faces: UV triangles with no area (left out).
+    """
+
+    texels: np.ndarray
+    area: np.ndarray
+    chart: np.ndarray
+    first: np.ndarray
+    face: np.ndarray
+    corners: np.ndarray
+    cdf: np.ndarray
+    search: np.ndarray
+    zero_area_faces: int
+
+
+def _cross(o: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return (a[..., 0] - o[..., 0]) * (b[..., 1] - o[..., 1]) - (a[..., 1] - o[..., 1]) * (b[..., 0] - o[..., 0])
+
+
+def clip_polygons(poly: np.ndarray, count: np.ndarray, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Clip convex polygons (N, K, 2) with `count` vertices each to the left of the directed lines a -> b
+    (N, 2): Sutherland-Hodgman, one half-plane, vectorised. Returns (N, K + 1, 2) and the new counts; unused
+    slots repeat the last vertex."""
+    n, k = poly.shape[:2]
+    idx = np.arange(k)
+    nxt = np.where(idx[None, :] + 1 < count[:, None], idx[None, :] + 1, 0)
+    cur_p, next_p = poly, np.take_along_axis(poly, nxt[..., None], axis=1)
+    side_c = _cross(a[:, None], b[:, None], cur_p)
+    side_n = _cross(a[:, None], b[:, None], next_p)
+    live = idx[None, :] < count[:, None]
+    keep = live & (side_c >= 0)
+    crosses = live & ((side_c >= 0) != (side_n >= 0))
+    t = np.where(crosses, side_c / np.where(crosses, side_c - side_n, 1.0), 0.0)
+    hit = cur_p + t[..., None] * (next_p - cur_p)
+    cand = np.stack([cur_p, hit], axis=2).reshape(n, 2 * k, 2)
+    mask = np.stack([keep, crosses], axis=2).reshape(n, 2 * k)
+    order = np.argsort(~mask, axis=1, kind="stable")[:, :k + 1]
+    out = np.take_along_axis(cand, order[..., None], axis=1)
+    new_count = np.minimum(mask.sum(axis=1), k + 1)
+    last = np.take_along_axis(out, np.maximum(new_count - 1, 0)[:, None, None], axis=1)
+    out = np.where((np.arange(k + 1)[None, :] < new_count[:, None])[..., None], out, last)
+    return out, new_count
+
+
+def _fragments(tri: np.ndarray, face_ids: np.ndarray, width: int, height: int):
+    """Clip every texel of each UV triangle's bounding box (clamped to the rectangle) against it.
+
+    tri: (m, 3, 2) counter-clockwise UV triangles. Yields (texel ids, face ids, polygons (N, 7, 2), counts).
+    """
+    lo = np.clip(np.floor(tri.min(axis=1)).astype(np.int64), 0, [width - 1, height - 1])
+    hi = np.clip(np.ceil(tri.max(axis=1)).astype(np.int64) - 1, lo, [width - 1, height - 1])
+    nx, ny = hi[:, 0] - lo[:, 0] + 1, hi[:, 1] - lo[:, 1] + 1
+    cells = nx * ny
+    ends = np.cumsum(cells)
+    starts = ends - cells
+    bounds = np.searchsorted(ends, np.arange(0, ends[-1] if len(ends) else 0, _BLOCK), side="right")
+    for b0, b1 in zip(bounds, list(bounds[1:]) + [len(tri)]):
+        if b0 >= b1:
+            continue
+        f = np.repeat(np.arange(b0, b1), cells[b0:b1])
+        local = np.arange(starts[b0], ends[b1 - 1]) - starts[f]
+        x, y = lo[f, 0] + local % nx[f], lo[f, 1] + local // nx[f]
+        square = np.stack([np.stack([x, y], 1), np.stack([x + 1, y], 1), np.stack([x + 1, y + 1], 1),
+                           np.stack([x, y + 1], 1)], axis=1).astype(np.float64)
+        poly, count = square, np.full(len(f), 4)
+        for e in range(3):
+            poly, count = clip_polygons(poly, count, tri[f, e], tri[f, (e + 1) % 3])
+        yield y * width + x, face_ids[f], poly, count
+
+
+def rasterize(lay: Layout) -> Footprint:
+    """The covered texels of `lay` and their footprints (conservative: any nonzero overlap counts)."""
+    tri = lay.uv[lay.faces]
+    signed = _cross(tri[:, 0], tri[:, 1], tri[:, 2]) / 2
+    usable = (np.abs(signed) > MIN_AREA) & (lay.chart >= 0)
+    faces = np.flatnonzero(usable)
+    tri = tri[faces]
+    tri[signed[faces] < 0] = tri[signed[faces] < 0][:, ::-1]  # counter-clockwise, so "inside" is "left"
+    texel, face, corners, area = [], [], [], []
+    for tex, fid, poly, count in _fragments(tri, faces, lay.width, lay.height):
+        # Fan sub-triangles (v0, v_j, v_j+1); the repeated trailing vertices give zero-area ones, dropped.
+        for j in range(1, poly.shape[1] - 1):
+            sub = np.stack([poly[:, 0], poly[:, j], poly[:, j + 1]], axis=1)
+            a = _cross(sub[:, 0], sub[:, 1], sub[:, 2]) / 2
+            ok = (j + 1 < count) & (a > MIN_AREA)
+            texel.append(tex[ok])
+            face.append(fid[ok])
+            corners.append(sub[ok])
+            area.append(a[ok])
+    texel = np.concatenate(texel) if texel else np.zeros(0, np.int64)
+    face = np.concatenate(face) if face else np.zeros(0, np.int64)
+    corners = np.concatenate(corners) if corners else np.zeros((0, 3, 2))
+    area = np.concatenate(area) if area else np.zeros(0)
+    order = np.lexsort((face, texel))
+    texel, face, corners, area = texel[order], face[order], corners[order], area[order]
+    texels, first = np.unique(texel, return_index=True)
+    first = np.append(first, len(texel))
+    total = np.add.reduceat(area, first[:-1]) if len(texels) else np.zeros(0)
+    owner = np.repeat(np.arange(len(texels)), np.diff(first))
+    cum = np.cumsum(area)
+    before = np.concatenate([[0.0], cum])[first[:-1]]
+    cdf = (cum - before[owner]) / total[owner]
+    cdf[first[1:] - 1] = 1.0
+    # The chart of a texel: the chart with the most area in it (xatlas's padding keeps charts apart, so
+    # normally the only one).
+    pair_chart = lay.chart[face]
+    pairs, inverse = np.unique(np.stack([owner, pair_chart], 1), axis=0, return_inverse=True)
+    pair_area = np.bincount(inverse.ravel(), weights=area, minlength=len(pairs))
+    best = np.lexsort((-pair_area, pairs[:, 0]))
+    best = best[np.r_[True, pairs[best[1:], 0] != pairs[best[:-1], 0]]] if len(best) else best
+    return Footprint(texels, np.minimum(total, 1.0), pairs[best, 1], first, face, corners, cdf, owner + cdf,
+                     int(np.count_nonzero(~usable & (lay.chart >= 0))))
+
+
+@dataclass
+class Surface:
+    """The world side of a layout: per face its world corners (m, 3, 3), vertex normals (m, 3, 3), its front
+    normal (m, 3) (the direction of the sum of its vertex normals) and UV -> barycentric maps."""
+
+    corners: np.ndarray
+    normals: np.ndarray
+    front: np.ndarray
+    uv0: np.ndarray
+    to_bary: np.ndarray
+
+
+def surface(obj: SceneObject, lay: Layout) -> Surface:
+    """Per-face world data of `obj` under `lay`, for `sample`."""
+    src = lay.vmap[lay.faces]
+    corners, normals = obj.vertices[src], obj.normals[src]
+    front = normals.sum(axis=1)
+    front /= np.maximum(np.linalg.norm(front, axis=1, keepdims=True), 1e-300)
+    tri = lay.uv[lay.faces]
+    basis = np.stack([tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]], axis=2)  # columns: edges 1 and 2
+    det = basis[:, 0, 0] * basis[:, 1, 1] - basis[:, 0, 1] * basis[:, 1, 0]
+    safe = np.where(np.abs(det) > 0, det, 1.0)
+    inv = np.stack([np.stack([basis[:, 1, 1], -basis[:, 0, 1]], 1),
+                    np.stack([-basis[:, 1, 0], basis[:, 0, 0]], 1)], 1) / safe[:, None, None]
+    return Surface(corners, normals, front, tri[:, 0], inv)
+
+
+def sample(fp: Footprint, surf: Surface, receivers: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray,
+                                                                                           np.ndarray]:
+    """World points (k, 3), unit interpolated normals (k, 3) and face front normals (k, 3) of samples
+    u (k, 2) in [0, 1)^2 over the footprints of receivers (k,) (indices into fp.texels)."""
+    s = np.searchsorted(fp.search, receivers + u[:, 0], side="right")
+    s = np.clip(s, fp.first[receivers], fp.first[receivers + 1] - 1)
+    lo = np.where(s > fp.first[receivers], fp.cdf[s - 1], 0.0)
+    share = fp.cdf[s] - lo
+    v1 = np.clip((u[:, 0] - lo) / np.where(share > 0, share, 1.0), 0.0, 1.0)
+    r = np.sqrt(v1)[:, None]
+    c = fp.corners[s]
+    p = c[:, 0] + r * ((1.0 - u[:, 1:2]) * (c[:, 1] - c[:, 0]) + u[:, 1:2] * (c[:, 2] - c[:, 0]))
+    f = fp.face[s]
+    b12 = np.einsum("kij,kj->ki", surf.to_bary[f], p - surf.uv0[f])
+    bary = np.clip(np.concatenate([1.0 - b12.sum(axis=1, keepdims=True), b12], axis=1), 0.0, 1.0)
+    bary /= bary.sum(axis=1, keepdims=True)
+    points = np.einsum("ki,kij->kj", bary, surf.corners[f])
+    normals = np.einsum("ki,kij->kj", bary, surf.normals[f])
+    normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-300)
+    return points, normals, surf.front[f]

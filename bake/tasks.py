@@ -1,0 +1,148 @@
+"""Bake tasks: which receivers a ray stage bakes together, against which occluders, under which cache key.
+
+Receivers tagged `structural` are occluded by every structural object; all others by themselves alone
+(self AO, Hill 2010: props carry their own AO, structures their mutual AO). A mesh instanced by several
+nodes with the same shape (equal metric L^T L of the world linear part) is baked once for all of them.
+"""
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+from typing import Callable, TypeVar
+
+import numpy as np
+from scipy import sparse
+
+from . import rays
+from .files import sha256_bytes
+from .scene import Level, SceneObject
+from .settings import as_dict
+
+
+R = TypeVar("R")
+
+
+@dataclass
+class Task:
+    """One bake of a stage: a receiver group (one object, or the instances of one mesh) against its occluders."""
+
+    stage: str
+    code_version: str
+    name: str
+    objects: list[SceneObject]
+    settings: object
+    occluders: list[SceneObject]
+    structural: bool
+
+    @functools.cached_property
+    def key(self) -> str:
+        """Cache key: stage and its code version, settings, receiver geometry and occluder-set geometry."""
+        parts = [self.stage, self.code_version, repr(sorted(as_dict(self.settings).items())), self.name,
+                 self.objects[0].geometry_hash()] + [o.geometry_hash() for o in self.occluders]
+        return sha256_bytes("\0".join(parts).encode())
+
+    @functools.cached_property
+    def receivers(self) -> tuple[np.ndarray, np.ndarray]:
+        """`unique_vertices` of the first object, computed once per task (plan, bake and cache all ask)."""
+        return unique_vertices(self.objects[0])
+
+
+def same_shape(a: SceneObject, b: SceneObject) -> bool:
+    """Whether two instances of a mesh have the same world shape up to a rigid motion (equal L^T L).
+
+    The tolerance, 1e-5 relative, accepts float32-rounded rotations (glTF stores quaternions as float32)
+    and changes AO far less than its sampling error.
+    """
+    ma, mb = a.linear.T @ a.linear, b.linear.T @ b.linear
+    return bool(np.allclose(ma, mb, rtol=0.0, atol=1e-5 * np.abs(ma).max()))
+
+
+def group(level: Level, settings_for: Callable[[SceneObject], object], stage: str, code_version: str) -> list[Task]:
+    """The stage's tasks: objects carrying one of their settings' `receivers` tags; instanced self-AO meshes
+    share a task when their shapes match."""
+    structural = [o for o in level.objects if "structural" in o.tags]
+    out: list[Task] = []
+    for obj in level.objects:
+        s = settings_for(obj)
+        if not obj.tags & set(s.receivers):
+            continue
+        if "structural" in obj.tags:
+            out.append(Task(stage, code_version, obj.name, [obj], s, structural, True))
+            continue
+        match = next((t for t in out if not t.structural and not obj.skinned and not t.objects[0].skinned
+                      and t.objects[0].mesh == obj.mesh and t.settings == s and same_shape(t.objects[0], obj)),
+                     None)
+        if match:
+            match.objects.append(obj)
+        else:
+            out.append(Task(stage, code_version, obj.name, [obj], s, [obj], False))
+    return out
+
+
+def unique_vertices(obj: SceneObject) -> tuple[np.ndarray, np.ndarray]:
+    """Indices of the first vertex of each distinct (position, normal) pair, and each vertex's pair index.
+
+    Exact float64 equality: UV-split copies of one input vertex are bit-identical after the transform, and
+    rounding (to float32, say) would merge distinct vertices 3 mm apart 1e5 units from the origin.
+    """
+    rows = np.concatenate([obj.vertices, obj.normals], axis=1)
+    _, first, inverse = np.unique(rows, axis=0, return_index=True, return_inverse=True)
+    order = np.argsort(first)
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    return first[order], rank[inverse.ravel()]
+
+
+def fill_from_neighbours(values: np.ndarray, valid: np.ndarray, edges: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(values (n, k), valid (n,)) where each invalid row took the mean of its valid neighbours' rows along
+    `edges` (e, 2) (undirected), ring by ring inward; rows with no valid row connected keep theirs and stay
+    invalid. Vertices use their mesh's edges, texels their chart's grid."""
+    if valid.all():
+        return values, valid
+    n = len(values)
+    i, j = np.concatenate([edges[:, 0], edges[:, 1]]), np.concatenate([edges[:, 1], edges[:, 0]])
+    adjacency = sparse.csr_matrix((np.ones(len(i)), (i, j)), shape=(n, n))
+    adjacency.data[:] = 1.0
+    values, valid = values.astype(np.float64), valid.copy()
+    while True:
+        counts = adjacency @ valid.astype(np.float64)
+        grow = ~valid & (counts > 0)
+        if not grow.any():
+            return values, valid
+        values[grow] = (adjacency @ np.where(valid[:, None], values, 0.0))[grow] / counts[grow, None]
+        valid |= grow
+
+
+def face_edges(faces: np.ndarray) -> np.ndarray:
+    """The three edges (3m, 2) of each triangle of faces (m, 3)."""
+    return faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+
+
+def occluder_scene(objects: list[SceneObject]) -> rays.RayScene:
+    """One Embree scene of `objects`' world geometry, with their normals deciding front and back."""
+    return rays.build_scene((o.vertices, o.faces, o.normals) for o in objects)
+
+
+#: A task expected to cast at least this many rays is baked with all threads; smaller ones share them.
+BIG_TASK_RAYS = 1 << 21
+
+
+def bake_all(tasks: list[Task], bake: Callable[..., R], estimate_rays: Callable[[Task], int], jobs: int = 1,
+             progress: Callable[[int], None] | None = None) -> list[R]:
+    """Bake several tasks with bake(task, jobs, progress, scene), results in input order. Structural tasks
+    share one Embree scene of all structural objects. Big tasks use every thread in turn; small ones (about
+    one block of rays) run side by side, one thread each, so a level of many small props keeps every core
+    busy."""
+    structural = next((t.occluders for t in tasks if t.structural), None)
+    shared = occluder_scene(structural) if structural else None
+    results: dict[int, R] = {}
+    small = []
+    for i, t in enumerate(tasks):
+        if estimate_rays(t) >= BIG_TASK_RAYS:
+            results[i] = bake(t, jobs, progress, shared if t.structural else None)
+        else:
+            small.append(i)
+    done = rays.parallel_map(lambda i: bake(tasks[i], 1, progress, shared if tasks[i].structural else None),
+                             small, jobs)
+    results.update(zip(small, done))
+    return [results[i] for i in range(len(tasks))]
