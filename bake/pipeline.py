@@ -14,13 +14,17 @@ from typing import Callable
 
 from . import __version__, config as config_mod, output, report, settings as settings_mod, vertex_ao
 from .files import BakeError, atomic_write, canonical_json
+from .lightmaps import pages, stage as lightmap_ao
 from .scene import Level, SceneObject, load_level
 
 #: Why a stage left out by `--only` did not run (its cached results are kept).
 NOT_SELECTED = "not selected (--only)"
 #: The stages in run order. Each has NAME, CODE_VERSION, Settings, tasks(level, settings_for), estimate_rays(task)
-#: bake_tasks(tasks, jobs, progress), result_bytes(result) and load_result(task, data) for the cache.
-STAGES = {vertex_ao.NAME: vertex_ao}
+#: bake_tasks(tasks, jobs, progress), result_bytes(result) and load_result(task, data) for the cache, and
+#: report_row(result) with the keys of COUNTS summed per stage.
+STAGES = {vertex_ao.NAME: vertex_ao, lightmap_ao.NAME: lightmap_ao}
+#: Where lightmap pages are written, inside OUT.
+LIGHTMAPS = "lightmaps"
 
 
 @dataclass
@@ -139,15 +143,51 @@ def run(plan: Plan, jobs: int = 1, progress: Callable[[str, int], Callable[[int]
             rows.append((t, res))
         results[sp.name] = rows
         walls[sp.name] = time.perf_counter() - stage_start
-    files = {"level.glb": output.level_glb(plan.level, results.get(vertex_ao.NAME, []))}
-    rep = report.build(plan, results, walls, jobs, time.perf_counter() - start)
+    lm_rows = results.get(lightmap_ao.NAME, [])
+    atlas = _atlas(plan, lm_rows) if lm_rows else None
+    files = {f"{LIGHTMAPS}/{name}": data for name, data in (atlas.exr.items() if atlas else [])}
+    files["level.glb"] = output.level_glb(plan.level, results.get(vertex_ao.NAME, []), lm_rows, atlas)
+    extras = {lightmap_ao.NAME: {"pages": page_stats(atlas)}} if atlas else {}
+    rep = report.build(plan, results, walls, jobs, time.perf_counter() - start, extras)
     files["report.json"] = canonical_json(rep)
     files["report.html"] = report.html_bytes(rep).encode()
     for name, data in files.items():
         atomic_write(out / name, data)
     prune_cache(plan)
-    output.write_manifest(plan, results, __version__, {name: st.CODE_VERSION for name, st in STAGES.items()})
+    prune_pages(plan, set(files))
+    output.write_manifest(plan, results, __version__, {name: st.CODE_VERSION for name, st in STAGES.items()},
+                          extras)
     return rep
+
+
+def _atlas(plan: Plan, rows: list[tuple]) -> pages.Atlas:
+    """The lightmap pages of this run's lightmap results; EXR headers carry settings and input hash."""
+    sp = next(sp for sp in plan.stages if sp.name == lightmap_ao.NAME)
+    attributes = {"bake_stage": lightmap_ao.NAME, "bake_code_version": lightmap_ao.CODE_VERSION,
+                  "bake_settings": canonical_json(settings_mod.as_dict(sp.settings)).decode().strip(),
+                  "bake_input_sha256": plan.level.input_hash}
+    return pages.build([(t.name, r.image, r.flags) for t, r in rows], sp.settings.page_size, attributes)
+
+
+def page_stats(atlas: pages.Atlas) -> list[dict]:
+    """Per page: file, size, texels covered (baked) and filled (covered plus padding), objects on it."""
+    names = sorted(atlas.exr, key=lambda n: int(n[5:-4]))
+    return [{"file": f"{LIGHTMAPS}/{name}", "width": w, "height": h, "covered_texels": page.covered,
+             "filled_texels": page.filled, "objects": page.objects}
+            for name, (page, w, h) in zip(names, atlas.pages)]
+
+
+def prune_pages(plan: Plan, written: set[str]) -> None:
+    """Delete lightmap pages this run did not write (fewer pages now, or no lightmaps), unless the lightmap
+    stage was left out by --only (its outputs are kept then)."""
+    if any(sp.name == lightmap_ao.NAME and sp.skipped == NOT_SELECTED for sp in plan.stages):
+        return
+    folder = plan.out / LIGHTMAPS
+    for path in sorted(folder.glob("page_*.exr")) if folder.is_dir() else []:
+        if f"{LIGHTMAPS}/{path.name}" not in written:
+            path.unlink()
+    if folder.is_dir() and not any(folder.iterdir()):
+        folder.rmdir()
 
 
 def prune_cache(plan: Plan) -> None:

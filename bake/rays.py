@@ -70,9 +70,13 @@ def offset_origins(points: np.ndarray, normals: np.ndarray) -> np.ndarray:
     """
     p = np.ascontiguousarray(points, np.float32)
     n = np.asarray(normals, np.float32)
-    big = np.abs(p).max(axis=1)
-    step = np.where(big < _ORIGIN, _FLOAT_SCALE, _INT_SCALE * np.spacing(big))
-    return (p + n * step[:, None]).astype(np.float32)
+    return (p + n * offset_step(np.abs(p).max(axis=1))[:, None]).astype(np.float32)
+
+
+def offset_step(magnitude: np.ndarray) -> np.ndarray:
+    """The origin offset (float32, scene units) for points whose largest coordinate magnitude is given."""
+    big = np.asarray(magnitude, np.float32)
+    return np.where(big < _ORIGIN, _FLOAT_SCALE, _INT_SCALE * np.spacing(big)).astype(np.float32)
 
 
 def first_hit(scene: RayScene, origins: np.ndarray, dirs: np.ndarray, limit: float) -> np.ndarray:

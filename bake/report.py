@@ -6,38 +6,37 @@ import html
 import numpy as np
 
 
-#: Per object counts of buried receivers: moved out and baked, filled from neighbours, left at 0.
-BURIED = ("buried_moved", "buried_filled", "buried_unresolved")
-
-
 def error_stats(se: np.ndarray) -> dict:
     """Mean and 95th percentile of standard errors (0 for none)."""
     return {"mean_se": float(se.mean()) if se.size else 0.0,
             "p95_se": float(np.percentile(se, 95)) if se.size else 0.0}
 
 
-def build(plan, results: dict[str, list[tuple]], walls: dict[str, float], jobs: int, seconds: float) -> dict:
+def build(plan, results: dict[str, list[tuple]], walls: dict[str, float], jobs: int, seconds: float,
+          extras: dict[str, dict] | None = None) -> dict:
     """The report of one run. Cached tasks cost 0 rays and 0 s this run and say so; their errors still count.
 
     Per object, seconds is that task's own time; a stage's total is its wall-clock time (tasks overlap).
+    A result gives its stage's own fields (`report_fields()`) and the counts its stage totals (`COUNTS`);
+    extras: more per-stage entries (the lightmap pages). Warnings: the import's, then the stages'.
     """
     stages = {}
+    warnings = list(plan.level.warnings)
     for sp in plan.stages:
         if sp.skipped:
             stages[sp.name] = {"status": "skipped", "reason": sp.skipped}
             continue
         objects = []
+        counts: tuple[str, ...] = ()
         for task, res in results[sp.name]:
+            counts = res.COUNTS
+            warnings += getattr(res, "warnings", [])
             objects.append({
                 "name": task.name, "instances": [o.name for o in task.objects],
                 "occluders": "structural" if task.structural else "self",
-                "receivers": res.receivers, "vertices": int(len(res.ao)),
-                "samples": float(res.samples.mean()) if res.samples.size else 0.0,
                 "rays": int(res.rays), "seconds": round(res.seconds, 6),
                 "rays_per_second": res.rays / res.seconds if res.seconds > 0 else 0.0,
-                "mean_ao": float(res.ao.mean()) if res.ao.size else 1.0,
-                "buried_moved": res.moved, "buried_filled": res.filled, "buried_unresolved": res.unresolved,
-                "cached": res.cached, **error_stats(res.se),
+                "cached": res.cached, **res.report_fields(), **error_stats(res.se),
             })
         rays = sum(o["rays"] for o in objects)
         secs = walls[sp.name]
@@ -46,11 +45,12 @@ def build(plan, results: dict[str, list[tuple]], walls: dict[str, float], jobs: 
             "status": "ran", "objects": objects,
             "totals": {"objects": len(objects), "baked": sum(not o["cached"] for o in objects),
                        "cached": sum(o["cached"] for o in objects), "rays": rays, "seconds": round(secs, 6),
-                       **{k: sum(o[k] for o in objects) for k in BURIED},
+                       **{k: sum(o[k] for o in objects) for k in counts},
                        "rays_per_second": rays / secs if secs > 0 else 0.0, **error_stats(se_all)},
+            **(extras or {}).get(sp.name, {}),
         }
     return {"level": plan.level.name, "input": str(plan.level.path), "out": str(plan.out), "jobs": jobs,
-            "seconds": round(seconds, 6), "warnings": list(plan.level.warnings), "stages": stages}
+            "seconds": round(seconds, 6), "warnings": warnings, "stages": stages}
 
 
 def summary_rows(report: dict) -> list[list[str]]:
@@ -92,9 +92,10 @@ def html_bytes(report: dict) -> str:
     for name, st in report["stages"].items():
         if st["status"] != "ran":
             continue
-        cols = ["name", "receivers", "samples", "rays", "seconds", "rays_per_second", "mean_ao", "mean_se",
-                "p95_se", *BURIED, "cached"]
-        rows = [cols] + [[o["name"]] + [f"{o[c]:.4g}" if isinstance(o[c], float) else o[c] for c in cols[1:]]
-                         for o in st["objects"]]
+        cols = [c for c, v in st["objects"][0].items() if isinstance(v, (int, float, str))] if st["objects"] else []
+        rows = [cols] + [[f"{o[c]:.4g}" if isinstance(o[c], float) else o[c] for c in cols] for o in st["objects"]]
         parts.append(f"<h2>{esc(name)}</h2>" + table(rows))
+        if st.get("pages"):
+            keys = ["file", "width", "height", "covered_texels", "filled_texels"]
+            parts.append("<h3>pages</h3>" + table([keys] + [[p[k] for k in keys] for p in st["pages"]]))
     return "\n".join(parts) + "\n"

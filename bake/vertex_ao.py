@@ -26,7 +26,6 @@ NAME = "vertex_ao"
 CODE_VERSION = code_version([sys.modules[__name__], estimator, tasks_mod, sampling, rays],
                             ["embreex", "numpy", "scipy"])
 INSIDE_RAYS = estimator.INSIDE_RAYS
-SUFFIX = ".npy"
 
 
 @dataclass(frozen=True)
@@ -134,6 +133,17 @@ class Result:
     moved: int = 0
     filled: int = 0
     unresolved: int = 0
+
+    #: Per object counts of buried receivers (moved out and baked, filled from neighbours, left at 0),
+    #: summed in the stage's report totals.
+    COUNTS = ("buried_moved", "buried_filled", "buried_unresolved")
+
+    def report_fields(self) -> dict:
+        """This stage's own per-object report fields."""
+        return {"receivers": self.receivers, "vertices": int(len(self.ao)),
+                "samples": float(self.samples.mean()) if self.samples.size else 0.0,
+                "mean_ao": float(self.ao.mean()) if self.ao.size else 1.0, "buried_moved": self.moved,
+                "buried_filled": self.filled, "buried_unresolved": self.unresolved}
 
 
 def tasks(level: Level, settings_for: Callable[[SceneObject], Settings]) -> list[Task]:

@@ -65,7 +65,8 @@ def bake_objects(tmp: Path, objects: list[dict], jobs: int = 1, **settings) -> d
     """Write `objects` as a level, bake vertex_ao with `settings` through the pipeline, read results back."""
     tmp.mkdir(parents=True, exist_ok=True)
     level_path = write_level(tmp / "level.glb", objects)
-    cfg = config.Config(stages={"vertex_ao": {"receivers": ["rigid", "structural"], **settings}})
+    cfg = config.Config(stages={"vertex_ao": {"receivers": ["rigid", "structural"], **settings},
+                                "lightmap_ao": {"receivers": []}})
     level = load_level(level_path, cfg.tags)
     plan = pipeline.make_plan(level, cfg, tmp / "out")
     pipeline.run(plan, jobs)

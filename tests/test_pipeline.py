@@ -30,7 +30,8 @@ def _scene():
 
 
 def _bake(level_path, out, jobs=1, **settings):
-    cfg = config.Config(stages={"vertex_ao": settings})
+    """Bake vertex_ao with `settings` (lightmaps off: tests/test_lightmaps.py covers them)."""
+    cfg = config.Config(stages={"vertex_ao": settings, "lightmap_ao": {"receivers": []}})
     return pipeline.run(pipeline.make_plan(load_level(level_path, cfg.tags), cfg, out), jobs)
 
 

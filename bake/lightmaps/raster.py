@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .. import rays
 from ..scene import SceneObject
 from .charts import Layout
 
@@ -144,49 +145,61 @@ def rasterize(lay: Layout) -> Footprint:
 
 
 @dataclass
-class Surface:
-    """The world side of a layout: per face its world corners (m, 3, 3), vertex normals (m, 3, 3), its front
-    normal (m, 3) (the direction of the sum of its vertex normals) and UV -> barycentric maps."""
+class Patches:
+    """The footprint sub-triangles on the surface, in a ray scene's float32 frame. Per sub-triangle (S):
+    its first world corner and two edge vectors (S, 3, 3); the interpolated vertex normals at its corners
+    (S, 3, 3); `flat`, whether those are all equal (then `normal` (S, 3) is the normal everywhere on it);
+    and `lift` (S, 3), the ray-origin offset off the surface along the face's front normal (the direction of
+    the sum of its vertex normals), 256 ULPs of the patch's largest coordinate (`rays.offset_origins`).
+    Position and normal are linear in barycentrics, so a point of a sub-triangle maps straight to the
+    surface without going back through UV."""
 
     corners: np.ndarray
     normals: np.ndarray
-    front: np.ndarray
-    uv0: np.ndarray
-    to_bary: np.ndarray
+    flat: np.ndarray
+    normal: np.ndarray
+    lift: np.ndarray
 
 
-def surface(obj: SceneObject, lay: Layout) -> Surface:
-    """Per-face world data of `obj` under `lay`, for `sample`."""
-    src = lay.vmap[lay.faces]
-    corners, normals = obj.vertices[src], obj.normals[src]
-    front = normals.sum(axis=1)
+def patches(fp: Footprint, obj: SceneObject, lay: Layout, centre: np.ndarray) -> Patches:
+    """`fp`'s sub-triangles on `obj`'s surface, relative to `centre` (world, float64) as float32."""
+    src = lay.vmap[lay.faces[fp.face]]
+    tri = lay.uv[lay.faces[fp.face]]
+    basis = np.stack([tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]], axis=2)  # columns: UV edges 1 and 2
+    # Barycentrics of each sub-triangle corner in its face (rasterize left out faces without UV area).
+    b12 = np.linalg.solve(basis[:, None], (fp.corners - tri[:, None, 0])[..., None])[..., 0]
+    bary = np.clip(np.concatenate([1.0 - b12.sum(axis=2, keepdims=True), b12], axis=2), 0.0, 1.0)
+    bary /= bary.sum(axis=2, keepdims=True)
+    world = np.einsum("sci,sij->scj", bary, obj.vertices[src]) - centre
+    corners = np.stack([world[:, 0], world[:, 1] - world[:, 0], world[:, 2] - world[:, 0]], axis=1)
+    normals = np.einsum("sci,sij->scj", bary, obj.normals[src])
+    normals /= np.maximum(np.linalg.norm(normals, axis=2, keepdims=True), 1e-300)
+    flat = (normals == normals[:, :1]).all(axis=(1, 2))
+    front = obj.normals[src].sum(axis=1)
     front /= np.maximum(np.linalg.norm(front, axis=1, keepdims=True), 1e-300)
-    tri = lay.uv[lay.faces]
-    basis = np.stack([tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]], axis=2)  # columns: edges 1 and 2
-    det = basis[:, 0, 0] * basis[:, 1, 1] - basis[:, 0, 1] * basis[:, 1, 0]
-    safe = np.where(np.abs(det) > 0, det, 1.0)
-    inv = np.stack([np.stack([basis[:, 1, 1], -basis[:, 0, 1]], 1),
-                    np.stack([-basis[:, 1, 0], basis[:, 0, 0]], 1)], 1) / safe[:, None, None]
-    return Surface(corners, normals, front, tri[:, 0], inv)
+    lift = front * rays.offset_step(np.abs(world).max(axis=(1, 2)))[:, None]
+    return Patches(corners.astype(np.float32), normals.astype(np.float32), flat, normals[:, 0].astype(np.float32),
+                   lift.astype(np.float32))
 
 
-def sample(fp: Footprint, surf: Surface, receivers: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray,
-                                                                                           np.ndarray]:
-    """World points (k, 3), unit interpolated normals (k, 3) and face front normals (k, 3) of samples
-    u (k, 2) in [0, 1)^2 over the footprints of receivers (k,) (indices into fp.texels)."""
+def sample(fp: Footprint, pt: Patches, receivers: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Ray origins (k, 3) just off the surface and unit interpolated normals (k, 3), float32 in the patches'
+    frame, of samples u (k, 2) in [0, 1)^2 over the footprints of receivers (k,) (indices into fp.texels):
+    u1 picks the sub-triangle by area and, rescaled, with u2 a uniform point in it."""
     s = np.searchsorted(fp.search, receivers + u[:, 0], side="right")
     s = np.clip(s, fp.first[receivers], fp.first[receivers + 1] - 1)
     lo = np.where(s > fp.first[receivers], fp.cdf[s - 1], 0.0)
     share = fp.cdf[s] - lo
-    v1 = np.clip((u[:, 0] - lo) / np.where(share > 0, share, 1.0), 0.0, 1.0)
-    r = np.sqrt(v1)[:, None]
-    c = fp.corners[s]
-    p = c[:, 0] + r * ((1.0 - u[:, 1:2]) * (c[:, 1] - c[:, 0]) + u[:, 1:2] * (c[:, 2] - c[:, 0]))
-    f = fp.face[s]
-    b12 = np.einsum("kij,kj->ki", surf.to_bary[f], p - surf.uv0[f])
-    bary = np.clip(np.concatenate([1.0 - b12.sum(axis=1, keepdims=True), b12], axis=1), 0.0, 1.0)
-    bary /= bary.sum(axis=1, keepdims=True)
-    points = np.einsum("ki,kij->kj", bary, surf.corners[f])
-    normals = np.einsum("ki,kij->kj", bary, surf.normals[f])
-    normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-300)
-    return points, normals, surf.front[f]
+    r = np.sqrt(np.clip((u[:, 0] - lo) / np.where(share > 0, share, 1.0), 0.0, 1.0)).astype(np.float32)[:, None]
+    u2 = u[:, 1:2].astype(np.float32)
+    a, b = r * (1 - u2), r * u2
+    c = pt.corners[s]
+    origins = c[:, 0] + a * c[:, 1] + b * c[:, 2] + pt.lift[s]
+    normals = pt.normal[s]
+    curved = np.flatnonzero(~pt.flat[s])
+    if len(curved):
+        nc = pt.normals[s[curved]]
+        ac, bc = a[curved], b[curved]
+        n = nc[:, 0] + ac * (nc[:, 1] - nc[:, 0]) + bc * (nc[:, 2] - nc[:, 0])
+        normals[curved] = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), np.float32(1e-30))
+    return origins, normals

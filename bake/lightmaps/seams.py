@@ -20,6 +20,8 @@ from ..tasks import unique_vertices
 from ..scene import SceneObject
 from .charts import Layout
 
+#: Edge ends closer than this in UV (texels) are the same point: no seam.
+SAME_UV = 1e-6
 #: Weight holding a baked texel to its value (against weight 1 per seam point).
 HOLD = 0.1
 #: Weight holding a padding texel to its dilated value.
@@ -62,7 +64,7 @@ def find(obj: SceneObject, lay: Layout) -> Seams:
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
     pair = starts[counts == 2]
     a, b = lv[order[pair]], lv[order[pair + 1]]
-    seam = (a != b).any(axis=1)
+    seam = np.abs(lay.uv[a] - lay.uv[b]).max(axis=(1, 2)) > SAME_UV
     a, b = a[seam], b[seam]
     empty = sparse.csr_matrix((0, lay.width * lay.height))
     if not len(a):

@@ -1,0 +1,229 @@
+"""lightmap_ao stage: AO baked into lightmap texels of structural meshes (Hill 2010 bakes them "like lightmaps").
+
+Per object (`bake.tasks`): xatlas charts in the object's own texel rectangle (`charts`), conservative
+rasterization into covered texels (`raster`), then the shared RQMC estimator (`bake.estimator`) with each
+ray's origin spread over its texel's footprint on the surface, the normal there, and the direction: one
+4D Owen-scrambled Sobol net per replicate (dimensions 0-1 direction, 2-3 position), shifted per texel and
+replicate. A texel value is thus the AO averaged over its footprint. Texels whose probe rays mostly hit
+back faces are inside geometry: they cast no AO rays and are filled from their chart (`fill`). Then
+dilation into the padding, and least-squares seam reduction (`seams`). Rectangles go onto shared pages
+at write time (`pages`).
+"""
+from __future__ import annotations
+
+import io
+import json
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from .. import estimator, rays, sampling, tasks as tasks_mod
+from ..files import BakeError, code_version
+from ..scene import Level, SceneObject
+from ..tasks import Task
+from . import charts, fill, raster, seams
+
+NAME = "lightmap_ao"
+#: Hash of this stage's code and the libraries that shape its results (part of the cache key).
+CODE_VERSION = code_version([sys.modules[__name__], charts, raster, fill, seams, estimator, tasks_mod,
+                             sampling, rays], ["embreex", "numpy", "scipy", "xatlas"])
+#: Texel flags in a result's `flags` image.
+COVERED, INVALID, UNRESOLVED, PADDING = 1, 2, 4, 8
+#: Largest page side: 16384 is the largest texture every current GPU API guarantees.
+MAX_PAGE = 16384
+
+
+@dataclass(frozen=True)
+class Settings(estimator.RaySettings):
+    """lightmap_ao parameters (pipeline.yaml `stages.lightmap_ao`, or `extras.bake.lightmap_ao` per object).
+
+    `inside_threshold`: a texel whose 16 probe rays (from points of its footprint, unbounded) hit back
+    faces more often than this is inside geometry; it is filled from its chart's valid texels.
+    """
+
+    #: Tags whose objects get lightmaps.
+    receivers: tuple[str, ...] = ("structural",)
+    #: Texel density, texels per world unit (per side).
+    texels_per_unit: float = 4.0
+    #: Largest side of one object's texel rectangle; a bigger object gets a lower density, with a warning.
+    max_resolution: int = 1024
+    #: Side of the shared atlas pages (a page shrinks to the power of two its content needs).
+    page_size: int = 1024
+    #: Texels of space around every chart, dilated so bilinear taps and mips never read unbaked texels.
+    padding: int = 2
+
+    def __post_init__(self):
+        super().__post_init__()
+        if not 0 < self.texels_per_unit < math.inf:
+            raise ValueError(f"'texels_per_unit' must be a finite number > 0, got {self.texels_per_unit}")
+        if not 16 <= self.page_size <= MAX_PAGE:
+            raise ValueError(f"'page_size' must be in [16, {MAX_PAGE}], got {self.page_size}")
+        if not 1 <= self.padding <= 64:
+            raise ValueError(f"'padding' must be in [1, 64] (bilinear taps need 1), got {self.padding}")
+        if not 4 * self.padding < self.max_resolution <= self.page_size:
+            raise ValueError(f"'max_resolution' must be in ({4 * self.padding}, page_size = {self.page_size}], "
+                             f"got {self.max_resolution}")
+
+
+@dataclass
+class Result:
+    """One object's lightmap rectangle and its cost.
+
+    layout: charts and UVs (texel units of the rectangle); image (h, w) float32 final AO; flags (h, w)
+    uint8 (COVERED, INVALID found inside geometry, UNRESOLVED: its chart had no valid texel, PADDING:
+    dilated); per covered texel (ids y * w + x, ascending): raw (AO as baked, 0 where invalid), se, samples.
+    stats: charts, zero-area UV triangles, seam discontinuity before and after; warnings: density clamps.
+    """
+
+    layout: charts.Layout
+    image: np.ndarray
+    flags: np.ndarray
+    texels: np.ndarray
+    raw: np.ndarray
+    se: np.ndarray
+    samples: np.ndarray
+    stats: dict
+    warnings: list[str] = field(default_factory=list)
+    rays: int = 0
+    seconds: float = 0.0
+    cached: bool = False
+
+    #: Per object counts summed in the stage's report totals.
+    COUNTS = ("texels", "invalid_found", "invalid_filled", "invalid_unresolved", "padding_texels")
+
+    def report_fields(self) -> dict:
+        """This stage's own per-object report fields: texels, charts, density, inside-geometry texels found,
+        filled from their chart and unresolved (their chart had none valid), seams before and after."""
+        flags = self.flags
+        invalid = np.count_nonzero(flags & INVALID)
+        unresolved = np.count_nonzero(flags & UNRESOLVED)
+        return {"texels": self.receivers, "width": int(flags.shape[1]), "height": int(flags.shape[0]),
+                "charts": self.stats["charts"], "texels_per_unit": self.stats["density"],
+                "samples": float(self.samples.mean()) if self.samples.size else 0.0,
+                "mean_ao": float(self.ao.mean()) if self.receivers else 1.0,
+                "invalid_found": int(invalid), "invalid_filled": int(invalid - unresolved),
+                "invalid_unresolved": int(unresolved),
+                "padding_texels": int(np.count_nonzero(flags & PADDING)),
+                "zero_area_uv_faces": self.stats["zero_area_uv_faces"],
+                "seams_before": self.stats["seams_before"], "seams_after": self.stats["seams_after"]}
+
+    @property
+    def receivers(self) -> int:
+        return len(self.texels)
+
+    @property
+    def ao(self) -> np.ndarray:
+        """Final AO of the covered texels."""
+        return self.image.ravel()[self.texels]
+
+
+def tasks(level: Level, settings_for: Callable[[SceneObject], Settings]) -> list[Task]:
+    """The level's lightmap tasks (`bake.tasks.group`)."""
+    return tasks_mod.group(level, settings_for, NAME, CODE_VERSION)
+
+
+def _rays_for(fp: raster.Footprint, pt: raster.Patches, net: np.ndarray, key: np.uint64) -> estimator.RaysFor:
+    """Rays of texels (indices into fp.texels) for given replicates: per ray a footprint point (just off the
+    surface), the interpolated normal there and a cosine direction about it."""
+
+    def rays_for(chunk: np.ndarray, replicate_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        shifts = sampling.receiver_shifts(key, fp.texels[chunk], replicate_ids, 4)
+        u = net[None, None, :, 2:4] + shifts[:, :, None, 2:4]
+        u -= np.floor(u)
+        per = len(replicate_ids) * len(net)
+        origins, normals = raster.sample(fp, pt, np.repeat(chunk, per), u.reshape(-1, 2))
+        return origins, sampling.hemisphere_directions(normals.reshape(len(chunk), per, 3), net, shifts)
+
+    return rays_for
+
+
+def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = None,
+         scene: rays.RayScene | None = None) -> Result:
+    """Chart, rasterize, bake, fill, dilate and de-seam one object's lightmap rectangle."""
+    start = time.perf_counter()
+    obj, s = task.objects[0], task.settings
+    try:
+        lay, warnings = charts.layout(obj, s.texels_per_unit, s.max_resolution, s.padding)
+    except ValueError as e:
+        raise BakeError(str(e)) from None
+    fp = raster.rasterize(lay)
+    scene = scene or tasks_mod.occluder_scene(task.occluders)
+    pt = raster.patches(fp, obj, lay, scene.centre)
+    key = sampling.object_key(s.seed, task.name)
+    n, m = len(fp.texels), s.net_size
+    invalid = np.zeros(n, bool)
+    probe_rays = 0
+    if n and s.distance > 0 and s.inside_threshold is not None:
+        probe = _rays_for(fp, pt, sampling.sobol_net(estimator.INSIDE_RAYS, s.seed + 1, 4),
+                          key ^ estimator.INSIDE_SALT)
+        invalid = estimator.back_fraction(scene, probe, np.arange(n), jobs, progress) > s.inside_threshold
+        probe_rays = n * estimator.INSIDE_RAYS
+    if s.distance > 0:
+        acc = estimator.run_passes(scene, n, _rays_for(fp, pt, sampling.sobol_net(m, s.seed, 4), key),
+                                   np.flatnonzero(~invalid), s, jobs, progress)
+        raw, se, samples = acc.finish(m)
+        cast = acc.rays
+    else:  # D = 0: nothing can occlude
+        raw, se, samples, cast = np.ones(n), np.zeros(n), np.zeros(n, np.int64), 0
+    values, unresolved = fill.fill_invalid(np.stack([raw, se], 1), ~invalid, fp.texels, fp.chart, lay.width)
+    h, w = lay.height, lay.width
+    flags = np.zeros(h * w, np.uint8)
+    flags[fp.texels] = COVERED | np.where(invalid, INVALID, 0) | np.where(unresolved, UNRESOLVED, 0)
+    image = np.zeros(h * w)
+    image[fp.texels] = values[:, 0]
+    covered = (flags > 0).reshape(h, w)
+    image, known = fill.dilate(image.reshape(h, w), covered, s.padding)
+    flags.reshape(h, w)[known & ~covered] = PADDING
+    seam = seams.find(obj, lay)
+    before = seams.discontinuity(seam, image)
+    image = np.clip(seams.reduce(seam, image, covered), 0.0, 1.0)
+    stats = {"charts": int(len(np.unique(lay.chart[lay.chart >= 0]))), "zero_area_uv_faces": fp.zero_area_faces,
+             "density": lay.density, "seams_before": before, "seams_after": seams.discontinuity(seam, image)}
+    return Result(lay, image.astype(np.float32), flags.reshape(h, w), fp.texels, raw.astype(np.float32),
+                  values[:, 1].astype(np.float32), samples.astype(np.int32), stats, warnings,
+                  cast + probe_rays, time.perf_counter() - start)
+
+
+def estimate_rays(task: Task) -> int:
+    """Rays the first pass of `task` will cast, from its area at its density (for progress bars)."""
+    s = task.settings
+    texels = charts.surface_area(task.objects[0]) * s.texels_per_unit ** 2
+    probe = estimator.INSIDE_RAYS if s.inside_threshold is not None else 0
+    return int(min(texels, s.max_resolution ** 2) * (sampling.REPLICATES * s.net_size + probe))
+
+
+def bake_tasks(tasks: list[Task], jobs: int = 1, progress: Callable[[int], None] | None = None) -> list[Result]:
+    """Bake several tasks, results in input order (`bake.tasks.bake_all`)."""
+    return tasks_mod.bake_all(tasks, bake, estimate_rays, jobs, progress)
+
+
+def result_bytes(result: Result) -> bytes:
+    """A result as cache bytes: a sequence of .npy arrays (stats and warnings as JSON text). No timings."""
+    lay = result.layout
+    meta = json.dumps({"stats": result.stats, "warnings": result.warnings, "width": lay.width,
+                       "height": lay.height, "density": lay.density}, sort_keys=True)
+    buf = io.BytesIO()
+    for arr in (np.array(meta), lay.vmap, lay.faces, lay.uv, lay.chart, result.image, result.flags,
+                result.texels, result.raw, result.se, result.samples):
+        np.save(buf, arr, allow_pickle=False)
+    return buf.getvalue()
+
+
+def load_result(task: Task, data: bytes) -> Result:
+    """A cached result of `task` (0 rays and 0 s this run), from `result_bytes` output."""
+    buf = io.BytesIO(data)
+    try:
+        meta = json.loads(str(np.load(buf, allow_pickle=False)))
+        vmap, faces, uv, chart, image, flags, texels, raw, se, samples = (np.load(buf, allow_pickle=False)
+                                                                           for _ in range(10))
+    except ValueError:
+        raise BakeError(f"{task.name}: cached lightmap is unreadable; delete OUT/cache and re-bake") from None
+    if len(faces) != len(task.objects[0].faces) or vmap.max(initial=0) >= len(task.objects[0].vertices):
+        raise BakeError(f"{task.name}: cached lightmap does not match the object; delete OUT/cache and re-bake")
+    lay = charts.Layout(vmap, faces, uv, chart, meta["width"], meta["height"], meta["density"])
+    return Result(lay, image, flags, texels, raw, se, samples, meta["stats"], meta["warnings"], cached=True)
+
