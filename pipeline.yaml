@@ -26,3 +26,20 @@ stages:
     inside_threshold: 0.5  # back-face fraction of 16 probe rays above which a vertex is buried inside
                            # geometry: it is moved along its largest face until free, or filled from
                            # its neighbours; null turns the test off
+
+  # Lightmap AO for structural meshes: xatlas charts, conservative texels, footprint sampling, shared pages
+  # (OUT/lightmaps/page_<k>.exr, half Y; level.glb gets TEXCOORD_1 and an occlusionTexture PNG).
+  lightmap_ao:
+    receivers: [structural]
+    texels_per_unit: 4.0  # texels per world unit (metres): 25 cm texels
+    max_resolution: 1024  # largest side of one object's rectangle; bigger objects get a lower density (warned)
+    page_size: 1024       # side of the shared pages
+    padding: 2            # texels around each chart, dilated for bilinear filtering and mips
+    samples: 256
+    distance: 4.0
+    falloff: 1.0
+    target_error: null
+    max_samples: 1024
+    seed: 0
+    inside_threshold: 0.5  # texels whose probe rays hit closed back faces more often are inside geometry and
+                           # filled from their chart; rays starting inside are left out of the others

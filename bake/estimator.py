@@ -68,13 +68,28 @@ class RaySettings:
         return 1 << max(0, math.ceil(math.log2(max(1, math.ceil(self.samples / sampling.REPLICATES)))))
 
 
-def weights(scene: rays.RayScene, origins: np.ndarray, dirs: np.ndarray, settings: RaySettings) -> np.ndarray:
-    """Occlusion weight w(t) in [0, 1] per ray: OCCLUDED queries (bool) when binary, distances otherwise."""
+def _falloff(t: np.ndarray, settings: RaySettings) -> np.ndarray:
+    """w(t) of first-hit distances t, capped where nothing was hit (`rays.first_hit`)."""
     d, p = settings.distance, settings.falloff
     if p == 0 or math.isinf(d):
-        return rays.occluded(scene, origins, dirs, d)
-    t = rays.first_hit(scene, origins, dirs, d).astype(np.float64)
+        return t < min(d, float(rays.MISS))
+    t = t.astype(np.float64)
     return np.where(t < d, np.power(np.clip(1.0 - t / d, 0.0, 1.0), p), 0.0)
+
+
+def weights(scene: rays.RayScene, origins: np.ndarray, dirs: np.ndarray, settings: RaySettings) -> np.ndarray:
+    """Occlusion weight w(t) in [0, 1] per ray: OCCLUDED queries (bool) when binary, distances otherwise."""
+    if settings.falloff == 0 or math.isinf(settings.distance):
+        return rays.occluded(scene, origins, dirs, settings.distance)
+    return _falloff(rays.first_hit(scene, origins, dirs, settings.distance), settings)
+
+
+def weights_outside(scene: rays.RayScene, origins: np.ndarray, dirs: np.ndarray,
+                    settings: RaySettings) -> tuple[np.ndarray, np.ndarray]:
+    """(w(t) per ray, whether the ray's origin is outside geometry): a ray whose first hit is a closed back
+    face started inside (`rays.hits`), and says nothing about the AO of the surface outside."""
+    t, back = rays.hits(scene, origins, dirs, settings.distance)
+    return _falloff(t, settings), ~back
 
 
 def standard_error(s1: np.ndarray, s2: np.ndarray, r: np.ndarray) -> np.ndarray:
@@ -103,47 +118,67 @@ def back_fraction(scene: rays.RayScene, probe_rays: RaysFor, idx: np.ndarray, jo
 
 @dataclass
 class Passes:
-    """Accumulated replicate means per receiver: sums, sums of squares, replicate counts, rays cast."""
+    """Accumulated replicate means per receiver: sums, sums of squares and counts of the replicates that
+    count, passes run (replicate ids follow them), rays cast."""
 
     s1: np.ndarray
     s2: np.ndarray
     reps: np.ndarray
+    passes: np.ndarray
     rays: int = 0
 
     def finish(self, m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(AO in [0, 1], standard error, samples) per receiver; one without passes reads AO 0, SE 0."""
-        done = np.maximum(self.reps, 2)
-        ao = np.where(self.reps > 0, np.clip(1.0 - self.s1 / done, 0.0, 1.0), 0.0)
-        return ao, standard_error(self.s1, self.s2, done), self.reps * m
+        """(AO in [0, 1], standard error, samples) per receiver. One without passes reads AO 0, SE 0; one
+        with a single replicate that counts has no spread to measure: SE 1."""
+        r = np.maximum(self.reps, 1)
+        ao = np.where(self.reps > 0, np.clip(1.0 - self.s1 / r, 0.0, 1.0), 0.0)
+        se = np.where(self.reps >= 2, standard_error(self.s1, self.s2, np.maximum(self.reps, 2)),
+                      np.where(self.reps == 1, 1.0, 0.0))
+        return ao, se, self.reps * m
 
 
 def run_passes(scene: rays.RayScene, n: int, rays_for: RaysFor, active: np.ndarray, settings: RaySettings,
-               jobs: int = 1, progress: Callable[[int], None] | None = None) -> Passes:
+               jobs: int = 1, progress: Callable[[int], None] | None = None, outside_only: bool = False) -> Passes:
     """RQMC passes over receivers `active` of n: one pass, or adaptive passes while their standard error is
     above `target_error` and another pass fits `max_samples`. Blocks of receivers run on `jobs` threads;
-    a receiver's rays depend only on its identity, so results do not depend on the blocking."""
+    a receiver's rays depend only on its identity, so results do not depend on the blocking.
+
+    outside_only: rays starting inside geometry (`weights_outside`) are left out, each replicate's mean
+    taken over the rest (a ratio estimator), and a replicate with none left does not count. For receivers
+    whose own points straddle geometry: a lightmap texel half under a wall reads the AO of its other half.
+    """
     m = settings.net_size
     per_pass = sampling.REPLICATES * m
-    acc = Passes(np.zeros(n), np.zeros(n), np.zeros(n, np.int64))
+    acc = Passes(np.zeros(n), np.zeros(n), np.zeros(n, np.int64), np.zeros(n, np.int64))
     while len(active):
-        first = acc.reps[active[0]]
+        first = acc.passes[active[0]] * sampling.REPLICATES
         replicate_ids = np.arange(first, first + sampling.REPLICATES)
 
         def run(chunk: np.ndarray) -> np.ndarray:
             org, dirs = rays_for(chunk, replicate_ids)
-            w = weights(scene, org, dirs, settings)
+            if outside_only:
+                w, ok = weights_outside(scene, org, dirs, settings)
+            else:
+                w, ok = weights(scene, org, dirs, settings), None
             if progress:
                 progress(len(w))
-            return w.reshape(len(chunk), sampling.REPLICATES, m).mean(axis=2)
+            w = w.reshape(len(chunk), sampling.REPLICATES, m)
+            if ok is None:
+                return np.stack([w.mean(axis=2), np.ones(w.shape[:2])], axis=2)
+            ok = ok.reshape(w.shape)
+            count = ok.sum(axis=2)
+            return np.stack([np.where(ok, w, 0).sum(axis=2) / np.maximum(count, 1), count > 0], axis=2)
 
-        means = np.concatenate(rays.parallel_map(run, _blocks(active, per_pass), jobs))
-        acc.s1[active] += means.sum(axis=1)
-        acc.s2[active] += np.square(means).sum(axis=1)
-        acc.reps[active] += sampling.REPLICATES
+        out = np.concatenate(rays.parallel_map(run, _blocks(active, per_pass), jobs))
+        means, good = out[..., 0], out[..., 1]
+        acc.s1[active] += (means * good).sum(axis=1)
+        acc.s2[active] += (np.square(means) * good).sum(axis=1)
+        acc.reps[active] += good.sum(axis=1).astype(np.int64)
+        acc.passes[active] += 1
         acc.rays += len(active) * per_pass
         if settings.target_error is None:
             break
         r = acc.reps[active]
-        se = standard_error(acc.s1[active], acc.s2[active], r)
-        active = active[(se > settings.target_error) & (r * m + per_pass <= settings.max_samples)]
+        se = np.where(r >= 2, standard_error(acc.s1[active], acc.s2[active], np.maximum(r, 2)), np.inf)
+        active = active[(se > settings.target_error) & ((acc.passes[active] + 1) * per_pass <= settings.max_samples)]
     return acc

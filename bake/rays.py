@@ -33,12 +33,15 @@ class RayScene:
 
     front: (triangles, 3) float32, each triangle's front direction (the sum of its vertex normals, so a
     mesh whose winding disagrees with its normals is still judged by its normals); primID indexes it.
+    closed: (triangles,) whether each of the triangle's edges is shared with another triangle (by position):
+    only a closed surface has an inside, so only its back faces say a point is inside geometry.
     """
 
     embree: rtcs.EmbreeScene
     centre: np.ndarray
     triangles: int
     front: np.ndarray
+    closed: np.ndarray
 
     def to_local(self, points: np.ndarray) -> np.ndarray:
         """World points (n, 3) float64 -> this scene's float32 frame."""
@@ -55,9 +58,20 @@ def build_scene(parts: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> R
     verts = np.concatenate([v for v, _, _ in parts]) - centre
     faces = np.concatenate([f + o for (_, f, _), o in zip(parts, offsets)])
     front = np.concatenate([n[f].sum(axis=1) for _, f, n in parts]).astype(np.float32)
+    closed = np.concatenate([closed_triangles(v, f) for v, f, _ in parts])
     scene = rtcs.EmbreeScene()
     TriangleMesh(scene, verts.astype(np.float32), faces.astype(np.int32))
-    return RayScene(scene, centre, len(faces), front)
+    return RayScene(scene, centre, len(faces), front, closed)
+
+
+def closed_triangles(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Per face (m, 3): whether all three of its edges, as pairs of positions, belong to two or more faces.
+    A box is closed even with split normals; a lone quad (a table top, an awning) is open."""
+    _, pos = np.unique(vertices, axis=0, return_inverse=True)
+    ends = pos.ravel()[faces][:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    ends.sort(axis=1)
+    _, edge, uses = np.unique(ends, axis=0, return_inverse=True, return_counts=True)
+    return (uses[edge.ravel()] >= 2).reshape(-1, 3).all(axis=1)
 
 
 def offset_origins(points: np.ndarray, normals: np.ndarray) -> np.ndarray:
@@ -95,17 +109,26 @@ def occluded(scene: RayScene, origins: np.ndarray, dirs: np.ndarray, limit: floa
     return scene.embree.run(origins, dirs, dists=tfar, query="OCCLUDED") != -1
 
 
-def back_hits(scene: RayScene, origins: np.ndarray, dirs: np.ndarray, limit: float) -> np.ndarray:
-    """Whether each ray's first hit within `limit` is a triangle's back (dir . front > 0), bool (n,).
+def hits(scene: RayScene, origins: np.ndarray, dirs: np.ndarray, limit: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per ray: the distance to its first hit, capped at `limit` (as `first_hit`), and whether that hit is
+    the back (dir . front > 0) of a closed triangle (one Embree INTERSECT query).
 
-    The test for a receiver buried inside geometry (lightmapper.h, Unity's backFaceTolerance).
+    A ray from outside a closed surface reaches its front first, so a closed back face seen first says the
+    origin is inside geometry (lightmapper.h, Unity's backFaceTolerance). The back of an open surface is
+    seen from outside (under a one-sided table top), so it is no evidence of inside.
     """
-    tfar = np.full(len(origins), min(float(limit), float(MISS)), np.float32)
-    prim = scene.embree.run(origins, dirs, dists=tfar, query="INTERSECT")
+    cap = np.float32(min(float(limit), float(MISS)))
+    out = scene.embree.run(origins, dirs, dists=np.full(len(origins), cap, np.float32), query="INTERSECT", output=1)
+    prim = out["primID"]
     hit = prim >= 0
-    out = np.zeros(len(prim), bool)
-    out[hit] = np.einsum("ij,ij->i", dirs[hit], scene.front[prim[hit]]) > 0
-    return out
+    back = np.zeros(len(prim), bool)
+    back[hit] = (np.einsum("ij,ij->i", dirs[hit], scene.front[prim[hit]]) > 0) & scene.closed[prim[hit]]
+    return np.where(hit, np.minimum(out["tfar"], cap), cap), back
+
+
+def back_hits(scene: RayScene, origins: np.ndarray, dirs: np.ndarray, limit: float) -> np.ndarray:
+    """Whether each ray's first hit within `limit` is the back of a closed triangle, bool (n,) (`hits`)."""
+    return hits(scene, origins, dirs, limit)[1]
 
 
 def parallel_map(fn: Callable[[T], R], items: Iterable[T], jobs: int) -> list[R]:

@@ -116,3 +116,97 @@ def assert_within_error(ao, se, samples, lo, hi, what: str):
     assert beyond4 <= allowed4, f"{what}: {beyond4} receivers beyond 4 SE, more than {allowed4}"
     assert z_lo >= -z_max and z_hi <= z_max, f"{what}: biased, pooled z in [{z_hi:.2f}, {z_lo:.2f}]"
     return rmse
+
+
+@dataclass
+class Lightmapped:
+    """One lightmapped object as written: its page (read from the EXR), where its rectangle sits, its
+    triangles from level.glb (world corners (m, 3, 3), page texel UVs (m, 3, 2)), and from the cache its
+    covered texels (page x, y), their SE and samples, and the rectangle's flags."""
+
+    page: np.ndarray
+    header: dict
+    rect: tuple[int, int, int, int]
+    corners: np.ndarray
+    uv: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    value: np.ndarray
+    se: np.ndarray
+    samples: np.ndarray
+    flags: np.ndarray
+    result: object
+
+
+def read_lightmapped(out: Path, plan, name: str) -> Lightmapped:
+    """Read object `name`'s lightmap back from a baked directory: EXR page, glTF triangles, cached result."""
+    import json
+
+    from bake.images import read_exr
+    from bake.lightmaps import stage as lightmap_ao
+
+    sp = next(s for s in plan.stages if s.name == lightmap_ao.NAME)
+    task = next(t for t in sp.tasks if t.name == name)
+    res = lightmap_ao.load_result(task, pipeline.cache_path(out, lightmap_ao.NAME, task.key).read_bytes())
+    for exr in sorted((out / "lightmaps").glob("page_*.exr")):
+        channels, header = read_exr(exr)
+        rects = json.loads(header["bake_rectangles"])
+        if name in rects:
+            break
+    else:
+        raise AssertionError(f"{name} is on no page")
+    page = channels["Y"].astype(np.float64)
+    x0, y0, w, h = rects[name]
+    doc = gltf.read(out / "level.glb")
+    node = next(n for n in doc.json["nodes"] if n.get("name") == name)
+    corners, uvs = [], []
+    for prim in doc.json["meshes"][node["mesh"]]["primitives"]:
+        pos = gltf.accessor(doc, prim["attributes"]["POSITION"]).astype(np.float64)
+        uv = gltf.accessor(doc, prim["attributes"]["TEXCOORD_1"]).astype(np.float64) * page.shape[::-1]
+        idx = gltf.accessor(doc, prim["indices"]).astype(np.int64).reshape(-1, 3)
+        corners.append(pos[idx])
+        uvs.append(uv[idx])
+    ty, tx = np.divmod(res.texels, w)
+    return Lightmapped(page, header, (x0, y0, w, h), np.concatenate(corners), np.concatenate(uvs), tx + x0,
+                       ty + y0, page[ty + y0, tx + x0], res.se.astype(np.float64), res.samples, res.flags, res)
+
+
+def bake_lightmaps(tmp: Path, objects: list[dict], jobs: int = 1, **settings):
+    """Write `objects` as a level, bake lightmap_ao (vertex_ao off) with `settings`; (plan, report)."""
+    tmp.mkdir(parents=True, exist_ok=True)
+    level_path = write_level(tmp / "level.glb", objects)
+    cfg = config.Config(stages={"vertex_ao": {"receivers": []}, "lightmap_ao": settings})
+    level = load_level(level_path, cfg.tags)
+    plan = pipeline.make_plan(level, cfg, tmp / "out")
+    return plan, pipeline.run(plan, jobs)
+
+
+def footprint_means(lm: Lightmapped, fn, k: int = 24) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mean, min and max of fn(world points (n, 3)) over each covered texel's footprint, found independently
+    of the baker's clipping: a k x k grid of points in the texel square, kept where they fall inside one of
+    the object's UV triangles (barycentric test), mapped to the world by the barycentrics. Texels no grid
+    point reaches (a sliver of coverage) get NaN."""
+    g = (np.arange(k) + 0.5) / k
+    gx, gy = np.meshgrid(g, g, indexing="ij")
+    pts = np.stack([lm.x[:, None] + gx.ravel(), lm.y[:, None] + gy.ravel()], axis=2).reshape(-1, 2)
+    world = np.full((len(pts), 3), np.nan)
+    for uv, corners in zip(lm.uv, lm.corners):
+        lo, hi = uv.min(axis=0), uv.max(axis=0)
+        texels = np.flatnonzero((lm.x + 1 >= lo[0]) & (lm.x <= hi[0]) & (lm.y + 1 >= lo[1]) & (lm.y <= hi[1]))
+        near = (texels[:, None] * k * k + np.arange(k * k)).ravel()
+        if not len(near):
+            continue
+        m = np.array([uv[1] - uv[0], uv[2] - uv[0]]).T
+        if abs(np.linalg.det(m)) < 1e-12:
+            continue
+        b = np.linalg.solve(m, (pts[near] - uv[0]).T).T
+        inside = (b >= 0).all(axis=1) & (b.sum(axis=1) <= 1)
+        sel = near[inside]
+        bary = np.concatenate([1 - b[inside].sum(axis=1, keepdims=True), b[inside]], axis=1)
+        world[sel] = bary @ corners
+    ok = ~np.isnan(world[:, 0])
+    vals = np.full(len(pts), np.nan)
+    vals[ok] = fn(world[ok])
+    per = vals.reshape(len(lm.x), k * k)
+    with np.errstate(invalid="ignore"):
+        return np.nanmean(per, axis=1), np.nanmin(per, axis=1), np.nanmax(per, axis=1)

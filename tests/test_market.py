@@ -36,8 +36,13 @@ def test_market_content():
 
 def test_market_bakes_and_validates(tmp_path):
     cfg = config.load(MARKET.parents[1] / "pipeline.yaml", set(pipeline.STAGES))
-    cfg = config.with_overrides(cfg, ["vertex_ao.samples=16"], set(pipeline.STAGES))
+    cfg = config.with_overrides(cfg, ["vertex_ao.samples=16", "lightmap_ao.samples=16"], set(pipeline.STAGES))
     report = pipeline.bake_level(MARKET / "market.glb", cfg, tmp_path, jobs=2)
     totals = report["stages"]["vertex_ao"]["totals"]
     assert totals["objects"] > 30 and totals["rays"] > 0
+    lightmaps = report["stages"]["lightmap_ao"]
+    assert lightmaps["totals"]["objects"] == sum("structural" in o.tags for o in load_level(MARKET / "market.glb").objects)
+    assert lightmaps["pages"] and all((tmp_path / p["file"]).is_file() for p in lightmaps["pages"])
+    t = lightmaps["totals"]
+    assert t["invalid_filled"] + t["invalid_unresolved"] == t["invalid_found"] > 0
     assert validate(tmp_path / "level.glb")["issues"]["numErrors"] == 0

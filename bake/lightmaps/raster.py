@@ -31,7 +31,7 @@ class Footprint:
     chart: (T,) the chart covering most of each texel; first: (T + 1,) each texel's sub-triangles are
     first[t]:first[t + 1]. Per sub-triangle: face (S,), corners (S, 3, 2) UV, cdf (S,) the cumulative share
     of its texel's area up to and including it, and search = its texel's index + cdf (ascending, for
-`sample`). zero_area_faces: UV triangles with no area (left out).
+`sample`). zero_area_faces: faces with no UV area, or none given by xatlas (left out).
     """
 
     texels: np.ndarray
@@ -66,11 +66,14 @@ def clip_polygons(poly: np.ndarray, count: np.ndarray, a: np.ndarray, b: np.ndar
     hit = cur_p + t[..., None] * (next_p - cur_p)
     cand = np.stack([cur_p, hit], axis=2).reshape(n, 2 * k, 2)
     mask = np.stack([keep, crosses], axis=2).reshape(n, 2 * k)
-    order = np.argsort(~mask, axis=1, kind="stable")[:, :k + 1]
-    out = np.take_along_axis(cand, order[..., None], axis=1)
+    # Compact the kept candidates to the front of each row (a convex polygon gains at most one vertex).
+    slot = np.cumsum(mask, axis=1) - 1
     new_count = np.minimum(mask.sum(axis=1), k + 1)
-    last = np.take_along_axis(out, np.maximum(new_count - 1, 0)[:, None, None], axis=1)
-    out = np.where((np.arange(k + 1)[None, :] < new_count[:, None])[..., None], out, last)
+    rows, cols = np.nonzero(mask & (slot <= k))
+    out = np.zeros((n, k + 1, 2))
+    out[rows, slot[rows, cols]] = cand[rows, cols]
+    last = out[np.arange(n), np.maximum(new_count - 1, 0)]
+    out = np.where((np.arange(k + 1)[None, :] < new_count[:, None])[..., None], out, last[:, None])
     return out, new_count
 
 
@@ -94,9 +97,19 @@ def _fragments(tri: np.ndarray, face_ids: np.ndarray, width: int, height: int):
         x, y = lo[f, 0] + local % nx[f], lo[f, 1] + local // nx[f]
         square = np.stack([np.stack([x, y], 1), np.stack([x + 1, y], 1), np.stack([x + 1, y + 1], 1),
                            np.stack([x, y + 1], 1)], axis=1).astype(np.float64)
-        poly, count = square, np.full(len(f), 4)
+        # Texels wholly inside their triangle (most of a big one) are their own square: only the others,
+        # along the edges, are clipped.
+        inside = np.ones(len(f), bool)
         for e in range(3):
-            poly, count = clip_polygons(poly, count, tri[f, e], tri[f, (e + 1) % 3])
+            inside &= (_cross(tri[f, e][:, None], tri[f, (e + 1) % 3][:, None], square) >= 0).all(axis=1)
+        poly = np.repeat(square[:, -1:], 7, axis=1)
+        poly[:, :4] = square
+        count = np.full(len(f), 4)
+        edge = np.flatnonzero(~inside)
+        clipped, n_clipped = square[edge], count[edge]
+        for e in range(3):
+            clipped, n_clipped = clip_polygons(clipped, n_clipped, tri[f[edge], e], tri[f[edge], (e + 1) % 3])
+        poly[edge], count[edge] = clipped, n_clipped
         yield y * width + x, face_ids[f], poly, count
 
 
@@ -141,7 +154,7 @@ def rasterize(lay: Layout) -> Footprint:
     best = np.lexsort((-pair_area, pairs[:, 0]))
     best = best[np.r_[True, pairs[best[1:], 0] != pairs[best[:-1], 0]]] if len(best) else best
     return Footprint(texels, np.minimum(total, 1.0), pairs[best, 1], first, face, corners, cdf, owner + cdf,
-                     int(np.count_nonzero(~usable & (lay.chart >= 0))))
+                     int(np.count_nonzero(~usable)))
 
 
 @dataclass
@@ -165,9 +178,12 @@ def patches(fp: Footprint, obj: SceneObject, lay: Layout, centre: np.ndarray) ->
     """`fp`'s sub-triangles on `obj`'s surface, relative to `centre` (world, float64) as float32."""
     src = lay.vmap[lay.faces[fp.face]]
     tri = lay.uv[lay.faces[fp.face]]
-    basis = np.stack([tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]], axis=2)  # columns: UV edges 1 and 2
-    # Barycentrics of each sub-triangle corner in its face (rasterize left out faces without UV area).
-    b12 = np.linalg.solve(basis[:, None], (fp.corners - tri[:, None, 0])[..., None])[..., 0]
+    e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
+    det = (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])[:, None]  # nonzero: rasterize left out faces without area
+    d = fp.corners - tri[:, None, 0]
+    # Barycentrics (b1, b2) of each sub-triangle corner in its face, by Cramer's rule.
+    b12 = np.stack([(d[..., 0] * e2[:, None, 1] - d[..., 1] * e2[:, None, 0]) / det,
+                    (e1[:, None, 0] * d[..., 1] - e1[:, None, 1] * d[..., 0]) / det], axis=2)
     bary = np.clip(np.concatenate([1.0 - b12.sum(axis=2, keepdims=True), b12], axis=2), 0.0, 1.0)
     bary /= bary.sum(axis=2, keepdims=True)
     world = np.einsum("sci,sij->scj", bary, obj.vertices[src]) - centre

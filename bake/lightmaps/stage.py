@@ -41,8 +41,10 @@ MAX_PAGE = 16384
 class Settings(estimator.RaySettings):
     """lightmap_ao parameters (pipeline.yaml `stages.lightmap_ao`, or `extras.bake.lightmap_ao` per object).
 
-    `inside_threshold`: a texel whose 16 probe rays (from points of its footprint, unbounded) hit back
-    faces more often than this is inside geometry; it is filled from its chart's valid texels.
+    `inside_threshold`: a texel whose 16 probe rays (from points of its footprint, unbounded) hit closed
+    back faces more often than this is inside geometry; it is filled from its chart's valid texels. In the
+    others, AO rays that start inside geometry (a closed back face first) are left out, so a texel partly
+    under a wall reads the AO of its free part, not a dark line (None: no inside handling at all).
     """
 
     #: Tags whose objects get lightmaps.
@@ -164,8 +166,10 @@ def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = Non
         probe_rays = n * estimator.INSIDE_RAYS
     if s.distance > 0:
         acc = estimator.run_passes(scene, n, _rays_for(fp, pt, sampling.sobol_net(m, s.seed, 4), key),
-                                   np.flatnonzero(~invalid), s, jobs, progress)
+                                   np.flatnonzero(~invalid), s, jobs, progress, s.inside_threshold is not None)
         raw, se, samples = acc.finish(m)
+        # A texel with under two replicates outside geometry has no error estimate: it is inside, too.
+        invalid |= acc.reps < 2
         cast = acc.rays
     else:  # D = 0: nothing can occlude
         raw, se, samples, cast = np.ones(n), np.zeros(n), np.zeros(n, np.int64), 0

@@ -1,0 +1,323 @@
+"""lightmap_ao against exact form factors, texel by texel, through the real pipeline (xatlas, Embree, EXR, glTF)."""
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import trimesh
+
+from bake import analytic, images, pipeline
+from bake.gltf_validator import validate
+from bake.lightmaps import stage as lightmap_ao
+from conftest import assert_within_error, bake_lightmaps, footprint_means, grid, quad, read_lightmapped
+
+#: Half-float rounding of an EXR value in [0, 1]: at most half a unit in the last place at 1, 2^-11 / 2.
+HALF = 2.0 ** -12
+#: Share of a texel's value range the k x k grid mean of its footprint may miss at k = 24: the grid cells the
+#: footprint's edge cuts are at most 4k of k^2, each off by less than the texel's range (4/24 < 0.2).
+GRID = 0.2
+
+NO_LIGHTMAP = {"lightmap_ao": {"receivers": []}}
+
+
+def _sphere(centre, r=1.0, subdivisions=4):
+    s = trimesh.creation.icosphere(subdivisions, radius=r)
+    return {"name": "sphere", "vertices": s.vertices + centre, "faces": s.faces, "tags": ["structural"],
+            "settings": NO_LIGHTMAP}
+
+
+def _inscribed_radius(obj) -> float:
+    v = obj["vertices"] - obj["vertices"].mean(axis=0)
+    a, b, c = (v[obj["faces"][:, k]] for k in range(3))
+    n = np.cross(b - a, c - a)
+    return float(np.min(np.abs(np.einsum("ij,ij->i", n, a)) / np.linalg.norm(n, axis=1)))
+
+
+def _check_against(lm, exact_lo, exact_hi, what):
+    """Every valid texel's value within its error of the footprint mean of the exact AO, whose interval
+    widens by the grid quadrature's share of the texel's range and the half-float rounding."""
+    mean_lo, min_lo, max_lo = footprint_means(lm, exact_lo)
+    mean_hi, min_hi, max_hi = footprint_means(lm, exact_hi)
+    valid = ~np.isnan(mean_lo) & ~(lm.flags.ravel()[lm.result.texels] & lightmap_ao.INVALID).astype(bool)
+    slack = GRID * np.maximum(max_lo - min_lo, max_hi - min_hi) + HALF
+    lo, hi = mean_lo[valid] - slack[valid], mean_hi[valid] + slack[valid]
+    rmse = assert_within_error(lm.value[valid], lm.se[valid], lm.samples[valid], lo, hi, what)
+    assert valid.sum() > 0.9 * len(valid)
+    return rmse
+
+
+@pytest.mark.parametrize("height,offset", [(2.0, 0.0), (0.5, 0.0), (2.0, 1e5)],
+                         ids=["above_horizon", "horizon_crossing", "far_from_origin"])
+def test_sphere_over_plane(tmp_path, height, offset):
+    """Ground texels under a unit sphere at `height` (the foundation's scene, as a lightmap): each texel is
+    the mean AO over its footprint. Tessellation bounds as in tests/test_vertex_ao.py: 1 - F(r) <= AO <=
+    1 - F(r_in). Also 1e5 units from the origin, where float32 keeps 8 mm."""
+    shift = np.array([offset, 0.0, 0.0])
+    centre = np.array([0.0, 0.0, height]) + shift
+    sphere = _sphere(centre)
+    r_in = _inscribed_radius(sphere)
+    v, f, n = grid(12, -5.0, 5.0, -5.0, 5.0)
+    plan, rep = bake_lightmaps(tmp_path, [{"name": "ground", "vertices": v + shift, "faces": f, "normals": n,
+                                           "tags": ["structural"]}, sphere], samples=256, texels_per_unit=3)
+    lm = read_lightmapped(tmp_path / "out", plan, "ground")
+
+    def ao(radius):
+        def fn(p):
+            to_c = centre - p
+            d = np.linalg.norm(to_c, axis=1)
+            outside = d > radius
+            out = np.zeros(len(p))
+            out[outside] = 1.0 - analytic.sphere(d[outside], radius, np.arccos(to_c[outside, 2] / d[outside]))
+            return out
+        return fn
+
+    # Texels under the sunk sphere lie inside it: the inside test marks them; the rest are checked.
+    rmse = _check_against(lm, ao(1.0), ao(r_in), f"lightmap sphere h={height}")
+    row = rep["stages"]["lightmap_ao"]["objects"][0]
+    print(f"RMSE {rmse:.5f}, mean SE {row['mean_se']:.5f}, texels {row['texels']}")
+    assert row["name"] == "ground" and row["texels"] == len(lm.x)
+    if height < 1:
+        assert row["invalid_found"] > 0 and row["invalid_unresolved"] == 0
+
+
+def test_table_top(tmp_path):
+    """Floor texels under and around a table top [-1, 1] x [-0.5, 0.5] at height 1 (four corner rectangles,
+    Howell B-3); the top itself is lightmapped too, and unoccluded from above."""
+    v, f, n = grid(8, -3.0, 3.0, -3.0, 3.0)
+    top_v, top_f = quad((-1, -0.5, 1), (1, -0.5, 1), (1, 0.5, 1), (-1, 0.5, 1))
+    plan, _ = bake_lightmaps(tmp_path, [
+        {"name": "floor", "vertices": v, "faces": f, "normals": n, "tags": ["structural"]},
+        {"name": "top", "vertices": top_v, "faces": top_f, "tags": ["structural"]}], samples=256, texels_per_unit=6)
+    floor = read_lightmapped(tmp_path / "out", plan, "floor")
+
+    def exact(p):
+        return 1.0 - analytic.parallel_rectangle(p[:, 0], p[:, 1], -1.0, 1.0, -0.5, 0.5, 1.0)
+
+    _check_against(floor, exact, exact, "lightmap table top")
+    top = read_lightmapped(tmp_path / "out", plan, "top")
+    np.testing.assert_array_equal(top.value, 1.0)  # nothing above it: every ray escapes, exactly
+    assert floor.value.min() < 0.66  # the darkening under the top is there: exact 0.639 at the centre
+
+
+def _box(lo, hi, name="box", **kw):
+    b = trimesh.creation.box(bounds=[lo, hi])
+    v = np.asarray(b.vertices)[np.asarray(b.faces)].reshape(-1, 3)
+    return {"name": name, "vertices": v, "faces": np.arange(len(v)).reshape(-1, 3),
+            "normals": np.repeat(np.asarray(b.face_normals), 3, axis=0), "tags": ["structural"], **kw}
+
+
+def test_box_through_plane_marks_and_fills_inside_texels(tmp_path):
+    """A closed box [-1, 1]^2 x [-1, 1] pierces the ground plane z = 0: ground texels inside it see only
+    the box's back faces and are invalid; those wholly outside are valid. Invalid texels are filled from
+    their chart's valid neighbours: none stays black, none reads outside the range of valid values."""
+    v, f, n = grid(6, -4.0, 4.0, -4.0, 4.0)
+    plan, rep = bake_lightmaps(tmp_path, [{"name": "ground", "vertices": v, "faces": f, "normals": n,
+                                           "tags": ["structural"]},
+                                          _box((-1, -1, -1), (1, 1, 1), settings=NO_LIGHTMAP)],
+                               samples=64, texels_per_unit=4, distance=2.0)
+    lm = read_lightmapped(tmp_path / "out", plan, "ground")
+    flags = lm.flags.ravel()[lm.result.texels]
+    invalid = (flags & lightmap_ao.INVALID).astype(bool)
+    mean, _, _ = footprint_means(lm, lambda p: np.abs(p[:, :2]).max(axis=1), k=8)
+    _, nearest, farthest = footprint_means(lm, lambda p: np.abs(p[:, :2]).max(axis=1), k=8)
+    assert invalid[farthest < 0.999].all(), "a texel wholly inside the box is valid"
+    assert not invalid[nearest > 1.001].any(), "a texel wholly outside the box is invalid"
+    valid_values = lm.value[~invalid]
+    assert np.all(lm.value[invalid] >= valid_values.min() - HALF)
+    assert np.all(lm.value[invalid] <= valid_values.max() + HALF)
+    assert np.all(np.isfinite(lm.page)) and lm.value.min() > 0.2
+    row = rep["stages"]["lightmap_ao"]["objects"][0]
+    assert row["invalid_found"] == invalid.sum() == row["invalid_filled"] > 0
+    assert row["invalid_unresolved"] == 0
+    print(f"invalid texels found {row['invalid_found']}, filled {row['invalid_filled']}")
+
+
+def _bilinear_taps(uv):
+    """Texels (x, y) (n, 4, 2) a bilinear read at page texel coordinates uv (n, 2) touches."""
+    base = np.floor(uv - 0.5).astype(np.int64)
+    return np.stack([base + d for d in ((0, 0), (1, 0), (0, 1), (1, 1))], axis=1)
+
+
+def test_every_texel_a_chart_edge_reads_is_baked_or_dilated(tmp_path):
+    """Bilinear reads anywhere on the surface, chart edges included, and the 2x2 box of the first mip,
+    touch only texels that were baked or dilated from baked ones: no black chart edge. Checked at points
+    along every triangle edge and at every corner, on a mesh xatlas cuts into many charts."""
+    mesh = trimesh.creation.icosphere(2, radius=1.0)
+    v, f, n = grid(4, -3.0, 3.0, -3.0, 3.0, z=-1.5)
+    plan, rep = bake_lightmaps(tmp_path, [
+        {"name": "ball", "vertices": mesh.vertices, "faces": mesh.faces, "tags": ["structural"]},
+        {"name": "ground", "vertices": v, "faces": f, "normals": n, "tags": ["structural"]}],
+        samples=16, texels_per_unit=5, padding=2)
+    lm = read_lightmapped(tmp_path / "out", plan, "ball")
+    x0, y0, w, h = lm.rect
+    t = np.linspace(0.0, 1.0, 9)
+    pts = np.concatenate([lm.uv[:, a] + t[:, None, None] * (lm.uv[:, b] - lm.uv[:, a])[None]
+                          for a, b in ((0, 1), (1, 2), (2, 0))]).reshape(-1, 2)
+    taps = _bilinear_taps(pts).reshape(-1, 2) - [x0, y0]
+    assert (taps >= 0).all() and (taps < [w, h]).all()
+    assert np.all(lm.flags[taps[:, 1], taps[:, 0]] > 0), "a bilinear tap reads an unbaked texel"
+    mip = (taps // 2)[:, None, :] * 2 + np.array([[0, 0], [1, 0], [0, 1], [1, 1]])[None]
+    mip = mip.reshape(-1, 2)
+    inside = (mip >= 0).all(axis=1) & (mip < [w, h]).all(axis=1)
+    assert np.all(lm.flags[mip[inside, 1], mip[inside, 0]] > 0), "a first-mip texel averages an unbaked one"
+    row = rep["stages"]["lightmap_ao"]["objects"][0]
+    assert row["charts"] > 1 and row["padding_texels"] > 0
+    assert np.all(np.isfinite(lm.page))
+
+
+def test_seams_measured_and_reduced(tmp_path):
+    """A smooth sphere (one normal per vertex) that xatlas must cut: the seam discontinuity is measured
+    along every seam before and after least squares, and drops."""
+    mesh = trimesh.creation.icosphere(3, radius=1.0)
+    v, f, n = grid(4, -3.0, 3.0, -3.0, 3.0, z=-1.2)
+    _, rep = bake_lightmaps(tmp_path, [
+        {"name": "ball", "vertices": mesh.vertices, "faces": mesh.faces, "tags": ["structural"]},
+        {"name": "ground", "vertices": v, "faces": f, "normals": n, "tags": ["structural"]}],
+        samples=64, texels_per_unit=8)
+    row = next(o for o in rep["stages"]["lightmap_ao"]["objects"] if o["name"] == "ball")
+    before, after = row["seams_before"], row["seams_after"]
+    print(f"seams: {before['edges']} edges, {before['points']} points; |A - B| mean {before['mean']:.4f} -> "
+          f"{after['mean']:.4f}, p95 {before['p95']:.4f} -> {after['p95']:.4f}, max {before['max']:.4f} -> "
+          f"{after['max']:.4f}")
+    assert before["edges"] > 0 and before["mean"] > 0
+    assert after["mean"] < 0.5 * before["mean"] and after["max"] < before["max"]
+
+
+def test_outputs_exr_png_gltf(tmp_path):
+    """Pages are half-float Y EXRs with ZIP and the bake's settings and input hash in the header; the
+    glTF's occlusionTexture (texCoord 1) is a 16-bit PNG of the same page; the Khronos validator reports
+    no errors; the manifest lists the pages; a second bake is all cached and byte-identical."""
+    v, f, n = grid(6, -3.0, 3.0, -3.0, 3.0)
+    top_v, top_f = quad((-1, -0.5, 1), (1, -0.5, 1), (1, 0.5, 1), (-1, 0.5, 1))
+    objects = [{"name": "floor", "vertices": v, "faces": f, "normals": n, "tags": ["structural"]},
+               {"name": "top", "vertices": top_v, "faces": top_f, "tags": ["structural"]}]
+    plan, rep = bake_lightmaps(tmp_path, objects, samples=16, texels_per_unit=4)
+    out = tmp_path / "out"
+    lm = read_lightmapped(out, plan, "floor")
+    channels, header = images.read_exr(out / "lightmaps" / "page_0.exr")
+    assert list(channels) == ["Y"] and channels["Y"].dtype == np.float16
+    assert str(header["compression"]).endswith("ZIP_COMPRESSION")
+    assert header["bake_input_sha256"] == plan.level.input_hash
+    assert json.loads(header["bake_settings"])["texels_per_unit"] == 4.0
+    report = validate(out / "level.glb")["issues"]
+    assert report["numErrors"] == 0, report["messages"]
+    from bake import gltf
+    doc = gltf.read(out / "level.glb")
+    mats = [m for m in doc.json["materials"] if "occlusionTexture" in m]
+    assert mats and all(m["occlusionTexture"]["texCoord"] == 1 for m in mats)
+    image = doc.json["images"][doc.json["textures"][mats[0]["occlusionTexture"]["index"]]["source"]]
+    view = doc.json["bufferViews"][image["bufferView"]]
+    png = images.read_png16(doc.buffers[0][view["byteOffset"]:view["byteOffset"] + view["byteLength"]])
+    np.testing.assert_allclose(png, lm.page, atol=0.5 / 65535 + HALF)  # PNG quantizes float32, EXR rounds to half
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert "lightmaps/page_0.exr" in manifest["files"]
+    assert manifest["stages"]["lightmap_ao"]["pages"][0]["file"] == "lightmaps/page_0.exr"
+    before = {p.name: p.read_bytes() for p in out.rglob("*") if p.is_file() and p.suffix != ".html"
+              and p.name != "report.json"}
+    _, again = bake_lightmaps(tmp_path, objects, jobs=2, samples=16, texels_per_unit=4)
+    assert again["stages"]["lightmap_ao"]["totals"]["cached"] == 2
+    after = {p.name: p.read_bytes() for p in out.rglob("*") if p.is_file() and p.suffix != ".html"
+             and p.name != "report.json"}
+    assert before == after
+
+
+def test_thread_count_does_not_change_bytes(tmp_path):
+    v, f, n = grid(6, -3.0, 3.0, -3.0, 3.0)
+    objects = [{"name": "floor", "vertices": v, "faces": f, "normals": n, "tags": ["structural"]},
+               _box((-1, -1, 0), (1, 1, 1))]
+    files = []
+    out = tmp_path / "out"
+    for jobs in (1, 2):
+        shutil.rmtree(out, ignore_errors=True)
+        bake_lightmaps(tmp_path, objects, jobs=jobs, samples=32, texels_per_unit=4)
+        files.append({p.relative_to(out).as_posix(): p.read_bytes() for p in out.rglob("*")
+                      if p.is_file() and p.name not in ("report.json", "report.html")})
+    assert files[0] == files[1]
+
+
+def test_a_changed_object_rebakes_alone(tmp_path):
+    """Moving the table top changes the floor's occluders (both re-bake); adding a far-off wall tag
+    changes nothing for an object whose occluders are unchanged: rectangles are per object."""
+    v, f, n = grid(6, -3.0, 3.0, -3.0, 3.0)
+    top_v, top_f = quad((-1, -0.5, 1), (1, -0.5, 1), (1, 0.5, 1), (-1, 0.5, 1))
+    floor = {"name": "floor", "vertices": v, "faces": f, "normals": n, "tags": ["structural"]}
+    top = {"name": "top", "vertices": top_v, "faces": top_f, "tags": ["rigid"],
+           "settings": {"lightmap_ao": {"receivers": ["rigid"]}}}
+    bake_lightmaps(tmp_path, [floor, top], samples=16)
+    _, rep = bake_lightmaps(tmp_path, [floor, {**top, "vertices": top_v + [0, 0, 0.5]}], samples=16)
+    rows = {o["name"]: o["cached"] for o in rep["stages"]["lightmap_ao"]["objects"]}
+    assert rows == {"floor": True, "top": False}  # the rigid top is self-occluded only; the floor never saw it
+
+
+def test_thousands_of_tiny_triangles(tmp_path):
+    """A soup of 3000 disjoint tiny triangles (xatlas makes a chart of each): every face is rasterized,
+    the bake stays finite and valid."""
+    rng = np.random.default_rng(3)
+    centres = rng.uniform(-1, 1, (3000, 3))
+    tri = centres[:, None, :] + rng.normal(0, 0.01, (3000, 3, 3))
+    plan, rep = bake_lightmaps(tmp_path, [{"name": "soup", "vertices": tri.reshape(-1, 3),
+                                           "faces": np.arange(9000).reshape(-1, 3), "tags": ["structural"]}],
+                               samples=16, texels_per_unit=200, max_resolution=1024, page_size=1024)
+    row = rep["stages"]["lightmap_ao"]["objects"][0]
+    lm = read_lightmapped(tmp_path / "out", plan, "soup")
+    print(f"{row['charts']} charts, {row['texels']} texels, {row['width']}x{row['height']}")
+    assert row["charts"] > 1000 and np.all(np.isfinite(lm.page))
+    assert validate(tmp_path / "out" / "level.glb")["issues"]["numErrors"] == 0
+
+
+def test_zero_area_uv_triangles_are_counted_and_harmless(tmp_path):
+    """A sliver that passes import (relative area 5e-5, exact in float32) but has under 1e-9 texels^2 of UV
+    area covers no texel: it is counted, left out of rasterization, and nothing reads NaN."""
+    v, f, n = grid(4, 0.0, 2.0, 0.0, 2.0)
+    sliver = np.array([[0.01, 0.01, 0.3], [0.011, 0.01, 0.3], [0.0105, 0.0100001, 0.3]])
+    verts = np.concatenate([v, sliver])
+    faces = np.concatenate([f, [[len(v), len(v) + 1, len(v) + 2]]])
+    normals = np.concatenate([n, np.tile([0.0, 0.0, 1.0], (3, 1))])
+    plan, rep = bake_lightmaps(tmp_path, [{"name": "plate", "vertices": verts, "faces": faces,
+                                           "normals": normals, "tags": ["structural"]}], samples=16,
+                               texels_per_unit=1)
+    row = rep["stages"]["lightmap_ao"]["objects"][0]
+    assert rep["warnings"] == [] and row["zero_area_uv_faces"] == 1
+    lm = read_lightmapped(tmp_path / "out", plan, "plate")
+    assert np.all(np.isfinite(lm.page)) and np.all(np.isfinite(lm.value))
+
+
+def test_huge_mesh_is_clamped_to_max_resolution_with_a_warning(tmp_path):
+    """A 100 x 1 strip (aspect 100:1) at 16 texels per unit would need 1600 texels a side: with
+    max_resolution 256 its density is clamped, a warning names it, and its rectangle fits."""
+    v, f = quad((0, 0, 0), (100, 0, 0), (100, 1, 0), (0, 1, 0))
+    plan, rep = bake_lightmaps(tmp_path, [{"name": "strip", "vertices": v, "faces": f, "tags": ["structural"]}],
+                               samples=16, texels_per_unit=16, max_resolution=256, page_size=256)
+    row = rep["stages"]["lightmap_ao"]["objects"][0]
+    assert max(row["width"], row["height"]) <= 256 and row["texels_per_unit"] < 16
+    assert any(w.startswith("strip: lightmap at 16 texels/unit") for w in rep["warnings"])
+    lm = read_lightmapped(tmp_path / "out", plan, "strip")
+    np.testing.assert_array_equal(lm.value, 1.0)
+
+
+@pytest.mark.parametrize("setting,message", [
+    ({"padding": 0}, "'padding' must be in [1, 64]"),
+    ({"page_size": 8}, "'page_size' must be in [16, 16384]"),
+    ({"max_resolution": 4096, "page_size": 1024}, "'max_resolution' must be in"),
+    ({"texels_per_unit": 0}, "'texels_per_unit' must be a finite number > 0"),
+])
+def test_bad_settings_are_one_clear_error(tmp_path, setting, message):
+    from bake.files import BakeError
+    v, f = quad((0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0))
+    with pytest.raises(BakeError, match=r"stages\.lightmap_ao: " + message.replace("[", r"\[").replace("(", r"\(")):
+        bake_lightmaps(tmp_path, [{"name": "q", "vertices": v, "faces": f, "tags": ["structural"]}], **setting)
+
+
+def test_fewer_pages_removes_stale_pages(tmp_path):
+    """Three objects that need two 64-texel pages, then one: page_1.exr goes away."""
+    faces = quad((0, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0))[1]
+    objs = [{"name": f"q{i}", "vertices": quad((i * 5, 0, 0), (i * 5 + 4, 0, 0), (i * 5 + 4, 4, 0),
+                                               (i * 5, 4, 0))[0], "faces": faces, "tags": ["structural"]}
+            for i in range(3)]
+    bake_lightmaps(tmp_path, objs, samples=16, texels_per_unit=12, page_size=64, max_resolution=64)
+    assert (tmp_path / "out" / "lightmaps" / "page_1.exr").exists()
+    bake_lightmaps(tmp_path, objs[:1], samples=16, texels_per_unit=12, page_size=64, max_resolution=64)
+    assert sorted(p.name for p in (tmp_path / "out" / "lightmaps").iterdir()) == ["page_0.exr"]
+    assert pipeline.LIGHTMAPS == "lightmaps"
