@@ -73,6 +73,17 @@ def format_table(rows: list[list[str]]) -> str:
     return "\n".join("  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in rows)
 
 
+def _flatten(row: dict) -> dict:
+    """A report row with nested mappings (seam statistics) spread into "key.sub" columns."""
+    out = {}
+    for k, v in row.items():
+        if isinstance(v, dict):
+            out.update({f"{k}.{sub}": x for sub, x in v.items()})
+        else:
+            out[k] = v
+    return out
+
+
 def html_bytes(report: dict) -> str:
     """A self-contained HTML page of the report: the summary, then one table per stage."""
     esc = html.escape
@@ -92,8 +103,9 @@ def html_bytes(report: dict) -> str:
     for name, st in report["stages"].items():
         if st["status"] != "ran":
             continue
-        cols = [c for c, v in st["objects"][0].items() if isinstance(v, (int, float, str))] if st["objects"] else []
-        rows = [cols] + [[f"{o[c]:.4g}" if isinstance(o[c], float) else o[c] for c in cols] for o in st["objects"]]
+        flat = [_flatten(o) for o in st["objects"]]
+        cols = [c for c, v in flat[0].items() if isinstance(v, (int, float, str))] if flat else []
+        rows = [cols] + [[f"{o[c]:.4g}" if isinstance(o[c], float) else o[c] for c in cols] for o in flat]
         parts.append(f"<h2>{esc(name)}</h2>" + table(rows))
         if st.get("pages"):
             keys = ["file", "width", "height", "covered_texels", "filled_texels"]

@@ -83,6 +83,8 @@ def level(level: Path, config_path, out, sets, only, jobs, as_json) -> None:
         rep = pipeline.run(the_plan, jobs or os.cpu_count() or 1, bars)
         if bars:
             bars.close()
+        for w in rep["warnings"][len(the_plan.level.warnings):]:  # the stages' own (a clamped lightmap)
+            click.echo(f"warning: {w}", err=True)
     except BakeError as e:
         _fail(str(e))
     if as_json:

@@ -78,7 +78,8 @@ class Result:
     layout: charts and UVs (texel units of the rectangle); image (h, w) float32 final AO; flags (h, w)
     uint8 (COVERED, INVALID found inside geometry, UNRESOLVED: its chart had no valid texel, PADDING:
     dilated); per covered texel (ids y * w + x, ascending): raw (AO as baked, 0 where invalid), se, samples.
-    stats: charts, zero-area UV triangles, seam discontinuity before and after; warnings: density clamps.
+    stats: charts, zero-area UV triangles, seam discontinuity before and after; warnings: density clamps;
+    phases: seconds per phase of this run's bake (empty when cached).
     """
 
     layout: charts.Layout
@@ -93,6 +94,7 @@ class Result:
     rays: int = 0
     seconds: float = 0.0
     cached: bool = False
+    phases: dict = field(default_factory=dict)
 
     #: Per object counts summed in the stage's report totals.
     COUNTS = ("texels", "invalid_found", "invalid_filled", "invalid_unresolved", "padding_texels")
@@ -111,7 +113,8 @@ class Result:
                 "invalid_unresolved": int(unresolved),
                 "padding_texels": int(np.count_nonzero(flags & PADDING)),
                 "zero_area_uv_faces": self.stats["zero_area_uv_faces"],
-                "seams_before": self.stats["seams_before"], "seams_after": self.stats["seams_after"]}
+                "seams_before": self.stats["seams_before"], "seams_after": self.stats["seams_after"],
+                "phase_seconds": self.phases}
 
     @property
     def receivers(self) -> int:
@@ -147,14 +150,17 @@ def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = Non
          scene: rays.RayScene | None = None) -> Result:
     """Chart, rasterize, bake, fill, dilate and de-seam one object's lightmap rectangle."""
     start = time.perf_counter()
+    clock = _Phases()
     obj, s = task.objects[0], task.settings
     try:
         lay, warnings = charts.layout(obj, s.texels_per_unit, s.max_resolution, s.padding)
     except ValueError as e:
         raise BakeError(str(e)) from None
+    clock.lap("charts")
     fp = raster.rasterize(lay)
     scene = scene or tasks_mod.occluder_scene(task.occluders)
     pt = raster.patches(fp, obj, lay, scene.centre)
+    clock.lap("raster")
     key = sampling.object_key(s.seed, task.name)
     n, m = len(fp.texels), s.net_size
     invalid = np.zeros(n, bool)
@@ -164,15 +170,17 @@ def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = Non
                           key ^ estimator.INSIDE_SALT)
         invalid = estimator.back_fraction(scene, probe, np.arange(n), jobs, progress) > s.inside_threshold
         probe_rays = n * estimator.INSIDE_RAYS
+    clock.lap("probe")
     if s.distance > 0:
-        acc = estimator.run_passes(scene, n, _rays_for(fp, pt, sampling.sobol_net(m, s.seed, 4), key),
-                                   np.flatnonzero(~invalid), s, jobs, progress, s.inside_threshold is not None)
+        acc = estimator.run_passes(scene, n, ao_rays(fp, pt, s, key), np.flatnonzero(~invalid), s, jobs, progress,
+                                   s.inside_threshold is not None)
         raw, se, samples = acc.finish(m)
+        cast = acc.rays
         # A texel with under two replicates outside geometry has no error estimate: it is inside, too.
         invalid |= acc.reps < 2
-        cast = acc.rays
     else:  # D = 0: nothing can occlude
         raw, se, samples, cast = np.ones(n), np.zeros(n), np.zeros(n, np.int64), 0
+    clock.lap("ao_rays")
     values, unresolved = fill.fill_invalid(np.stack([raw, se], 1), ~invalid, fp.texels, fp.chart, lay.width)
     h, w = lay.height, lay.width
     flags = np.zeros(h * w, np.uint8)
@@ -182,14 +190,34 @@ def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = Non
     covered = (flags > 0).reshape(h, w)
     image, known = fill.dilate(image.reshape(h, w), covered, s.padding)
     flags.reshape(h, w)[known & ~covered] = PADDING
+    clock.lap("fill")
     seam = seams.find(obj, lay)
     before = seams.discontinuity(seam, image)
     image = np.clip(seams.reduce(seam, image, covered), 0.0, 1.0)
     stats = {"charts": int(len(np.unique(lay.chart[lay.chart >= 0]))), "zero_area_uv_faces": fp.zero_area_faces,
              "density": lay.density, "seams_before": before, "seams_after": seams.discontinuity(seam, image)}
+    clock.lap("seams")
     return Result(lay, image.astype(np.float32), flags.reshape(h, w), fp.texels, raw.astype(np.float32),
                   values[:, 1].astype(np.float32), samples.astype(np.int32), stats, warnings,
-                  cast + probe_rays, time.perf_counter() - start)
+                  cast + probe_rays, time.perf_counter() - start, phases=clock.seconds)
+
+
+def ao_rays(fp: raster.Footprint, pt: raster.Patches, s: Settings, key: np.uint64) -> estimator.RaysFor:
+    """The AO rays of a layout's texels (`_rays_for` with the stage's Sobol net)."""
+    return _rays_for(fp, pt, sampling.sobol_net(s.net_size, s.seed, 4), key)
+
+
+class _Phases:
+    """Wall-clock seconds per phase of a bake, for the report (never cached: timings are not results)."""
+
+    def __init__(self):
+        self.seconds: dict[str, float] = {}
+        self.last = time.perf_counter()
+
+    def lap(self, name: str) -> None:
+        now = time.perf_counter()
+        self.seconds[name] = round(now - self.last, 6)
+        self.last = now
 
 
 def estimate_rays(task: Task) -> int:
