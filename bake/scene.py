@@ -53,10 +53,13 @@ class SceneObject:
     settings: dict = field(default_factory=dict)
     linear: np.ndarray = field(default_factory=lambda: np.eye(3))
     skinned: bool = False
+    #: (n, 2) the input's TEXCOORD_1 (lightmap UVs) when every primitive has one, else None.
+    uv1: np.ndarray | None = None
 
     def geometry_hash(self) -> str:
-        """Content hash of the world-space geometry (positions, normals, faces)."""
-        return sha256_bytes(self.vertices.tobytes() + self.normals.tobytes() + self.faces.tobytes())
+        """Content hash of the world-space geometry (positions, normals, faces) and input lightmap UVs."""
+        uv = self.uv1.tobytes() if self.uv1 is not None else b""
+        return sha256_bytes(self.vertices.tobytes() + self.normals.tobytes() + self.faces.tobytes() + uv)
 
 
 @dataclass
@@ -286,7 +289,22 @@ def _load_object(doc: gltf.Document, i: int, name: str, world: np.ndarray, world
         length[broken] = 1.0
     faces_all = _drop_degenerate(world_v, faces_all, name, warnings)
     return SceneObject(name, i, mesh_index, world_v, world_n / length[:, None], faces_all, prims, frozenset(),
-                       linear=linear, skinned=skinned)
+                       linear=linear, skinned=skinned, uv1=_uv1(doc, prims, name))
+
+
+def _uv1(doc: gltf.Document, prims: list[Primitive], name: str) -> np.ndarray | None:
+    """The object's TEXCOORD_1 (n, 2) float64 when every primitive has a 2-component one, else None."""
+    meshes = doc.json["meshes"]
+    parts = []
+    for q in prims:
+        attrs = meshes[q.mesh]["primitives"][q.primitive]["attributes"]
+        if "TEXCOORD_1" not in attrs:
+            return None
+        uv = gltf.accessor(doc, attrs["TEXCOORD_1"], f"{name}: TEXCOORD_1")
+        if uv.ndim != 2 or uv.shape != (q.count, 2):
+            raise BakeError(f"{name}: primitive {q.primitive}: TEXCOORD_1 is not a VEC2 per vertex")
+        parts.append(uv.astype(np.float64))
+    return np.concatenate(parts)
 
 
 def _drop_degenerate(vertices: np.ndarray, faces: np.ndarray, name: str, warnings: list[str]) -> np.ndarray:

@@ -29,11 +29,12 @@ def quad(p0, p1, p2, p3):
 
 def write_level(path: Path, objects: list[dict]) -> Path:
     """Write a .glb whose nodes are `objects`: dicts with name, vertices, faces, and optional normals,
-    tags, settings (extras.bake.<stage>), matrix (4x4)."""
+    tags, settings (extras.bake.<stage>), matrix (4x4), attributes (name -> float array per vertex)."""
     w = gltf.Writer()
     for o in objects:
         extras = {"bake": {"tags": list(o.get("tags", [])), **o.get("settings", {})}}
-        add_mesh(w, o["name"], o["vertices"], o["faces"], o.get("normals"), extras, o.get("matrix"))
+        attrs = {k: w.add_accessor(np.asarray(v, np.float32)) for k, v in o.get("attributes", {}).items()}
+        add_mesh(w, o["name"], o["vertices"], o["faces"], o.get("normals"), extras, o.get("matrix"), attrs)
     path.write_bytes(w.glb())
     return path
 

@@ -297,6 +297,33 @@ def test_huge_mesh_is_clamped_to_max_resolution_with_a_warning(tmp_path):
     np.testing.assert_array_equal(lm.value, 1.0)
 
 
+def test_existing_uvs_are_kept_when_asked(tmp_path):
+    """use_existing_uvs: the output TEXCOORD_1 is the input's (warped, u = x^2) UV1 up to a similarity
+    (xatlas scales and repacks the island); without it, xatlas's own charts are not. An object without a
+    UV1 falls back to generated charts with a warning naming it."""
+    v, f, n = grid(8, 0.0, 2.0, 0.0, 1.0)
+    uv1 = np.stack([(v[:, 0] / 2) ** 2, v[:, 1] / 2], axis=1)
+    plate = {"name": "plate", "vertices": v, "faces": f, "normals": n, "tags": ["structural"],
+             "attributes": {"TEXCOORD_1": uv1}}
+    bare_v, bare_f = quad((0, 2, 0), (1, 2, 0), (1, 3, 0), (0, 3, 0))
+    bare = {"name": "bare", "vertices": bare_v, "faces": bare_f, "tags": ["structural"]}
+
+    def residual(use):
+        plan, rep = bake_lightmaps(tmp_path / str(use), [plate, bare], samples=16, texels_per_unit=8,
+                                   use_existing_uvs=use)
+        lm = read_lightmapped(tmp_path / str(use) / "out", plan, "plate")
+        src = uv1[f].reshape(-1, 2)  # the layout keeps face order, so corners match the input's
+        a = np.concatenate([src, np.ones((len(src), 1))], axis=1)
+        fit = np.linalg.lstsq(a, lm.uv.reshape(-1, 2), rcond=None)
+        return np.abs(a @ fit[0] - lm.uv.reshape(-1, 2)).max(), rep
+
+    kept, rep = residual(True)
+    generated, _ = residual(False)
+    print(f"affine residual from the input UV1 (texels): kept {kept:.2e}, generated {generated:.2f}")
+    assert kept < 1e-3 < 0.5 < generated
+    assert any(w.startswith("bare: use_existing_uvs: no usable TEXCOORD_1") for w in rep["warnings"])
+
+
 @pytest.mark.parametrize("setting,message", [
     ({"padding": 0}, "'padding' must be in [1, 64]"),
     ({"page_size": 8}, "'page_size' must be in [16, 16384]"),

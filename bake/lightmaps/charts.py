@@ -39,21 +39,24 @@ class Layout:
     density: float
 
 
-def _xatlas(obj: SceneObject, density: float, padding: int) -> xatlas.Atlas:
-    """Charts of `obj` packed at `density` texels per world unit into one xatlas atlas."""
+def _xatlas(obj: SceneObject, density: float, padding: int, uvs: np.ndarray | None) -> xatlas.Atlas:
+    """Charts of `obj` packed at `density` texels per world unit into one xatlas atlas; with `uvs` (n, 2),
+    the charts are their islands (xatlas `use_input_mesh_uvs`), scaled to the density and repacked."""
     centre = (obj.vertices.min(axis=0) + obj.vertices.max(axis=0)) / 2
     # Positions in texel units, relative to the object's centre: float32 keeps its precision far from the
     # origin, and xatlas packs at 1 texel per unit.
     atlas = xatlas.Atlas()
     atlas.add_mesh(((obj.vertices - centre) * density).astype(np.float32), obj.faces.astype(np.uint32),
-                   obj.normals.astype(np.float32))
+                   obj.normals.astype(np.float32), None if uvs is None else uvs.astype(np.float32))
+    options = xatlas.ChartOptions()
+    options.use_input_mesh_uvs = uvs is not None
     pack = xatlas.PackOptions()
     pack.texels_per_unit = 1.0
     pack.resolution = 0
     pack.padding = padding
     pack.bilinear = True  # a texel of space around every chart, for bilinear taps and dilation
     pack.rotate_charts = True
-    atlas.generate(xatlas.ChartOptions(), pack)
+    atlas.generate(options, pack)
     return atlas
 
 
@@ -63,18 +66,25 @@ def surface_area(obj: SceneObject) -> float:
     return float(np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum() / 2)
 
 
-def layout(obj: SceneObject, texels_per_unit: float, max_resolution: int, padding: int) -> tuple[Layout, list[str]]:
+def layout(obj: SceneObject, texels_per_unit: float, max_resolution: int, padding: int,
+           use_existing_uvs: bool = False) -> tuple[Layout, list[str]]:
     """Chart and pack `obj` at `texels_per_unit`; a rectangle wider or taller than `max_resolution` texels
-    (margins included) is refitted at a lower density, with a warning naming the object. Returns the
-    layout and the warnings."""
+    (margins included) is refitted at a lower density, with a warning naming the object. With
+    `use_existing_uvs`, the input's TEXCOORD_1 islands are the charts when it has a usable set (every
+    primitive, finite); else xatlas cuts charts, with a warning. Returns the layout and the warnings."""
     warnings = []
+    uvs = obj.uv1 if use_existing_uvs else None
+    if use_existing_uvs and (uvs is None or not np.isfinite(uvs).all()):
+        warnings.append(f"{obj.name}: use_existing_uvs: no usable TEXCOORD_1 (missing on a primitive, or not "
+                        f"finite): charts generated")
+        uvs = None
     density = float(texels_per_unit)
     # A first guess from the area keeps a huge mesh from asking xatlas for a gigapixel atlas.
     area = surface_area(obj)
     if math.sqrt(area) * density > 4 * max_resolution:
         density = 2 * max_resolution / math.sqrt(area)
     for _ in range(_FIT_TRIES):
-        atlas = _xatlas(obj, density, padding)
+        atlas = _xatlas(obj, density, padding, uvs)
         w, h = atlas.width + 2 * padding, atlas.height + 2 * padding
         if max(w, h) <= max_resolution:
             break

@@ -57,6 +57,8 @@ class Settings(estimator.RaySettings):
     page_size: int = 1024
     #: Texels of space around every chart, dilated so bilinear taps and mips never read unbaked texels.
     padding: int = 2
+    #: Keep the input's TEXCOORD_1 islands as the charts (scaled to the density and repacked).
+    use_existing_uvs: bool = False
 
     def __post_init__(self):
         super().__post_init__()
@@ -153,7 +155,7 @@ def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = Non
     clock = _Phases()
     obj, s = task.objects[0], task.settings
     try:
-        lay, warnings = charts.layout(obj, s.texels_per_unit, s.max_resolution, s.padding)
+        lay, warnings = charts.layout(obj, s.texels_per_unit, s.max_resolution, s.padding, s.use_existing_uvs)
     except ValueError as e:
         raise BakeError(str(e)) from None
     clock.lap("charts")
