@@ -35,6 +35,7 @@ stages:
     max_resolution: 1024  # largest side of one object's rectangle; bigger objects get a lower density (warned)
     page_size: 1024       # side of the shared pages
     padding: 2            # texels around each chart, dilated for bilinear filtering and mips
+    use_existing_uvs: false  # true: keep the input TEXCOORD_1 islands as charts (rescaled, repacked)
     samples: 256
     distance: 4.0
     falloff: 1.0

@@ -348,3 +348,30 @@ def test_fewer_pages_removes_stale_pages(tmp_path):
     bake_lightmaps(tmp_path, objs[:1], samples=16, texels_per_unit=12, page_size=64, max_resolution=64)
     assert sorted(p.name for p in (tmp_path / "out" / "lightmaps").iterdir()) == ["page_0.exr"]
     assert pipeline.LIGHTMAPS == "lightmaps"
+
+
+def test_per_vertex_ao_is_kept_on_lightmapped_objects(tmp_path):
+    """An object baked by both stages keeps its `_AO`: every rebuilt vertex carries the vertex_ao value of
+    the input vertex at its position and normal; the file still validates."""
+    from bake import config, gltf, vertex_ao
+    from bake.scene import load_level
+    from conftest import write_level
+    v, f, n = grid(6, -3.0, 3.0, -3.0, 3.0)
+    top_v, top_f = quad((-1, -0.5, 1), (1, -0.5, 1), (1, 0.5, 1), (-1, 0.5, 1))
+    path = write_level(tmp_path / "level.glb", [
+        {"name": "floor", "vertices": v, "faces": f, "normals": n, "tags": ["structural"]},
+        {"name": "top", "vertices": top_v, "faces": top_f, "tags": ["structural"]}])
+    cfg = config.Config(stages={"vertex_ao": {"samples": 16}, "lightmap_ao": {"samples": 16}})
+    plan = pipeline.make_plan(load_level(path, cfg.tags), cfg, tmp_path / "out")
+    pipeline.run(plan)
+    task = next(t for t in plan.stages[0].tasks if t.name == "floor")
+    res = vertex_ao.load_result(task, pipeline.cache_path(plan.out, "vertex_ao", task.key).read_bytes())
+    doc = gltf.read(tmp_path / "out" / "level.glb")
+    node = next(nd for nd in doc.json["nodes"] if nd["name"] == "floor")
+    prim = doc.json["meshes"][node["mesh"]]["primitives"][0]
+    assert {"_AO", "TEXCOORD_1", "POSITION", "NORMAL"} <= set(prim["attributes"])
+    pos = gltf.accessor(doc, prim["attributes"]["POSITION"]).astype(np.float64)
+    ao = gltf.accessor(doc, prim["attributes"]["_AO"])
+    index = {tuple(p): a for p, a in zip(np.asarray(v, np.float32).astype(np.float64), res.ao)}
+    np.testing.assert_array_equal(ao, [index[tuple(p)] for p in pos])
+    assert validate(tmp_path / "out" / "level.glb")["issues"]["numErrors"] == 0
