@@ -61,7 +61,7 @@ def tangent_frames(normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     Duff et al., "Building an Orthonormal Basis, Revisited" (JCGT 2017), branch-free form.
     """
     x, y, z = normals[:, 0], normals[:, 1], normals[:, 2]
-    sign = np.where(z >= 0.0, 1.0, -1.0)
+    sign = np.where(z >= 0, 1.0, -1.0).astype(normals.dtype)  # float32 normals stay float32
     a = -1.0 / (sign + z)
     b = x * y * a
     t = np.stack([1.0 + sign * x * x * a, sign * b, -sign * x], axis=1)
@@ -91,10 +91,10 @@ def hemisphere_directions(normals: np.ndarray, net: np.ndarray, shifts: np.ndarr
     np.multiply(r, s0 * c1 + c0 * s1, out=local[..., 1])
     np.sqrt(np.maximum(np.float32(1.0) - u, np.float32(0.0)), out=local[..., 2])
     if normals.ndim == 3:
-        flat = normals.reshape(-1, 3)
+        flat = normals.reshape(-1, 3).astype(np.float32)
         t, b = tangent_frames(flat)
-        frames = np.stack([t, b, flat], axis=1).astype(np.float32)
-        return np.einsum("ki,kij->kj", local.reshape(-1, 3), frames)
+        loc = local.reshape(-1, 3)
+        return loc[:, 0:1] * t + loc[:, 1:2] * b + loc[:, 2:3] * flat
     t, b = tangent_frames(normals)
     frame = np.stack([t, b, normals], axis=1).astype(np.float32)
     return np.matmul(local.reshape(n, reps * m, 3), frame).reshape(-1, 3)

@@ -160,10 +160,11 @@ def rasterize(lay: Layout) -> Footprint:
 @dataclass
 class Patches:
     """The footprint sub-triangles on the surface, in a ray scene's float32 frame. Per sub-triangle (S):
-    its first world corner and two edge vectors (S, 3, 3); the interpolated vertex normals at its corners
-    (S, 3, 3); `flat`, whether those are all equal (then `normal` (S, 3) is the normal everywhere on it);
-    and `lift` (S, 3), the ray-origin offset off the surface along the face's front normal (the direction of
-    the sum of its vertex normals), 256 ULPs of the patch's largest coordinate (`rays.offset_origins`).
+    its first world corner, lifted off the surface, and two edge vectors (S, 3, 3); the interpolated vertex
+    normals at its corners (S, 3, 3); `flat`, whether those are all equal (then `normal` (S, 3) is the
+    normal everywhere on it). The lift, so that rays leave the surface, is along the face's front normal
+    (the direction of the sum of its vertex normals), 256 ULPs of the patch's largest coordinate
+    (`rays.offset_origins`).
     Position and normal are linear in barycentrics, so a point of a sub-triangle maps straight to the
     surface without going back through UV."""
 
@@ -171,7 +172,6 @@ class Patches:
     normals: np.ndarray
     flat: np.ndarray
     normal: np.ndarray
-    lift: np.ndarray
 
 
 def patches(fp: Footprint, obj: SceneObject, lay: Layout, centre: np.ndarray) -> Patches:
@@ -187,15 +187,14 @@ def patches(fp: Footprint, obj: SceneObject, lay: Layout, centre: np.ndarray) ->
     bary = np.clip(np.concatenate([1.0 - b12.sum(axis=2, keepdims=True), b12], axis=2), 0.0, 1.0)
     bary /= bary.sum(axis=2, keepdims=True)
     world = np.einsum("sci,sij->scj", bary, obj.vertices[src]) - centre
-    corners = np.stack([world[:, 0], world[:, 1] - world[:, 0], world[:, 2] - world[:, 0]], axis=1)
-    normals = np.einsum("sci,sij->scj", bary, obj.normals[src])
-    normals /= np.maximum(np.linalg.norm(normals, axis=2, keepdims=True), 1e-300)
-    flat = (normals == normals[:, :1]).all(axis=(1, 2))
     front = obj.normals[src].sum(axis=1)
     front /= np.maximum(np.linalg.norm(front, axis=1, keepdims=True), 1e-300)
     lift = front * rays.offset_step(np.abs(world).max(axis=(1, 2)))[:, None]
-    return Patches(corners.astype(np.float32), normals.astype(np.float32), flat, normals[:, 0].astype(np.float32),
-                   lift.astype(np.float32))
+    corners = np.stack([world[:, 0] + lift, world[:, 1] - world[:, 0], world[:, 2] - world[:, 0]], axis=1)
+    normals = np.einsum("sci,sij->scj", bary, obj.normals[src])
+    normals /= np.maximum(np.linalg.norm(normals, axis=2, keepdims=True), 1e-300)
+    flat = (normals == normals[:, :1]).all(axis=(1, 2))
+    return Patches(corners.astype(np.float32), normals.astype(np.float32), flat, normals[:, 0].astype(np.float32))
 
 
 def sample(fp: Footprint, pt: Patches, receivers: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -210,7 +209,7 @@ def sample(fp: Footprint, pt: Patches, receivers: np.ndarray, u: np.ndarray) -> 
     u2 = u[:, 1:2].astype(np.float32)
     a, b = r * (1 - u2), r * u2
     c = pt.corners[s]
-    origins = c[:, 0] + a * c[:, 1] + b * c[:, 2] + pt.lift[s]
+    origins = c[:, 0] + a * c[:, 1] + b * c[:, 2]
     normals = pt.normal[s]
     curved = np.flatnonzero(~pt.flat[s])
     if len(curved):
