@@ -87,8 +87,9 @@ def weights(scene: rays.RayScene, origins: np.ndarray, dirs: np.ndarray, setting
 def weights_outside(scene: rays.RayScene, origins: np.ndarray, dirs: np.ndarray,
                     settings: RaySettings) -> tuple[np.ndarray, np.ndarray]:
     """(w(t) per ray, whether the ray's origin is outside geometry): a ray whose first hit is a closed back
-    face started inside (`rays.hits`), and says nothing about the AO of the surface outside."""
-    t, back = rays.hits(scene, origins, dirs, settings.distance)
+    face started inside (`rays.hits`), and says nothing about the AO of the surface outside. The rays are
+    unbounded: inside a building wider than D, the back face is farther than D."""
+    t, back = rays.hits(scene, origins, dirs, math.inf)
     return _falloff(t, settings), ~back
 
 
@@ -119,22 +120,23 @@ def back_fraction(scene: rays.RayScene, probe_rays: RaysFor, idx: np.ndarray, jo
 @dataclass
 class Passes:
     """Accumulated replicate means per receiver: sums, sums of squares and counts of the replicates that
-    count, passes run (replicate ids follow them), rays cast."""
+    count, passes run (replicate ids follow them), rays that counted; and all rays cast."""
 
     s1: np.ndarray
     s2: np.ndarray
     reps: np.ndarray
     passes: np.ndarray
+    used: np.ndarray
     rays: int = 0
 
-    def finish(self, m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(AO in [0, 1], standard error, samples) per receiver. One without passes reads AO 0, SE 0; one
-        with a single replicate that counts has no spread to measure: SE 1."""
+    def finish(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(AO in [0, 1], standard error, samples: the rays that counted) per receiver. One without passes
+        reads AO 0, SE 0; one with a single replicate that counts has no spread to measure: SE 1."""
         r = np.maximum(self.reps, 1)
         ao = np.where(self.reps > 0, np.clip(1.0 - self.s1 / r, 0.0, 1.0), 0.0)
         se = np.where(self.reps >= 2, standard_error(self.s1, self.s2, np.maximum(self.reps, 2)),
                       np.where(self.reps == 1, 1.0, 0.0))
-        return ao, se, self.reps * m
+        return ao, se, self.used
 
 
 def run_passes(scene: rays.RayScene, n: int, rays_for: RaysFor, active: np.ndarray, settings: RaySettings,
@@ -149,7 +151,7 @@ def run_passes(scene: rays.RayScene, n: int, rays_for: RaysFor, active: np.ndarr
     """
     m = settings.net_size
     per_pass = sampling.REPLICATES * m
-    acc = Passes(np.zeros(n), np.zeros(n), np.zeros(n, np.int64), np.zeros(n, np.int64))
+    acc = Passes(np.zeros(n), np.zeros(n), np.zeros(n, np.int64), np.zeros(n, np.int64), np.zeros(n, np.int64))
     while len(active):
         first = acc.passes[active[0]] * sampling.REPLICATES
         replicate_ids = np.arange(first, first + sampling.REPLICATES)
@@ -164,13 +166,15 @@ def run_passes(scene: rays.RayScene, n: int, rays_for: RaysFor, active: np.ndarr
                 progress(len(w))
             w = w.reshape(len(chunk), sampling.REPLICATES, m)
             if ok is None:
-                return np.stack([w.mean(axis=2), np.ones(w.shape[:2])], axis=2)
+                return np.stack([w.mean(axis=2), np.full(w.shape[:2], m)], axis=2)
             ok = ok.reshape(w.shape)
             count = ok.sum(axis=2)
-            return np.stack([np.where(ok, w, 0).sum(axis=2) / np.maximum(count, 1), count > 0], axis=2)
+            return np.stack([np.where(ok, w, 0).sum(axis=2) / np.maximum(count, 1), count], axis=2)
 
         out = np.concatenate(rays.parallel_map(run, _blocks(active, per_pass), jobs))
-        means, good = out[..., 0], out[..., 1]
+        means, counted = out[..., 0], out[..., 1]
+        good = counted > 0
+        acc.used[active] += counted.sum(axis=1).astype(np.int64)
         acc.s1[active] += (means * good).sum(axis=1)
         acc.s2[active] += (np.square(means) * good).sum(axis=1)
         acc.reps[active] += good.sum(axis=1).astype(np.int64)

@@ -29,8 +29,8 @@ def level_glb(level, vertex_rows: list[tuple], lightmap_rows: list[tuple] = (), 
     writer = gltf.Writer(level.document)
     js = writer.json
     ao_of = {o.node: (t.name, r.ao) for t, r in vertex_rows for o in t.objects}
-    lm_of = {o.node: (t.name, r, p) for (t, r), p in zip(lightmap_rows, atlas.placements if atlas else [])
-             for o in t.objects}
+    lm_of = {o.node: (t.name, r, p, t.settings.use_existing_uvs)
+             for (t, r), p in zip(lightmap_rows, atlas.placements if atlas else []) for o in t.objects}
     lightmap = _Lightmaps(writer, atlas) if lightmap_rows else None
     by_mesh: dict[int, list] = {}
     for obj in level.objects:
@@ -82,20 +82,23 @@ class _Lightmaps:
             self.textures.append(len(js["textures"]) - 1)
         self.materials: dict[tuple, int] = {}
 
-    def material(self, original: int | None, page: int) -> int:
-        """The material `original` (None: the glTF default) with the page as occlusionTexture on TEXCOORD_1."""
-        if (original, page) not in self.materials:
+    def material(self, original: int | None, page: int, uv_set: int) -> int:
+        """The material `original` (None: the glTF default) with the page as occlusionTexture on TEXCOORD_n
+        (its own occlusionTexture, if any, gives way: the level's AO replaces it)."""
+        if (original, page, uv_set) not in self.materials:
             js = self.writer.json
             mat = copy.deepcopy(js["materials"][original]) if original is not None else {}
             mat["name"] = f"{mat.get('name', 'default')}@lightmap_page_{page}"
-            mat["occlusionTexture"] = {"index": self.textures[page], "texCoord": 1}
+            mat["occlusionTexture"] = {"index": self.textures[page], "texCoord": uv_set}
             js.setdefault("materials", []).append(mat)
-            self.materials[(original, page)] = len(js["materials"]) - 1
-        return self.materials[(original, page)]
+            self.materials[(original, page, uv_set)] = len(js["materials"]) - 1
+        return self.materials[(original, page, uv_set)]
 
-    def rebuild(self, doc, out: dict, obj, prim, ao, result, placement) -> None:
+    def rebuild(self, doc, out: dict, obj, prim, ao, result, placement, replace_uv1: bool) -> None:
         """Rewrite primitive json `out` of `obj` with its lightmap vertices: every attribute (and morph target)
-        gathered through the layout's vertex map, `_AO` too when baked, plus TEXCOORD_1 and the material.
+        gathered through the layout's vertex map, `_AO` too when baked, plus the lightmap UVs and material.
+        The lightmap UVs are TEXCOORD_1, unless the input has a TEXCOORD_1 of its own that `replace_uv1`
+        (use_existing_uvs) does not claim: then the next free set, so the input's textures keep theirs.
         Triangle strips and fans become lists; degenerate triangles the import dropped stay dropped."""
         lay = result.layout
         _, width, height = self.atlas.pages[placement.page]
@@ -107,24 +110,29 @@ class _Lightmaps:
         src = lay.vmap[used] - prim.start
         add = self.writer.add_accessor
 
+        uv_set = 1
+        if "TEXCOORD_1" in out["attributes"] and not replace_uv1:
+            uv_set = 1 + max(int(name[9:]) for name in out["attributes"] if name.startswith("TEXCOORD_"))
+        lightmap_uv = f"TEXCOORD_{uv_set}"
+
         def gather(attributes: dict) -> dict:
             return {name: add(np.ascontiguousarray(gltf.accessor(doc, acc, obj.name)[src]),
                               minmax=name == "POSITION")
-                    for name, acc in attributes.items() if name != "TEXCOORD_1"}
+                    for name, acc in attributes.items() if name != lightmap_uv}
 
         attrs = gather(out["attributes"])
         if ao is not None:
             attrs["_AO"] = add(ao[prim.start:prim.start + prim.count][src])
         uv = (lay.uv[used] + [placement.x, placement.y]) / [width, height]
-        attrs["TEXCOORD_1"] = add(uv.astype(np.float32))
+        attrs[lightmap_uv] = add(uv.astype(np.float32))
         # glTF numbers TEXCOORD_n from 0 without gaps: a primitive without UVs gets the lightmap UVs twice.
-        attrs.setdefault("TEXCOORD_0", attrs["TEXCOORD_1"])
+        attrs.setdefault("TEXCOORD_0", attrs[lightmap_uv])
         out["attributes"] = attrs
         if "targets" in out:
             out["targets"] = [gather(t) for t in out["targets"]]
         out["indices"] = add(local.reshape(-1).astype(np.uint32), target=gltf.ELEMENT_ARRAY_BUFFER)
         out.pop("mode", None)
-        out["material"] = self.material(out.get("material"), placement.page)
+        out["material"] = self.material(out.get("material"), placement.page, uv_set)
 
 
 def _stage_stats(rows: list[tuple]) -> dict:

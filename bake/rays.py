@@ -15,6 +15,8 @@ from typing import Callable, Iterable, TypeVar
 import numpy as np
 from embreex import rtcore_scene as rtcs
 from embreex.mesh_construction import TriangleMesh
+from scipy import sparse
+from scipy.sparse import csgraph
 
 T = TypeVar("T")
 R = TypeVar("R")
@@ -65,13 +67,23 @@ def build_scene(parts: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> R
 
 
 def closed_triangles(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Per face (m, 3): whether all three of its edges, as pairs of positions, belong to two or more faces.
-    A box is closed even with split normals; a lone quad (a table top, an awning) is open."""
+    """Per face (m, 3): whether its connected piece (faces joined by edges, as pairs of positions) is a
+    closed surface, every edge of the piece shared by exactly two faces. A box is closed even with split
+    normals, and each of several boxes in one mesh on its own; a table top, an awning or a tessellated
+    ground is open, however many of its edges are interior."""
     _, pos = np.unique(vertices, axis=0, return_inverse=True)
     ends = pos.ravel()[faces][:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
     ends.sort(axis=1)
     _, edge, uses = np.unique(ends, axis=0, return_inverse=True, return_counts=True)
-    return (uses[edge.ravel()] >= 2).reshape(-1, 3).all(axis=1)
+    edge = edge.ravel()
+    face = np.repeat(np.arange(len(faces)), 3)
+    # Faces and edges as one bipartite graph: its components are the mesh's connected pieces.
+    m = len(faces)
+    graph = sparse.csr_matrix((np.ones(len(edge)), (face, m + edge)), shape=(m + len(uses), m + len(uses)))
+    _, piece = csgraph.connected_components(graph, directed=False)
+    open_piece = np.zeros(piece.max() + 1, bool)
+    np.logical_or.at(open_piece, piece[face], uses[edge] != 2)
+    return ~open_piece[piece[:m]]
 
 
 def offset_origins(points: np.ndarray, normals: np.ndarray) -> np.ndarray:

@@ -111,7 +111,7 @@ def estimate(scene: rays.RayScene, points: np.ndarray, normals: np.ndarray, key:
     acc = estimator.run_passes(scene, n, lambda chunk, reps: block_rays(origins, normals, net, key, chunk, reps),
                                np.flatnonzero(~inside), settings, jobs, progress)
     # Buried receivers cast no AO rays: they read as fully occluded until `bake` fills them.
-    ao, se, samples = acc.finish(m)
+    ao, se, samples = acc.finish()
     return Estimate(ao, se, samples, acc.rays + probe_rays, inside, moved)
 
 

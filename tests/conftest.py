@@ -122,7 +122,8 @@ def assert_within_error(ao, se, samples, lo, hi, what: str):
 @dataclass
 class Lightmapped:
     """One lightmapped object as written: its page (read from the EXR), where its rectangle sits, its
-    triangles from level.glb (world corners (m, 3, 3), page texel UVs (m, 3, 2)), and from the cache its
+    triangles from level.glb (world corners (m, 3, 3), page texel UVs (m, 3, 2) of the set its material's
+    occlusionTexture names), and from the cache its
     covered texels (page x, y), their SE and samples, and the rectangle's flags."""
 
     page: np.ndarray
@@ -163,7 +164,8 @@ def read_lightmapped(out: Path, plan, name: str) -> Lightmapped:
     corners, uvs = [], []
     for prim in doc.json["meshes"][node["mesh"]]["primitives"]:
         pos = gltf.accessor(doc, prim["attributes"]["POSITION"]).astype(np.float64)
-        uv = gltf.accessor(doc, prim["attributes"]["TEXCOORD_1"]).astype(np.float64) * page.shape[::-1]
+        uv_set = doc.json["materials"][prim["material"]]["occlusionTexture"]["texCoord"]
+        uv = gltf.accessor(doc, prim["attributes"][f"TEXCOORD_{uv_set}"]).astype(np.float64) * page.shape[::-1]
         idx = gltf.accessor(doc, prim["indices"]).astype(np.int64).reshape(-1, 3)
         corners.append(pos[idx])
         uvs.append(uv[idx])
@@ -209,5 +211,8 @@ def footprint_means(lm: Lightmapped, fn, k: int = 24) -> tuple[np.ndarray, np.nd
     vals = np.full(len(pts), np.nan)
     vals[ok] = fn(world[ok])
     per = vals.reshape(len(lm.x), k * k)
-    with np.errstate(invalid="ignore"):
-        return np.nanmean(per, axis=1), np.nanmin(per, axis=1), np.nanmax(per, axis=1)
+    reached = ~np.isnan(per).all(axis=1)
+    mean, lo, hi = np.full((3, len(per)), np.nan)
+    mean[reached] = np.nanmean(per[reached], axis=1)
+    lo[reached], hi[reached] = np.nanmin(per[reached], axis=1), np.nanmax(per[reached], axis=1)
+    return mean, lo, hi

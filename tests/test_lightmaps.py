@@ -16,7 +16,9 @@ from conftest import assert_within_error, bake_lightmaps, footprint_means, grid,
 #: Half-float rounding of an EXR value in [0, 1]: at most half a unit in the last place at 1, 2^-11 / 2.
 HALF = 2.0 ** -12
 #: Share of a texel's value range the k x k grid mean of its footprint may miss at k = 24: the grid cells the
-#: footprint's edge cuts are at most 4k of k^2, each off by less than the texel's range (4/24 < 0.2).
+#: footprint's edge cuts are at most 4k of k^2, each off by less than the texel's range (4/24 < 0.2). An
+#: estimate, not a bound (a texel's range is itself sampled), so the check also takes twice the change of
+#: the grid mean from k = 12 to k = 24 where that is larger.
 GRID = 0.2
 
 NO_LIGHTMAP = {"lightmap_ao": {"receivers": []}}
@@ -40,8 +42,11 @@ def _check_against(lm, exact_lo, exact_hi, what):
     widens by the grid quadrature's share of the texel's range and the half-float rounding."""
     mean_lo, min_lo, max_lo = footprint_means(lm, exact_lo)
     mean_hi, min_hi, max_hi = footprint_means(lm, exact_hi)
+    coarse_lo, coarse_hi = footprint_means(lm, exact_lo, k=12)[0], footprint_means(lm, exact_hi, k=12)[0]
     valid = ~np.isnan(mean_lo) & ~(lm.flags.ravel()[lm.result.texels] & lightmap_ao.INVALID).astype(bool)
-    slack = GRID * np.maximum(max_lo - min_lo, max_hi - min_hi) + HALF
+    valid &= ~np.isnan(coarse_lo)
+    slack = np.maximum(GRID * np.maximum(max_lo - min_lo, max_hi - min_hi),
+                       2 * np.maximum(np.abs(mean_lo - coarse_lo), np.abs(mean_hi - coarse_hi))) + HALF
     lo, hi = mean_lo[valid] - slack[valid], mean_hi[valid] + slack[valid]
     rmse = assert_within_error(lm.value[valid], lm.se[valid], lm.samples[valid], lo, hi, what)
     assert valid.sum() > 0.9 * len(valid)
@@ -65,15 +70,17 @@ def test_sphere_over_plane(tmp_path, height, offset):
 
     def ao(radius):
         def fn(p):
+            # Points inside the sphere are no part of a texel's value (their rays are left out): NaN.
             to_c = centre - p
             d = np.linalg.norm(to_c, axis=1)
-            outside = d > radius
-            out = np.zeros(len(p))
+            out = np.full(len(p), np.nan)
+            outside = d > 1.0
             out[outside] = 1.0 - analytic.sphere(d[outside], radius, np.arccos(to_c[outside, 2] / d[outside]))
             return out
         return fn
 
-    # Texels under the sunk sphere lie inside it: the inside test marks them; the rest are checked.
+    # Texels under the sunk sphere lie inside it: the inside test marks them; the rest, the free part of
+    # those straddling its rim included, are checked.
     rmse = _check_against(lm, ao(1.0), ao(r_in), f"lightmap sphere h={height}")
     row = rep["stages"]["lightmap_ao"]["objects"][0]
     print(f"RMSE {rmse:.5f}, mean SE {row['mean_se']:.5f}, texels {row['texels']}")
@@ -82,11 +89,16 @@ def test_sphere_over_plane(tmp_path, height, offset):
         assert row["invalid_found"] > 0 and row["invalid_unresolved"] == 0
 
 
-def test_table_top(tmp_path):
-    """Floor texels under and around a table top [-1, 1] x [-0.5, 0.5] at height 1 (four corner rectangles,
-    Howell B-3); the top itself is lightmapped too, and unoccluded from above."""
+@pytest.mark.parametrize("tessellated", [False, True], ids=["quad", "grid"])
+def test_table_top(tmp_path, tessellated):
+    """Floor texels under and around a one-sided table top [-1, 1] x [-0.5, 0.5] at height 1 (four corner
+    rectangles, Howell B-3); the top itself is lightmapped too, and unoccluded from above. As two triangles,
+    and as a grid whose interior edges are all shared: its underside is open either way, not inside."""
     v, f, n = grid(8, -3.0, 3.0, -3.0, 3.0)
-    top_v, top_f = quad((-1, -0.5, 1), (1, -0.5, 1), (1, 0.5, 1), (-1, 0.5, 1))
+    if tessellated:
+        top_v, top_f, _ = grid(6, -1.0, 1.0, -0.5, 0.5, z=1.0)
+    else:
+        top_v, top_f = quad((-1, -0.5, 1), (1, -0.5, 1), (1, 0.5, 1), (-1, 0.5, 1))
     plan, _ = bake_lightmaps(tmp_path, [
         {"name": "floor", "vertices": v, "faces": f, "normals": n, "tags": ["structural"]},
         {"name": "top", "vertices": top_v, "faces": top_f, "tags": ["structural"]}], samples=256, texels_per_unit=6)
@@ -155,11 +167,13 @@ def test_every_texel_a_chart_edge_reads_is_baked_or_dilated(tmp_path):
     t = np.linspace(0.0, 1.0, 9)
     pts = np.concatenate([lm.uv[:, a] + t[:, None, None] * (lm.uv[:, b] - lm.uv[:, a])[None]
                           for a, b in ((0, 1), (1, 2), (2, 0))]).reshape(-1, 2)
-    taps = _bilinear_taps(pts).reshape(-1, 2) - [x0, y0]
+    page_taps = _bilinear_taps(pts).reshape(-1, 2)
+    taps = page_taps - [x0, y0]
     assert (taps >= 0).all() and (taps < [w, h]).all()
     assert np.all(lm.flags[taps[:, 1], taps[:, 0]] > 0), "a bilinear tap reads an unbaked texel"
-    mip = (taps // 2)[:, None, :] * 2 + np.array([[0, 0], [1, 0], [0, 1], [1, 1]])[None]
-    mip = mip.reshape(-1, 2)
+    # The first mip's 2 x 2 blocks are aligned to the page, not to the rectangle.
+    mip = (page_taps // 2)[:, None, :] * 2 + np.array([[0, 0], [1, 0], [0, 1], [1, 1]])[None]
+    mip = mip.reshape(-1, 2) - [x0, y0]
     inside = (mip >= 0).all(axis=1) & (mip < [w, h]).all(axis=1)
     assert np.all(lm.flags[mip[inside, 1], mip[inside, 0]] > 0), "a first-mip texel averages an unbaked one"
     row = rep["stages"]["lightmap_ao"]["objects"][0]
@@ -223,7 +237,12 @@ def test_outputs_exr_png_gltf(tmp_path):
     assert before == after
 
 
-def test_thread_count_does_not_change_bytes(tmp_path):
+def test_thread_count_does_not_change_bytes(tmp_path, monkeypatch):
+    """Byte-identical outputs with 1 and 2 threads, with blocks small enough that every task is "big" (all
+    threads) and split into many blocks, so the threads really share the work."""
+    from bake import estimator, tasks
+    monkeypatch.setattr(tasks, "BIG_TASK_RAYS", 1)
+    monkeypatch.setattr(estimator, "BLOCK_RAYS", 4096)
     v, f, n = grid(6, -3.0, 3.0, -3.0, 3.0)
     objects = [{"name": "floor", "vertices": v, "faces": f, "normals": n, "tags": ["structural"]},
                _box((-1, -1, 0), (1, 1, 1))]
@@ -304,7 +323,7 @@ def test_existing_uvs_are_kept_when_asked(tmp_path):
     v, f, n = grid(8, 0.0, 2.0, 0.0, 1.0)
     uv1 = np.stack([(v[:, 0] / 2) ** 2, v[:, 1] / 2], axis=1)
     plate = {"name": "plate", "vertices": v, "faces": f, "normals": n, "tags": ["structural"],
-             "attributes": {"TEXCOORD_1": uv1}}
+             "attributes": {"TEXCOORD_0": v[:, :2], "TEXCOORD_1": uv1}}
     bare_v, bare_f = quad((0, 2, 0), (1, 2, 0), (1, 3, 0), (0, 3, 0))
     bare = {"name": "bare", "vertices": bare_v, "faces": bare_f, "tags": ["structural"]}
 
@@ -319,6 +338,16 @@ def test_existing_uvs_are_kept_when_asked(tmp_path):
 
     kept, rep = residual(True)
     generated, _ = residual(False)
+    from bake import gltf
+    doc = gltf.read(tmp_path / "False" / "out" / "level.glb")
+    prim = doc.json["meshes"][next(nd for nd in doc.json["nodes"] if nd["name"] == "plate")["mesh"]]["primitives"][0]
+    # Not claimed by use_existing_uvs, the input's own TEXCOORD_1 stays; the lightmap takes TEXCOORD_2.
+    assert doc.json["materials"][prim["material"]]["occlusionTexture"]["texCoord"] == 2
+    pos = gltf.accessor(doc, prim["attributes"]["POSITION"])
+    by_position = {tuple(p): u for p, u in zip(np.asarray(v, np.float32), uv1.astype(np.float32))}
+    np.testing.assert_array_equal(gltf.accessor(doc, prim["attributes"]["TEXCOORD_1"]),
+                                  [by_position[tuple(p)] for p in pos])
+    assert validate(tmp_path / "False" / "out" / "level.glb")["issues"]["numErrors"] == 0
     print(f"affine residual from the input UV1 (texels): kept {kept:.2e}, generated {generated:.2f}")
     assert kept < 1e-3 < 0.5 < generated
     assert any(w.startswith("bare: use_existing_uvs: no usable TEXCOORD_1") for w in rep["warnings"])
@@ -326,7 +355,8 @@ def test_existing_uvs_are_kept_when_asked(tmp_path):
 
 @pytest.mark.parametrize("setting,message", [
     ({"padding": 0}, "'padding' must be in [1, 64]"),
-    ({"page_size": 8}, "'page_size' must be in [16, 16384]"),
+    ({"page_size": 8}, "'page_size' must be a power of two in [16, 16384]"),
+    ({"page_size": 1000}, "'page_size' must be a power of two in [16, 16384]"),
     ({"max_resolution": 4096, "page_size": 1024}, "'max_resolution' must be in"),
     ({"texels_per_unit": 0}, "'texels_per_unit' must be a finite number > 0"),
 ])

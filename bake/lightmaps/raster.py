@@ -88,12 +88,12 @@ def _fragments(tri: np.ndarray, face_ids: np.ndarray, width: int, height: int):
     cells = nx * ny
     ends = np.cumsum(cells)
     starts = ends - cells
-    bounds = np.searchsorted(ends, np.arange(0, ends[-1] if len(ends) else 0, _BLOCK), side="right")
-    for b0, b1 in zip(bounds, list(bounds[1:]) + [len(tri)]):
-        if b0 >= b1:
-            continue
-        f = np.repeat(np.arange(b0, b1), cells[b0:b1])
-        local = np.arange(starts[b0], ends[b1 - 1]) - starts[f]
+    total = int(ends[-1]) if len(ends) else 0
+    # Blocks of candidates, not of triangles: one huge triangle (a floor quad) is cut into blocks too.
+    for c0 in range(0, total, _BLOCK):
+        ids = np.arange(c0, min(c0 + _BLOCK, total))
+        f = np.searchsorted(ends, ids, side="right")
+        local = ids - starts[f]
         x, y = lo[f, 0] + local % nx[f], lo[f, 1] + local // nx[f]
         square = np.stack([np.stack([x, y], 1), np.stack([x + 1, y], 1), np.stack([x + 1, y + 1], 1),
                            np.stack([x, y + 1], 1)], axis=1).astype(np.float64)

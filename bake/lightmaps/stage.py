@@ -64,8 +64,9 @@ class Settings(estimator.RaySettings):
         super().__post_init__()
         if not 0 < self.texels_per_unit < math.inf:
             raise ValueError(f"'texels_per_unit' must be a finite number > 0, got {self.texels_per_unit}")
-        if not 16 <= self.page_size <= MAX_PAGE:
-            raise ValueError(f"'page_size' must be in [16, {MAX_PAGE}], got {self.page_size}")
+        if not 16 <= self.page_size <= MAX_PAGE or self.page_size & (self.page_size - 1):
+            raise ValueError(f"'page_size' must be a power of two in [16, {MAX_PAGE}] (mipmapped), "
+                             f"got {self.page_size}")
         if not 1 <= self.padding <= 64:
             raise ValueError(f"'padding' must be in [1, 64] (bilinear taps need 1), got {self.padding}")
         if not 4 * self.padding < self.max_resolution <= self.page_size:
@@ -79,7 +80,8 @@ class Result:
 
     layout: charts and UVs (texel units of the rectangle); image (h, w) float32 final AO; flags (h, w)
     uint8 (COVERED, INVALID found inside geometry, UNRESOLVED: its chart had no valid texel, PADDING:
-    dilated); per covered texel (ids y * w + x, ascending): raw (AO as baked, 0 where invalid), se, samples.
+    dilated); per covered texel (ids y * w + x, ascending): raw (AO as baked, before filling), se, samples
+    (the rays that counted: those that started outside geometry).
     stats: charts, zero-area UV triangles, seam discontinuity before and after; warnings: density clamps;
     phases: seconds per phase of this run's bake (empty when cached).
     """
@@ -164,7 +166,7 @@ def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = Non
     pt = raster.patches(fp, obj, lay, scene.centre)
     clock.lap("raster")
     key = sampling.object_key(s.seed, task.name)
-    n, m = len(fp.texels), s.net_size
+    n = len(fp.texels)
     invalid = np.zeros(n, bool)
     probe_rays = 0
     if n and s.distance > 0 and s.inside_threshold is not None:
@@ -176,7 +178,7 @@ def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = Non
     if s.distance > 0:
         acc = estimator.run_passes(scene, n, ao_rays(fp, pt, s, key), np.flatnonzero(~invalid), s, jobs, progress,
                                    s.inside_threshold is not None)
-        raw, se, samples = acc.finish(m)
+        raw, se, samples = acc.finish()
         cast = acc.rays
         # A texel with under two replicates outside geometry has no error estimate: it is inside, too.
         invalid |= acc.reps < 2
