@@ -265,6 +265,49 @@ class Writer:
         accs.append(acc)
         return len(accs) - 1
 
+    def prune(self) -> None:
+        """Drop accessors and bufferViews nothing refers to any more (a rebuilt primitive's old data), like
+        glTF-Transform's `prune`. Left alone when the document uses extensions, which may refer to either."""
+        js = self.json
+        if js.get("extensionsUsed"):
+            return
+        accessor_refs = []  # (container, key) pairs holding an accessor index
+        for mesh in js.get("meshes", []):
+            for prim in mesh.get("primitives", []):
+                for attrs in [prim.get("attributes", {})] + prim.get("targets", []):
+                    accessor_refs += [(attrs, k) for k in attrs]
+                if "indices" in prim:
+                    accessor_refs.append((prim, "indices"))
+        accessor_refs += [(skin, "inverseBindMatrices") for skin in js.get("skins", []) if "inverseBindMatrices" in skin]
+        for anim in js.get("animations", []):
+            accessor_refs += [(smp, k) for smp in anim.get("samplers", []) for k in ("input", "output") if k in smp]
+        keep = sorted({c[k] for c, k in accessor_refs})
+        new_index = {old: new for new, old in enumerate(keep)}
+        for c, k in accessor_refs:
+            c[k] = new_index[c[k]]
+        js["accessors"] = [js["accessors"][i] for i in keep]
+        view_refs = [(acc, "bufferView") for acc in js["accessors"] if "bufferView" in acc]
+        for acc in js["accessors"]:
+            sp = acc.get("sparse", {})
+            view_refs += [(sp[part], "bufferView") for part in ("indices", "values") if part in sp]
+        view_refs += [(img, "bufferView") for img in js.get("images", []) if "bufferView" in img]
+        kept_views = sorted({c[k] for c, k in view_refs})
+        body = b"".join(self.chunks)
+        self.chunks, self.size = [], 0
+        views, new_view = [], {}
+        for old in kept_views:
+            view = dict(js["bufferViews"][old])
+            start = view["byteOffset"]
+            view["byteOffset"] = self._append(body[start:start + view["byteLength"]])
+            new_view[old] = len(views)
+            views.append(view)
+        for c, k in view_refs:
+            c[k] = new_view[c[k]]
+        js["bufferViews"] = views
+        for key in ("accessors", "bufferViews"):
+            if not js[key]:
+                del js[key]
+
     def glb(self) -> bytes:
         """The GLB bytes: header, JSON chunk (space-padded), BIN chunk (zero-padded)."""
         body = b"".join(self.chunks)

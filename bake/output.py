@@ -62,6 +62,8 @@ def level_glb(level, vertex_rows: list[tuple], lightmap_rows: list[tuple] = (), 
                     out["attributes"]["_AO"] = writer.add_accessor(ao[prim.start:prim.start + prim.count])
             for o in members:
                 js["nodes"][o.node]["mesh"] = target
+    if lightmap_rows:
+        writer.prune()  # the rebuilt primitives' old vertex data
     return writer.glb()
 
 

@@ -217,6 +217,9 @@ def test_outputs_exr_png_gltf(tmp_path):
     assert json.loads(header["bake_settings"])["texels_per_unit"] == 4.0
     report = validate(out / "level.glb")["issues"]
     assert report["numErrors"] == 0, report["messages"]
+    # The rebuilt primitives' old vertex data is pruned: no accessor or bufferView is left unused.
+    unused = [m["pointer"] for m in report["messages"] if m["code"] == "UNUSED_OBJECT"]
+    assert not [p for p in unused if p.startswith(("/accessors", "/bufferViews"))], unused
     from bake import gltf
     doc = gltf.read(out / "level.glb")
     mats = [m for m in doc.json["materials"] if "occlusionTexture" in m]
