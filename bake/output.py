@@ -29,8 +29,8 @@ def level_glb(level, vertex_rows: list[tuple], lightmap_rows: list[tuple] = (), 
     writer = gltf.Writer(level.document)
     js = writer.json
     ao_of = {o.node: (t.name, r.ao) for t, r in vertex_rows for o in t.objects}
-    lm_of = {o.node: (t.name, r, p, t.settings.use_existing_uvs)
-             for (t, r), p in zip(lightmap_rows, atlas.placements if atlas else []) for o in t.objects}
+    lm_of = {o.node: (t.name, r, p) for (t, r), p in zip(lightmap_rows, atlas.placements if atlas else [])
+             for o in t.objects}
     lightmap = _Lightmaps(writer, atlas) if lightmap_rows else None
     by_mesh: dict[int, list] = {}
     for obj in level.objects:
@@ -96,24 +96,26 @@ class _Lightmaps:
             self.materials[(original, page, uv_set)] = len(js["materials"]) - 1
         return self.materials[(original, page, uv_set)]
 
-    def rebuild(self, doc, out: dict, obj, prim, ao, result, placement, replace_uv1: bool) -> None:
+    def rebuild(self, doc, out: dict, obj, prim, ao, result, placement) -> None:
         """Rewrite primitive json `out` of `obj` with its lightmap vertices: every attribute (and morph target)
         gathered through the layout's vertex map, `_AO` too when baked, plus the lightmap UVs and material.
-        The lightmap UVs are TEXCOORD_1, unless the input has a TEXCOORD_1 of its own that `replace_uv1`
-        (use_existing_uvs) does not claim: then the next free set, so the input's textures keep theirs.
+        The lightmap UVs are TEXCOORD_1, unless the input has a TEXCOORD_1 of its own that the charts did
+        not come from (use_existing_uvs): then the next free set, so the input's textures keep theirs.
         Triangle strips and fans become lists; degenerate triangles the import dropped stay dropped."""
         lay = result.layout
         _, width, height = self.atlas.pages[placement.page]
         src_face = lay.vmap[lay.faces[:, 0]]
         faces = lay.faces[(src_face >= prim.start) & (src_face < prim.start + prim.count)]
-        if not len(faces):
+        add = self.writer.add_accessor
+        if not len(faces):  # every triangle degenerate: the primitive stays as it was, with its _AO
+            if ao is not None:
+                out["attributes"]["_AO"] = add(ao[prim.start:prim.start + prim.count])
             return
         used, local = np.unique(faces, return_inverse=True)
         src = lay.vmap[used] - prim.start
-        add = self.writer.add_accessor
 
         uv_set = 1
-        if "TEXCOORD_1" in out["attributes"] and not replace_uv1:
+        if "TEXCOORD_1" in out["attributes"] and not lay.from_input_uvs:
             uv_set = 1 + max(int(name[9:]) for name in out["attributes"] if name.startswith("TEXCOORD_"))
         lightmap_uv = f"TEXCOORD_{uv_set}"
 

@@ -81,7 +81,7 @@ def closed_triangles(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     m = len(faces)
     graph = sparse.csr_matrix((np.ones(len(edge)), (face, m + edge)), shape=(m + len(uses), m + len(uses)))
     _, piece = csgraph.connected_components(graph, directed=False)
-    open_piece = np.zeros(piece.max() + 1, bool)
+    open_piece = np.zeros(piece.max(initial=-1) + 1, bool)
     np.logical_or.at(open_piece, piece[face], uses[edge] != 2)
     return ~open_piece[piece[:m]]
 

@@ -57,9 +57,8 @@ class SceneObject:
     uv1: np.ndarray | None = None
 
     def geometry_hash(self) -> str:
-        """Content hash of the world-space geometry (positions, normals, faces) and input lightmap UVs."""
-        uv = self.uv1.tobytes() if self.uv1 is not None else b""
-        return sha256_bytes(self.vertices.tobytes() + self.normals.tobytes() + self.faces.tobytes() + uv)
+        """Content hash of the world-space geometry (positions, normals, faces)."""
+        return sha256_bytes(self.vertices.tobytes() + self.normals.tobytes() + self.faces.tobytes())
 
 
 @dataclass
@@ -293,7 +292,8 @@ def _load_object(doc: gltf.Document, i: int, name: str, world: np.ndarray, world
 
 
 def _uv1(doc: gltf.Document, prims: list[Primitive], name: str) -> np.ndarray | None:
-    """The object's TEXCOORD_1 (n, 2) float64 when every primitive has a 2-component one, else None."""
+    """The object's TEXCOORD_1 (n, 2) float64 when every primitive has a 2-component one per vertex, else
+    None (a stage that wants it says so: nothing else reads it, so it never fails a load)."""
     meshes = doc.json["meshes"]
     parts = []
     for q in prims:
@@ -302,7 +302,7 @@ def _uv1(doc: gltf.Document, prims: list[Primitive], name: str) -> np.ndarray | 
             return None
         uv = gltf.accessor(doc, attrs["TEXCOORD_1"], f"{name}: TEXCOORD_1")
         if uv.ndim != 2 or uv.shape != (q.count, 2):
-            raise BakeError(f"{name}: primitive {q.primitive}: TEXCOORD_1 is not a VEC2 per vertex")
+            return None
         parts.append(uv.astype(np.float64))
     return np.concatenate(parts)
 

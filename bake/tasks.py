@@ -33,12 +33,14 @@ class Task:
     settings: object
     occluders: list[SceneObject]
     structural: bool
+    #: More input the stage's result depends on (the input UV1 a lightmap keeps), hashed into the key.
+    key_extra: str = ""
 
     @functools.cached_property
     def key(self) -> str:
         """Cache key: stage and its code version, settings, receiver geometry and occluder-set geometry."""
         parts = [self.stage, self.code_version, repr(sorted(as_dict(self.settings).items())), self.name,
-                 self.objects[0].geometry_hash()] + [o.geometry_hash() for o in self.occluders]
+                 self.objects[0].geometry_hash(), self.key_extra] + [o.geometry_hash() for o in self.occluders]
         return sha256_bytes("\0".join(parts).encode())
 
     @functools.cached_property

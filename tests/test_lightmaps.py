@@ -408,3 +408,33 @@ def test_per_vertex_ao_is_kept_on_lightmapped_objects(tmp_path):
     index = {tuple(p): a for p, a in zip(np.asarray(v, np.float32).astype(np.float64), res.ao)}
     np.testing.assert_array_equal(ao, [index[tuple(p)] for p in pos])
     assert validate(tmp_path / "out" / "level.glb")["issues"]["numErrors"] == 0
+
+
+def test_fallback_from_existing_uvs_keeps_the_input_uv1(tmp_path):
+    """use_existing_uvs on an object whose second primitive lacks TEXCOORD_1: charts are generated (with
+    the warning), so the first primitive's own TEXCOORD_1 is not the lightmap's: it stays, and the
+    lightmap takes TEXCOORD_2."""
+    from bake import config, gltf
+    from bake.scene import add_mesh, load_level
+    w = gltf.Writer()
+    v, f = quad((0, 0, 0), (2, 0, 0), (2, 2, 0), (0, 2, 0))
+    uv = np.array([[0.1, 0.1], [0.2, 0.1], [0.2, 0.2], [0.1, 0.2]], np.float32)
+    attrs = {"TEXCOORD_0": w.add_accessor(uv), "TEXCOORD_1": w.add_accessor(uv)}
+    add_mesh(w, "two", v, f, None, {"bake": {"tags": ["structural"]}}, None, attrs)
+    second = {"POSITION": w.add_accessor((v + [3, 0, 0]).astype(np.float32), minmax=True),
+              "TEXCOORD_0": w.add_accessor(uv)}
+    w.json["meshes"][0]["primitives"].append(
+        {"attributes": second, "indices": w.add_accessor(f.astype(np.uint32).ravel(),
+                                                         target=gltf.ELEMENT_ARRAY_BUFFER)})
+    (tmp_path / "level.glb").write_bytes(w.glb())
+    cfg = config.Config(stages={"vertex_ao": {"receivers": []},
+                                "lightmap_ao": {"samples": 16, "use_existing_uvs": True}})
+    plan = pipeline.make_plan(load_level(tmp_path / "level.glb", cfg.tags), cfg, tmp_path / "out")
+    rep = pipeline.run(plan)
+    assert any(m.startswith("two: use_existing_uvs: no usable TEXCOORD_1") for m in rep["warnings"])
+    doc = gltf.read(tmp_path / "out" / "level.glb")
+    first = doc.json["meshes"][0]["primitives"][0]
+    assert doc.json["materials"][first["material"]]["occlusionTexture"]["texCoord"] == 2
+    np.testing.assert_array_equal(np.unique(gltf.accessor(doc, first["attributes"]["TEXCOORD_1"]), axis=0),
+                                  np.unique(uv, axis=0))
+    assert validate(tmp_path / "out" / "level.glb")["issues"]["numErrors"] == 0

@@ -27,7 +27,8 @@ class Layout:
 
     vmap: (k,) object vertex of each lightmap vertex (xatlas splits vertices along chart seams);
     faces: (m, 3) lightmap vertices of each object face, in the object's face order; uv: (k, 2) float64;
-    chart: (m,) chart of each face (-1: xatlas left it out); density: texels per world unit used.
+    chart: (m,) chart of each face (-1: xatlas left it out); density: texels per world unit used;
+    from_input_uvs: whether the charts are the input's TEXCOORD_1 islands (`use_existing_uvs`).
     """
 
     vmap: np.ndarray
@@ -37,6 +38,7 @@ class Layout:
     width: int
     height: int
     density: float
+    from_input_uvs: bool = False
 
 
 def _xatlas(obj: SceneObject, density: float, padding: int, uvs: np.ndarray | None) -> xatlas.Atlas:
@@ -75,8 +77,8 @@ def layout(obj: SceneObject, texels_per_unit: float, max_resolution: int, paddin
     warnings = []
     uvs = obj.uv1 if use_existing_uvs else None
     if use_existing_uvs and (uvs is None or not np.isfinite(uvs).all()):
-        warnings.append(f"{obj.name}: use_existing_uvs: no usable TEXCOORD_1 (missing on a primitive, or not "
-                        f"finite): charts generated")
+        warnings.append(f"{obj.name}: use_existing_uvs: no usable TEXCOORD_1 (missing on a primitive, not "
+                        f"a VEC2 per vertex, or not finite): charts generated")
         uvs = None
     density = float(texels_per_unit)
     # A first guess from the area keeps a huge mesh from asking xatlas for a gigapixel atlas.
@@ -99,4 +101,5 @@ def layout(obj: SceneObject, texels_per_unit: float, max_resolution: int, paddin
     uv = uv.astype(np.float64) * [atlas.width, atlas.height] + padding
     chart = charts.astype(np.int64)[faces[:, 0]]
     chart[chart == np.iinfo(np.uint32).max] = -1  # xatlas's "no chart"
-    return Layout(vmap.astype(np.int64), faces.astype(np.int64), uv, chart, int(w), int(h), density), warnings
+    return Layout(vmap.astype(np.int64), faces.astype(np.int64), uv, chart, int(w), int(h), density,
+                  uvs is not None), warnings

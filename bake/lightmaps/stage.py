@@ -22,7 +22,7 @@ from typing import Callable
 import numpy as np
 
 from .. import estimator, rays, sampling, tasks as tasks_mod
-from ..files import BakeError, code_version
+from ..files import BakeError, code_version, sha256_bytes
 from ..scene import Level, SceneObject
 from ..tasks import Task
 from . import charts, fill, raster, seams
@@ -131,8 +131,14 @@ class Result:
 
 
 def tasks(level: Level, settings_for: Callable[[SceneObject], Settings]) -> list[Task]:
-    """The level's lightmap tasks (`bake.tasks.group`)."""
-    return tasks_mod.group(level, settings_for, NAME, CODE_VERSION)
+    """The level's lightmap tasks (`bake.tasks.group`); with `use_existing_uvs`, the input UV1 is part of
+    the cache key."""
+    out = tasks_mod.group(level, settings_for, NAME, CODE_VERSION)
+    for t in out:
+        uv1 = t.objects[0].uv1
+        if t.settings.use_existing_uvs and uv1 is not None:
+            t.key_extra = sha256_bytes(uv1.tobytes())
+    return out
 
 
 def _rays_for(fp: raster.Footprint, pt: raster.Patches, net: np.ndarray, key: np.uint64) -> estimator.RaysFor:
@@ -241,7 +247,8 @@ def result_bytes(result: Result) -> bytes:
     """A result as cache bytes: a sequence of .npy arrays (stats and warnings as JSON text). No timings."""
     lay = result.layout
     meta = json.dumps({"stats": result.stats, "warnings": result.warnings, "width": lay.width,
-                       "height": lay.height, "density": lay.density}, sort_keys=True)
+                       "height": lay.height, "density": lay.density, "from_input_uvs": lay.from_input_uvs},
+                      sort_keys=True)
     buf = io.BytesIO()
     for arr in (np.array(meta), lay.vmap, lay.faces, lay.uv, lay.chart, result.image, result.flags,
                 result.texels, result.raw, result.se, result.samples):
@@ -260,6 +267,7 @@ def load_result(task: Task, data: bytes) -> Result:
         raise BakeError(f"{task.name}: cached lightmap is unreadable; delete OUT/cache and re-bake") from None
     if len(faces) != len(task.objects[0].faces) or vmap.max(initial=0) >= len(task.objects[0].vertices):
         raise BakeError(f"{task.name}: cached lightmap does not match the object; delete OUT/cache and re-bake")
-    lay = charts.Layout(vmap, faces, uv, chart, meta["width"], meta["height"], meta["density"])
+    lay = charts.Layout(vmap, faces, uv, chart, meta["width"], meta["height"], meta["density"],
+                        meta["from_input_uvs"])
     return Result(lay, image, flags, texels, raw, se, samples, meta["stats"], meta["warnings"], cached=True)
 
