@@ -438,3 +438,23 @@ def test_fallback_from_existing_uvs_keeps_the_input_uv1(tmp_path):
     np.testing.assert_array_equal(np.unique(gltf.accessor(doc, first["attributes"]["TEXCOORD_1"]), axis=0),
                                   np.unique(uv, axis=0))
     assert validate(tmp_path / "out" / "level.glb")["issues"]["numErrors"] == 0
+
+
+def test_adaptive_passes_reach_the_target_and_stay_exact(tmp_path):
+    """target_error: passes go on until a texel's SE is at most the target or another pass would pass
+    max_samples; the values still agree with the exact table-top AO within their (smaller) errors."""
+    v, f, n = grid(8, -3.0, 3.0, -3.0, 3.0)
+    top_v, top_f = quad((-1, -0.5, 1), (1, -0.5, 1), (1, 0.5, 1), (-1, 0.5, 1))
+    plan, rep = bake_lightmaps(tmp_path, [
+        {"name": "floor", "vertices": v, "faces": f, "normals": n, "tags": ["structural"]},
+        {"name": "top", "vertices": top_v, "faces": top_f, "tags": ["structural"]}],
+        samples=64, target_error=0.006, max_samples=512, texels_per_unit=4)
+    floor = read_lightmapped(tmp_path / "out", plan, "floor")
+    valid = ~(floor.flags.ravel()[floor.result.texels] & lightmap_ao.INVALID).astype(bool)
+    done = (floor.se[valid] <= 0.006) | (floor.samples[valid] + 64 > 512)
+    assert done.all() and (floor.samples[valid] > 64).any() and (floor.samples[valid] == 64).any()
+
+    def exact(p):
+        return 1.0 - analytic.parallel_rectangle(p[:, 0], p[:, 1], -1.0, 1.0, -0.5, 0.5, 1.0)
+
+    _check_against(floor, exact, exact, "lightmap table top, adaptive")
