@@ -104,8 +104,10 @@ def html_bytes(report: dict) -> str:
         if st["status"] != "ran":
             continue
         flat = [_flatten(o) for o in st["objects"]]
-        cols = [c for c, v in flat[0].items() if isinstance(v, (int, float, str))] if flat else []
-        rows = [cols] + [[f"{o[c]:.4g}" if isinstance(o[c], float) else o[c] for c in cols] for o in flat]
+        # Columns of every row in first-seen order (a cached object has no phase timings).
+        cols = list(dict.fromkeys(c for o in flat for c, v in o.items() if isinstance(v, (int, float, str))))
+        rows = [cols] + [[f"{o[c]:.4g}" if isinstance(o.get(c), float) else o.get(c, "") for c in cols]
+                         for o in flat]
         parts.append(f"<h2>{esc(name)}</h2>" + table(rows))
         if st.get("pages"):
             keys = ["file", "width", "height", "covered_texels", "filled_texels"]

@@ -59,17 +59,34 @@ def same_shape(a: SceneObject, b: SceneObject) -> bool:
     return bool(np.allclose(ma, mb, rtol=0.0, atol=1e-5 * np.abs(ma).max()))
 
 
+def _bounds(obj: SceneObject) -> np.ndarray:
+    return np.stack([obj.vertices.min(axis=0), obj.vertices.max(axis=0)])
+
+
+def within(a: np.ndarray, b: np.ndarray, distance: float) -> bool:
+    """Whether two boxes (2, 3) (min and max corners) come closer than `distance`."""
+    gap = np.maximum(0.0, np.maximum(b[0] - a[1], a[0] - b[1]))
+    return bool(np.linalg.norm(gap) < distance)
+
+
 def group(level: Level, settings_for: Callable[[SceneObject], object], stage: str, code_version: str) -> list[Task]:
     """The stage's tasks: objects carrying one of their settings' `receivers` tags; instanced self-AO meshes
-    share a task when their shapes match."""
+    share a task when their shapes match.
+
+    A structural receiver's occluders are the structural objects whose bounds come within its cutoff D of
+    its own: nothing farther can be hit within D (and a point inside geometry is inside something that
+    reaches it), so its AO is the same, and editing a building re-bakes only the structures near it.
+    """
     structural = [o for o in level.objects if "structural" in o.tags]
+    bounds = {o.node: _bounds(o) for o in structural}
     out: list[Task] = []
     for obj in level.objects:
         s = settings_for(obj)
         if not obj.tags & set(s.receivers):
             continue
         if "structural" in obj.tags:
-            out.append(Task(stage, code_version, obj.name, [obj], s, structural, True))
+            near = [o for o in structural if o is obj or within(bounds[o.node], bounds[obj.node], s.distance)]
+            out.append(Task(stage, code_version, obj.name, [obj], s, near, True))
             continue
         match = next((t for t in out if not t.structural and not obj.skinned and not t.objects[0].skinned
                       and t.objects[0].mesh == obj.mesh and t.settings == s and same_shape(t.objects[0], obj)),
@@ -132,19 +149,25 @@ BIG_TASK_RAYS = 1 << 21
 def bake_all(tasks: list[Task], bake: Callable[..., R], estimate_rays: Callable[[Task], int], jobs: int = 1,
              progress: Callable[[int], None] | None = None) -> list[R]:
     """Bake several tasks with bake(task, jobs, progress, scene), results in input order. Structural tasks
-    share one Embree scene of all structural objects. Big tasks use every thread in turn; small ones (about
-    one block of rays) run side by side, one thread each, so a level of many small props keeps every core
-    busy."""
-    structural = next((t.occluders for t in tasks if t.structural), None)
-    shared = occluder_scene(structural) if structural else None
+    with the same occluder set share its Embree scene. Big tasks use every thread in turn; small ones
+    (about one block of rays) run side by side, one thread each, so a level of many small props keeps every
+    core busy."""
+    scenes: dict[tuple[int, ...], rays.RayScene] = {}
+    for t in tasks:
+        key = tuple(o.node for o in t.occluders)
+        if t.structural and key not in scenes:
+            scenes[key] = occluder_scene(t.occluders)
+
+    def scene_of(t: Task) -> rays.RayScene | None:
+        return scenes[tuple(o.node for o in t.occluders)] if t.structural else None
+
     results: dict[int, R] = {}
     small = []
     for i, t in enumerate(tasks):
         if estimate_rays(t) >= BIG_TASK_RAYS:
-            results[i] = bake(t, jobs, progress, shared if t.structural else None)
+            results[i] = bake(t, jobs, progress, scene_of(t))
         else:
             small.append(i)
-    done = rays.parallel_map(lambda i: bake(tasks[i], 1, progress, shared if tasks[i].structural else None),
-                             small, jobs)
+    done = rays.parallel_map(lambda i: bake(tasks[i], 1, progress, scene_of(tasks[i])), small, jobs)
     results.update(zip(small, done))
     return [results[i] for i in range(len(tasks))]

@@ -273,6 +273,24 @@ def test_a_changed_object_rebakes_alone(tmp_path):
     assert rows == {"floor": True, "top": False}  # the rigid top is self-occluded only; the floor never saw it
 
 
+def test_editing_a_structure_rebakes_only_those_within_reach(tmp_path):
+    """With D = 2, a box 10 units from the others occludes none of them: moving it re-bakes it alone;
+    moving a box next to the floor re-bakes the floor and that box, not the far one."""
+    v, f, n = grid(4, -3.0, 3.0, -3.0, 3.0)
+    floor = {"name": "floor", "vertices": v, "faces": f, "normals": n, "tags": ["structural"]}
+    near, far = _box((-1, -1, 0), (1, 1, 1), name="near"), _box((13, -1, 0), (15, 1, 1), name="far")
+
+    def bake(objs):
+        _, rep = bake_lightmaps(tmp_path, objs, samples=16, distance=2.0)
+        return {o["name"]: o["cached"] for o in rep["stages"]["lightmap_ao"]["objects"]}
+
+    bake([floor, near, far])
+    moved_far = {**far, "vertices": far["vertices"] + [0, 1, 0]}
+    assert bake([floor, near, moved_far]) == {"floor": True, "near": True, "far": False}
+    moved_near = {**near, "vertices": near["vertices"] + [0.5, 0, 0]}
+    assert bake([floor, moved_near, moved_far]) == {"floor": False, "near": False, "far": True}
+
+
 def test_thousands_of_tiny_triangles(tmp_path):
     """A soup of 3000 disjoint tiny triangles (xatlas makes a chart of each): every face is rasterized,
     the bake stays finite and valid."""

@@ -68,7 +68,8 @@ def test_unchanged_second_bake_rebakes_nothing(tmp_path):
 
 
 def test_changed_object_rebakes_only_what_depends_on_it(tmp_path):
-    """A prop's own setting re-bakes that prop; moving a structural object re-bakes every structural one."""
+    """A prop's own setting re-bakes that prop; moving a structural object re-bakes the structural ones within
+    its reach (here both)."""
     objs = _scene()
     level = write_level(tmp_path / "level.glb", objs)
     _bake(level, tmp_path / "out")
