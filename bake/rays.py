@@ -71,10 +71,12 @@ def closed_triangles(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     closed surface, every edge of the piece shared by exactly two faces. A box is closed even with split
     normals, and each of several boxes in one mesh on its own; a table top, an awning or a tessellated
     ground is open, however many of its edges are interior."""
-    _, pos = np.unique(vertices, axis=0, return_inverse=True)
+    rows = np.ascontiguousarray(vertices, np.float64) + 0.0  # -0.0 becomes 0.0: equal bytes, equal points
+    _, pos = np.unique(rows.view(np.dtype((np.void, rows.dtype.itemsize * 3))).ravel(), return_inverse=True)
     ends = pos.ravel()[faces][:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
     ends.sort(axis=1)
-    _, edge, uses = np.unique(ends, axis=0, return_inverse=True, return_counts=True)
+    _, edge, uses = np.unique(ends[:, 0] * np.int64(len(rows)) + ends[:, 1], return_inverse=True,
+                              return_counts=True)
     edge = edge.ravel()
     face = np.repeat(np.arange(len(faces)), 3)
     # Faces and edges as one bipartite graph: its components are the mesh's connected pieces.

@@ -21,6 +21,9 @@ def test_closed_triangles_judges_each_connected_piece():
     although most of its edges are interior, and a quad beside a box in one mesh is open alone."""
     bv, bf = _box((0, 0, 0), (1, 1, 1))
     assert rays.closed_triangles(bv, bf).all()
+    signed = bv.copy()
+    signed[:6][signed[:6] == 0] = -0.0  # two faces' copies of the corners at -0.0: still the same points
+    assert rays.closed_triangles(signed, bf).all()
     two_v = np.concatenate([bv, bv + 3.0])
     assert rays.closed_triangles(two_v, np.concatenate([bf, bf + len(bv)])).all()
     gv, gf, _ = grid(6, 0.0, 1.0, 0.0, 1.0)
