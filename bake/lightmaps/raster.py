@@ -97,19 +97,19 @@ def _fragments(tri: np.ndarray, face_ids: np.ndarray, width: int, height: int):
         x, y = lo[f, 0] + local % nx[f], lo[f, 1] + local // nx[f]
         square = np.stack([np.stack([x, y], 1), np.stack([x + 1, y], 1), np.stack([x + 1, y + 1], 1),
                            np.stack([x, y + 1], 1)], axis=1).astype(np.float64)
-        # Texels wholly inside their triangle (most of a big one) are their own square: only the others,
-        # along the edges, are clipped.
-        inside = np.ones(len(f), bool)
-        for e in range(3):
-            inside &= (_cross(tri[f, e][:, None], tri[f, (e + 1) % 3][:, None], square) >= 0).all(axis=1)
+        # Per edge of the triangle, whether all four texel corners lie inside its half-plane: then that
+        # edge cannot cut the texel (most texels of a big triangle are cut by none, those along an edge by
+        # one). All four outside one edge: the texel is not touched. Only the cuts left are clipped.
+        inside = np.stack([(_cross(tri[f, e][:, None], tri[f, (e + 1) % 3][:, None], square) >= 0)
+                           for e in range(3)], axis=1)
+        touched = inside.any(axis=2).all(axis=1)
         poly = np.repeat(square[:, -1:], 7, axis=1)
         poly[:, :4] = square
-        count = np.full(len(f), 4)
-        edge = np.flatnonzero(~inside)
-        clipped, n_clipped = square[edge], count[edge]
+        count = np.where(touched, 4, 0)
         for e in range(3):
-            clipped, n_clipped = clip_polygons(clipped, n_clipped, tri[f[edge], e], tri[f[edge], (e + 1) % 3])
-        poly[edge], count[edge] = clipped, n_clipped
+            cut = np.flatnonzero(touched & ~inside[:, e].all(axis=1))
+            clipped, n_clipped = clip_polygons(poly[cut], count[cut], tri[f[cut], e], tri[f[cut], (e + 1) % 3])
+            poly[cut], count[cut] = clipped[:, :7], n_clipped  # a triangle cuts a square to at most 7 corners
         yield y * width + x, face_ids[f], poly, count
 
 
