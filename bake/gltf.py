@@ -278,7 +278,8 @@ class Writer:
                     accessor_refs += [(attrs, k) for k in attrs]
                 if "indices" in prim:
                     accessor_refs.append((prim, "indices"))
-        accessor_refs += [(skin, "inverseBindMatrices") for skin in js.get("skins", []) if "inverseBindMatrices" in skin]
+        accessor_refs += [(skin, "inverseBindMatrices") for skin in js.get("skins", [])
+                          if "inverseBindMatrices" in skin]
         for anim in js.get("animations", []):
             accessor_refs += [(smp, k) for smp in anim.get("samplers", []) for k in ("input", "output") if k in smp]
         keep = sorted({c[k] for c, k in accessor_refs})

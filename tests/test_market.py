@@ -41,7 +41,8 @@ def test_market_bakes_and_validates(tmp_path):
     totals = report["stages"]["vertex_ao"]["totals"]
     assert totals["objects"] > 30 and totals["rays"] > 0
     lightmaps = report["stages"]["lightmap_ao"]
-    assert lightmaps["totals"]["objects"] == sum("structural" in o.tags for o in load_level(MARKET / "market.glb").objects)
+    structural = sum("structural" in o.tags for o in load_level(MARKET / "market.glb").objects)
+    assert lightmaps["totals"]["objects"] == structural
     assert lightmaps["pages"] and all((tmp_path / p["file"]).is_file() for p in lightmaps["pages"])
     t = lightmaps["totals"]
     assert t["invalid_filled"] + t["invalid_unresolved"] == t["invalid_found"] > 0
