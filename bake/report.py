@@ -34,6 +34,7 @@ def build(plan, results: dict[str, list[tuple]], walls: dict[str, float], jobs: 
             objects.append({
                 "name": task.name, "instances": [o.name for o in task.objects],
                 "occluders": "structural" if task.structural else "self",
+                "occluder_objects": len(task.occluders),
                 "rays": int(res.rays), "seconds": round(res.seconds, 6),
                 "rays_per_second": res.rays / res.seconds if res.seconds > 0 else 0.0,
                 "cached": res.cached, **res.report_fields(), **error_stats(res.se),
