@@ -198,6 +198,11 @@ def accessor(doc: Document, index: int, what: str = "accessor") -> np.ndarray:
     return out[:, 0] if ncomp == 1 else out
 
 
+#: Extensions that refer to no accessor or bufferView of their own (with every KHR_materials_* one).
+PRUNE_SAFE_EXTENSIONS = {"KHR_texture_transform", "KHR_lights_punctual", "KHR_mesh_quantization",
+                         "KHR_texture_basisu"}
+
+
 class Writer:
     """Builds one GLB: starts from a document (its data merged into a single binary buffer) and appends.
 
@@ -267,9 +272,11 @@ class Writer:
 
     def prune(self) -> None:
         """Drop accessors and bufferViews nothing refers to any more (a rebuilt primitive's old data), like
-        glTF-Transform's `prune`. Left alone when the document uses extensions, which may refer to either."""
+        glTF-Transform's `prune`. Left alone when the document uses an extension that may refer to either
+        (any but PRUNE_SAFE_EXTENSIONS)."""
         js = self.json
-        if js.get("extensionsUsed"):
+        if any(not e.startswith("KHR_materials_") and e not in PRUNE_SAFE_EXTENSIONS
+               for e in js.get("extensionsUsed", [])):
             return
         accessor_refs = []  # (container, key) pairs holding an accessor index
         for mesh in js.get("meshes", []):

@@ -59,14 +59,22 @@ def same_shape(a: SceneObject, b: SceneObject) -> bool:
     return bool(np.allclose(ma, mb, rtol=0.0, atol=1e-5 * np.abs(ma).max()))
 
 
+#: Scenes of per-receiver occluder sets may hold this many times the structural triangles in all, or
+#: NEAR_SETS_TRIANGLES if more (about 2 s of Embree builds), before all receivers share one scene.
+NEAR_SETS_LIMIT = 4
+NEAR_SETS_TRIANGLES = 1 << 20
+
+
 def _bounds(obj: SceneObject) -> np.ndarray:
     return np.stack([obj.vertices.min(axis=0), obj.vertices.max(axis=0)])
 
 
 def within(a: np.ndarray, b: np.ndarray, distance: float) -> bool:
-    """Whether two boxes (2, 3) (min and max corners) come closer than `distance`."""
+    """Whether two boxes (2, 3) (min and max corners) come closer than `distance`, plus a margin for the
+    rays' origin offset (256 float32 ULPs of the coordinates, `rays.offset_origins`; 1e-4 relative covers it)."""
     gap = np.maximum(0.0, np.maximum(b[0] - a[1], a[0] - b[1]))
-    return bool(np.linalg.norm(gap) < distance)
+    margin = 1e-4 * (1.0 + max(np.abs(a).max(), np.abs(b).max()))
+    return bool(np.linalg.norm(gap) < distance + margin)
 
 
 def group(level: Level, settings_for: Callable[[SceneObject], object], stage: str, code_version: str) -> list[Task]:
@@ -74,19 +82,32 @@ def group(level: Level, settings_for: Callable[[SceneObject], object], stage: st
     share a task when their shapes match.
 
     A structural receiver's occluders are the structural objects whose bounds come within its cutoff D of
-    its own: nothing farther can be hit within D (and a point inside geometry is inside something that
-    reaches it), so its AO is the same, and editing a building re-bakes only the structures near it.
+    its own: nothing farther can be hit within D, and a point inside geometry is inside a closed piece that
+    reaches it, so its AO is the same (but where far geometry is buried inside that piece, an inside ray
+    now meets the piece's back face instead: the point counts as inside). Editing a building re-bakes only
+    the structures near it. When the near sets' scenes would add up to more than NEAR_SETS_LIMIT times the
+    structural triangles and more than NEAR_SETS_TRIANGLES (a D as wide as a big level), every structural
+    receiver takes them all, in one shared scene.
     """
     structural = [o for o in level.objects if "structural" in o.tags]
     bounds = {o.node: _bounds(o) for o in structural}
+    near_sets: dict[int, list[SceneObject]] = {}
+    for obj in structural:
+        s = settings_for(obj)
+        if obj.tags & set(s.receivers):
+            near_sets[obj.node] = [o for o in structural
+                                   if o is obj or within(bounds[o.node], bounds[obj.node], s.distance)]
+    distinct = {tuple(o.node for o in near): near for near in near_sets.values()}
+    total = sum(len(o.faces) for near in distinct.values() for o in near)
+    if total > max(NEAR_SETS_LIMIT * sum(len(o.faces) for o in structural), NEAR_SETS_TRIANGLES):
+        near_sets = {node: structural for node in near_sets}
     out: list[Task] = []
     for obj in level.objects:
         s = settings_for(obj)
         if not obj.tags & set(s.receivers):
             continue
         if "structural" in obj.tags:
-            near = [o for o in structural if o is obj or within(bounds[o.node], bounds[obj.node], s.distance)]
-            out.append(Task(stage, code_version, obj.name, [obj], s, near, True))
+            out.append(Task(stage, code_version, obj.name, [obj], s, near_sets[obj.node], True))
             continue
         match = next((t for t in out if not t.structural and not obj.skinned and not t.objects[0].skinned
                       and t.objects[0].mesh == obj.mesh and t.settings == s and same_shape(t.objects[0], obj)),
@@ -149,25 +170,22 @@ BIG_TASK_RAYS = 1 << 21
 def bake_all(tasks: list[Task], bake: Callable[..., R], estimate_rays: Callable[[Task], int], jobs: int = 1,
              progress: Callable[[int], None] | None = None) -> list[R]:
     """Bake several tasks with bake(task, jobs, progress, scene), results in input order. Structural tasks
-    with the same occluder set share its Embree scene. Big tasks use every thread in turn; small ones
-    (about one block of rays) run side by side, one thread each, so a level of many small props keeps every
-    core busy."""
-    scenes: dict[tuple[int, ...], rays.RayScene] = {}
-    for t in tasks:
-        key = tuple(o.node for o in t.occluders)
-        if t.structural and key not in scenes:
-            scenes[key] = occluder_scene(t.occluders)
-
-    def scene_of(t: Task) -> rays.RayScene | None:
-        return scenes[tuple(o.node for o in t.occluders)] if t.structural else None
-
-    results: dict[int, R] = {}
-    small = []
+    with the same occluder set share its Embree scene, built when its first task comes and freed after its
+    last (so memory holds one at a time). Within a set, big tasks use every thread in turn; small ones
+    (about one block of rays) run side by side, one thread each, so many small props keep every core busy."""
+    groups: dict[tuple[int, ...] | None, list[int]] = {}
     for i, t in enumerate(tasks):
-        if estimate_rays(t) >= BIG_TASK_RAYS:
-            results[i] = bake(t, jobs, progress, scene_of(t))
-        else:
-            small.append(i)
-    done = rays.parallel_map(lambda i: bake(tasks[i], 1, progress, scene_of(tasks[i])), small, jobs)
-    results.update(zip(small, done))
+        groups.setdefault(tuple(o.node for o in t.occluders) if t.structural else None, []).append(i)
+    results: dict[int, R] = {}
+    for key, members in groups.items():
+        scene = occluder_scene(tasks[members[0]].occluders) if key is not None else None
+        small = []
+        for i in members:
+            if estimate_rays(tasks[i]) >= BIG_TASK_RAYS:
+                results[i] = bake(tasks[i], jobs, progress, scene)
+            else:
+                small.append(i)
+        done = rays.parallel_map(lambda i: bake(tasks[i], 1, progress, scene), small, jobs)
+        results.update(zip(small, done))
+        scene = None  # freed before the next set's scene is built
     return [results[i] for i in range(len(tasks))]

@@ -109,7 +109,8 @@ def _fragments(tri: np.ndarray, face_ids: np.ndarray, width: int, height: int):
         for e in range(3):
             cut = np.flatnonzero(touched & ~inside[:, e].all(axis=1))
             clipped, n_clipped = clip_polygons(poly[cut], count[cut], tri[f[cut], e], tri[f[cut], (e + 1) % 3])
-            poly[cut], count[cut] = clipped[:, :7], n_clipped  # a triangle cuts a square to at most 7 corners
+            # A triangle cuts a square to at most 7 corners.
+            poly[cut], count[cut] = clipped[:, :7], np.minimum(n_clipped, 7)
         yield y * width + x, face_ids[f], poly, count
 
 
