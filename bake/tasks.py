@@ -170,22 +170,38 @@ BIG_TASK_RAYS = 1 << 21
 def bake_all(tasks: list[Task], bake: Callable[..., R], estimate_rays: Callable[[Task], int], jobs: int = 1,
              progress: Callable[[int], None] | None = None) -> list[R]:
     """Bake several tasks with bake(task, jobs, progress, scene), results in input order. Structural tasks
-    with the same occluder set share its Embree scene, built when its first task comes and freed after its
-    last (so memory holds one at a time). Within a set, big tasks use every thread in turn; small ones
-    (about one block of rays) run side by side, one thread each, so many small props keep every core busy."""
+    with the same occluder set share its Embree scene, built when the set's first task comes and freed after
+    its last. A set with a big task bakes its big tasks with every thread in turn, then its small ones (about
+    one block of rays) side by side; sets of small tasks only, and self-AO tasks, run side by side, one
+    thread each, so many small props or buildings keep every core busy (at most `jobs` scenes in memory)."""
     groups: dict[tuple[int, ...] | None, list[int]] = {}
     for i, t in enumerate(tasks):
         groups.setdefault(tuple(o.node for o in t.occluders) if t.structural else None, []).append(i)
+    big = {i for i, t in enumerate(tasks) if estimate_rays(t) >= BIG_TASK_RAYS}
     results: dict[int, R] = {}
-    for key, members in groups.items():
-        scene = occluder_scene(tasks[members[0]].occluders) if key is not None else None
-        small = []
+
+    def run_unit(members: list[int], threads: int) -> None:
+        """Bake tasks of one occluder set (or self-AO tasks) with one scene, `threads` each."""
+        scene = occluder_scene(tasks[members[0]].occluders) if tasks[members[0]].structural else None
         for i in members:
-            if estimate_rays(tasks[i]) >= BIG_TASK_RAYS:
-                results[i] = bake(tasks[i], jobs, progress, scene)
-            else:
-                small.append(i)
-        done = rays.parallel_map(lambda i: bake(tasks[i], 1, progress, scene), small, jobs)
-        results.update(zip(small, done))
-        scene = None  # freed before the next set's scene is built
+            results[i] = bake(tasks[i], threads, progress, scene)
+
+    units: list[list[int]] = []
+    for key, members in groups.items():
+        if key is None:
+            units += [[i] for i in members if i not in big]
+            for i in members:
+                if i in big:
+                    run_unit([i], jobs)
+        elif any(i in big for i in members):
+            scene = occluder_scene(tasks[members[0]].occluders)
+            for i in members:
+                if i in big:
+                    results[i] = bake(tasks[i], jobs, progress, scene)
+            small = [i for i in members if i not in big]
+            results.update(zip(small, rays.parallel_map(lambda i: bake(tasks[i], 1, progress, scene), small, jobs)))
+            scene = None  # freed before the next set's scene is built
+        else:
+            units.append(members)
+    rays.parallel_map(lambda unit: run_unit(unit, 1), units, jobs)
     return [results[i] for i in range(len(tasks))]
