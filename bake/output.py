@@ -18,8 +18,8 @@ MEASUREMENT_FILES = ("report.json", "report.html")
 
 def level_glb(level, vertex_rows: list[tuple], lightmap_rows: list[tuple] = (), atlas=None) -> bytes:
     """The input level as one GLB: each per-vertex baked primitive with a `_AO` attribute (FLOAT SCALAR in
-    [0, 1]), each lightmapped one rebuilt with TEXCOORD_1 and a material whose occlusionTexture (texCoord 1)
-    is its page's 16-bit PNG.
+    [0, 1]), each lightmapped one rebuilt with lightmap UVs (TEXCOORD_1, or the next free set) and a material
+    whose occlusionTexture, on those UVs, is its page's 16-bit PNG.
 
     vertex_rows / lightmap_rows: (Task, Result) pairs of vertex_ao / lightmap_ao; atlas: their
     `pages.Atlas`. Nodes of one mesh whose baked data come from the same tasks share the mesh; a node whose

@@ -171,10 +171,9 @@ def _atlas(plan: Plan, rows: list[tuple]) -> pages.Atlas:
 
 def page_stats(atlas: pages.Atlas) -> list[dict]:
     """Per page: file, size, texels covered (baked) and filled (covered plus padding), objects on it."""
-    names = sorted(atlas.exr, key=lambda n: int(n[5:-4]))
     return [{"file": f"{LIGHTMAPS}/{name}", "width": w, "height": h, "covered_texels": page.covered,
              "filled_texels": page.filled, "objects": page.objects}
-            for name, (page, w, h) in zip(names, atlas.pages)]
+            for name, (page, w, h) in zip(atlas.exr, atlas.pages)]  # both in page order
 
 
 def prune_pages(plan: Plan, written: set[str]) -> None:

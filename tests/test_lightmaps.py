@@ -132,7 +132,7 @@ def test_box_through_plane_marks_and_fills_inside_texels(tmp_path):
     lm = read_lightmapped(tmp_path / "out", plan, "ground")
     flags = lm.flags.ravel()[lm.result.texels]
     invalid = (flags & lightmap_ao.INVALID).astype(bool)
-    mean, _, _ = footprint_means(lm, lambda p: np.abs(p[:, :2]).max(axis=1), k=8)
+    # The footprint's nearest and farthest points from the box's axis, in the max norm (inside: below 1).
     _, nearest, farthest = footprint_means(lm, lambda p: np.abs(p[:, :2]).max(axis=1), k=8)
     assert invalid[farthest < 0.999].all(), "a texel wholly inside the box is valid"
     assert not invalid[nearest > 1.001].any(), "a texel wholly outside the box is invalid"
@@ -199,6 +199,12 @@ def test_seams_measured_and_reduced(tmp_path):
     assert after["mean"] < 0.5 * before["mean"] and after["max"] < before["max"]
 
 
+def _baked_files(out):
+    """Every file of a baked directory but the two reports (which hold timings), path -> bytes."""
+    return {p.relative_to(out).as_posix(): p.read_bytes() for p in out.rglob("*")
+            if p.is_file() and p.name not in ("report.json", "report.html")}
+
+
 def test_outputs_exr_png_gltf(tmp_path):
     """Pages are half-float Y EXRs with ZIP and the bake's settings and input hash in the header; the
     glTF's occlusionTexture (texCoord 1) is a 16-bit PNG of the same page; the Khronos validator reports
@@ -231,13 +237,10 @@ def test_outputs_exr_png_gltf(tmp_path):
     manifest = json.loads((out / "manifest.json").read_text())
     assert "lightmaps/page_0.exr" in manifest["files"]
     assert manifest["stages"]["lightmap_ao"]["pages"][0]["file"] == "lightmaps/page_0.exr"
-    before = {p.name: p.read_bytes() for p in out.rglob("*") if p.is_file() and p.suffix != ".html"
-              and p.name != "report.json"}
+    before = _baked_files(out)
     _, again = bake_lightmaps(tmp_path, objects, jobs=2, samples=16, texels_per_unit=4)
     assert again["stages"]["lightmap_ao"]["totals"]["cached"] == 2
-    after = {p.name: p.read_bytes() for p in out.rglob("*") if p.is_file() and p.suffix != ".html"
-             and p.name != "report.json"}
-    assert before == after
+    assert _baked_files(out) == before
 
 
 def test_thread_count_does_not_change_bytes(tmp_path, monkeypatch):
@@ -254,8 +257,7 @@ def test_thread_count_does_not_change_bytes(tmp_path, monkeypatch):
     for jobs in (1, 2):
         shutil.rmtree(out, ignore_errors=True)
         bake_lightmaps(tmp_path, objects, jobs=jobs, samples=32, texels_per_unit=4)
-        files.append({p.relative_to(out).as_posix(): p.read_bytes() for p in out.rglob("*")
-                      if p.is_file() and p.name not in ("report.json", "report.html")})
+        files.append(_baked_files(out))
     assert files[0] == files[1]
 
 
@@ -398,7 +400,6 @@ def test_fewer_pages_removes_stale_pages(tmp_path):
     assert (tmp_path / "out" / "lightmaps" / "page_1.exr").exists()
     bake_lightmaps(tmp_path, objs[:1], samples=16, texels_per_unit=12, page_size=64, max_resolution=64)
     assert sorted(p.name for p in (tmp_path / "out" / "lightmaps").iterdir()) == ["page_0.exr"]
-    assert pipeline.LIGHTMAPS == "lightmaps"
 
 
 def test_per_vertex_ao_is_kept_on_lightmapped_objects(tmp_path):

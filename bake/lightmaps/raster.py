@@ -149,12 +149,13 @@ def rasterize(lay: Layout) -> Footprint:
     cdf[first[1:] - 1] = 1.0
     # The chart of a texel: the chart with the most area in it (xatlas's padding keeps charts apart, so
     # normally the only one).
-    pair_chart = lay.chart[face]
-    pairs, inverse = np.unique(np.stack([owner, pair_chart], 1), axis=0, return_inverse=True)
+    span = int(lay.chart.max(initial=0)) + 1
+    pairs, inverse = np.unique(owner * span + lay.chart[face], return_inverse=True)
     pair_area = np.bincount(inverse.ravel(), weights=area, minlength=len(pairs))
-    best = np.lexsort((-pair_area, pairs[:, 0]))
-    best = best[np.r_[True, pairs[best[1:], 0] != pairs[best[:-1], 0]]] if len(best) else best
-    return Footprint(texels, np.minimum(total, 1.0), pairs[best, 1], first, face, corners, cdf, owner + cdf,
+    pair_owner, pair_chart = np.divmod(pairs, span)
+    best = np.lexsort((-pair_area, pair_owner))
+    best = best[np.r_[True, pair_owner[best[1:]] != pair_owner[best[:-1]]]] if len(best) else best
+    return Footprint(texels, np.minimum(total, 1.0), pair_chart[best], first, face, corners, cdf, owner + cdf,
                      int(np.count_nonzero(~usable)))
 
 

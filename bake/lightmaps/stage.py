@@ -5,7 +5,8 @@ rasterization into covered texels (`raster`), then the shared RQMC estimator (`b
 ray's origin spread over its texel's footprint on the surface, the normal there, and the direction: one
 4D Owen-scrambled Sobol net per replicate (dimensions 0-1 direction, 2-3 position), shifted per texel and
 replicate. A texel value is thus the AO averaged over its footprint. Texels whose probe rays mostly hit
-back faces are inside geometry: they cast no AO rays and are filled from their chart (`fill`). Then
+closed back faces are inside geometry: they cast no AO rays and are filled from their chart (`fill`); in
+the others, rays that start inside are left out. Then
 dilation into the padding, and least-squares seam reduction (`seams`). Rectangles go onto shared pages
 at write time (`pages`).
 """
@@ -80,9 +81,9 @@ class Result:
 
     layout: charts and UVs (texel units of the rectangle); image (h, w) float32 final AO; flags (h, w)
     uint8 (COVERED, INVALID found inside geometry, UNRESOLVED: its chart had no valid texel, PADDING:
-    dilated); per covered texel (ids y * w + x, ascending): raw (AO as baked, before filling), se, samples
-    (the rays that counted: those that started outside geometry).
-    stats: charts, zero-area UV triangles, seam discontinuity before and after; warnings: density clamps;
+    dilated); per covered texel (ids y * w + x, ascending): se and samples (the rays that counted: those
+    that started outside geometry). stats: zero-area UV triangles, seam discontinuity before and after;
+    warnings: density clamps;
     phases: seconds per phase of this run's bake (empty when cached).
     """
 
@@ -90,7 +91,6 @@ class Result:
     image: np.ndarray
     flags: np.ndarray
     texels: np.ndarray
-    raw: np.ndarray
     se: np.ndarray
     samples: np.ndarray
     stats: dict
@@ -110,7 +110,8 @@ class Result:
         invalid = np.count_nonzero(flags & INVALID)
         unresolved = np.count_nonzero(flags & UNRESOLVED)
         return {"texels": self.receivers, "width": int(flags.shape[1]), "height": int(flags.shape[0]),
-                "charts": self.stats["charts"], "texels_per_unit": self.stats["density"],
+                "charts": int(len(np.unique(self.layout.chart[self.layout.chart >= 0]))),
+                "texels_per_unit": self.layout.density,
                 "samples": float(self.samples.mean()) if self.samples.size else 0.0,
                 "mean_ao": float(self.ao.mean()) if self.receivers else 1.0,
                 "invalid_found": int(invalid), "invalid_filled": int(invalid - unresolved),
@@ -204,12 +205,12 @@ def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = Non
     seam = seams.find(obj, lay)
     before = seams.discontinuity(seam, image)
     image = np.clip(seams.reduce(seam, image, covered), 0.0, 1.0)
-    stats = {"charts": int(len(np.unique(lay.chart[lay.chart >= 0]))), "zero_area_uv_faces": fp.zero_area_faces,
-             "density": lay.density, "seams_before": before, "seams_after": seams.discontinuity(seam, image)}
+    stats = {"zero_area_uv_faces": fp.zero_area_faces, "seams_before": before,
+             "seams_after": seams.discontinuity(seam, image)}
     clock.lap("seams")
-    return Result(lay, image.astype(np.float32), flags.reshape(h, w), fp.texels, raw.astype(np.float32),
-                  values[:, 1].astype(np.float32), samples.astype(np.int32), stats, warnings,
-                  cast + probe_rays, time.perf_counter() - start, phases=clock.seconds)
+    return Result(lay, image.astype(np.float32), flags.reshape(h, w), fp.texels, values[:, 1].astype(np.float32),
+                  samples.astype(np.int32), stats, warnings, cast + probe_rays, time.perf_counter() - start,
+                  phases=clock.seconds)
 
 
 def ao_rays(fp: raster.Footprint, pt: raster.Patches, s: Settings, key: np.uint64) -> estimator.RaysFor:
@@ -251,7 +252,7 @@ def result_bytes(result: Result) -> bytes:
                       sort_keys=True)
     buf = io.BytesIO()
     for arr in (np.array(meta), lay.vmap, lay.faces, lay.uv, lay.chart, result.image, result.flags,
-                result.texels, result.raw, result.se, result.samples):
+                result.texels, result.se, result.samples):
         np.save(buf, arr, allow_pickle=False)
     return buf.getvalue()
 
@@ -261,13 +262,13 @@ def load_result(task: Task, data: bytes) -> Result:
     buf = io.BytesIO(data)
     try:
         meta = json.loads(str(np.load(buf, allow_pickle=False)))
-        vmap, faces, uv, chart, image, flags, texels, raw, se, samples = (np.load(buf, allow_pickle=False)
-                                                                           for _ in range(10))
+        vmap, faces, uv, chart, image, flags, texels, se, samples = (np.load(buf, allow_pickle=False)
+                                                                      for _ in range(9))
     except ValueError:
         raise BakeError(f"{task.name}: cached lightmap is unreadable; delete OUT/cache and re-bake") from None
     if len(faces) != len(task.objects[0].faces) or vmap.max(initial=0) >= len(task.objects[0].vertices):
         raise BakeError(f"{task.name}: cached lightmap does not match the object; delete OUT/cache and re-bake")
     lay = charts.Layout(vmap, faces, uv, chart, meta["width"], meta["height"], meta["density"],
                         meta["from_input_uvs"])
-    return Result(lay, image, flags, texels, raw, se, samples, meta["stats"], meta["warnings"], cached=True)
+    return Result(lay, image, flags, texels, se, samples, meta["stats"], meta["warnings"], cached=True)
 
