@@ -44,3 +44,20 @@ stages:
     seed: 0
     inside_threshold: 0.5  # texels whose probe rays hit closed back faces more often are inside geometry and
                            # filled from their chart; rays starting inside are left out of the others
+
+  # AO fields for `field` props (DESIGN.md stage 5): per node of a grid over the object's bounds grown by
+  # D, full-sphere rays against the object alone; OUT/fields/<object>.exr (half RGBA slice atlas, z-major)
+  # with a JSON sidecar per object (dims, bounds, transform, encoding A = (sqrt(3) v, Vbar)).
+  ao_fields:
+    receivers: [field]
+    voxel_size: 0.25      # largest node spacing, world units
+    resolution: null      # or: nodes along the box's longest side (overrides voxel_size)
+    max_resolution: 64    # most nodes per axis; bigger boxes get wider voxels (warned)
+    samples: 256
+    distance: 1.0         # the field's reach D: how far the prop darkens its surroundings (finite)
+    falloff: 1.0
+    target_error: null
+    max_samples: 1024
+    seed: 0
+    inside_threshold: 0.5  # nodes whose probe rays mostly hit closed back faces are inside the object and
+                           # take the mean of their outside neighbours

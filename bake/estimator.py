@@ -31,6 +31,20 @@ RaysFor = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
 
 
 @dataclass(frozen=True)
+class Moments:
+    """What a stage averages per ray: `values` (w (k,) occlusion weights, dirs (k, 3)) -> (k, channels),
+    and the error its adaptive passes drive down, `error` (per-channel standard errors (k, channels)) -> (k,)."""
+
+    channels: int
+    values: Callable[[np.ndarray, np.ndarray], np.ndarray]
+    error: Callable[[np.ndarray], np.ndarray]
+
+
+#: The AO stages' moment: the occlusion weight alone.
+WEIGHT = Moments(1, lambda w, dirs: w[:, None], lambda se: se[:, 0])
+
+
+@dataclass(frozen=True)
 class RaySettings:
     """Parameters every ray-baked AO stage has (pipeline.yaml `stages.<stage>`, or per object in extras)."""
 
@@ -119,8 +133,8 @@ def back_fraction(scene: rays.RayScene, probe_rays: RaysFor, idx: np.ndarray, jo
 
 @dataclass
 class Passes:
-    """Accumulated replicate means per receiver: sums, sums of squares and counts of the replicates that
-    count, passes run (replicate ids follow them), rays that counted; and all rays cast."""
+    """Accumulated replicate means per receiver: sums and sums of squares (n, channels) and counts of the
+    replicates that count, passes run (replicate ids follow them), rays that counted; and all rays cast."""
 
     s1: np.ndarray
     s2: np.ndarray
@@ -129,21 +143,30 @@ class Passes:
     used: np.ndarray
     rays: int = 0
 
+    def means(self) -> np.ndarray:
+        """Mean of each channel over the replicates that count (n, channels); 0 where none did."""
+        return np.where(self.reps[:, None] > 0, self.s1 / np.maximum(self.reps, 1)[:, None], 0.0)
+
+    def errors(self) -> np.ndarray:
+        """Standard error of each channel's mean (n, channels). One without passes has SE 0; one with a
+        single replicate that counts has no spread to measure: SE 1."""
+        r = self.reps[:, None]
+        return np.where(r >= 2, standard_error(self.s1, self.s2, np.maximum(r, 2)), np.where(r == 1, 1.0, 0.0))
+
     def finish(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(AO in [0, 1], standard error, samples: the rays that counted) per receiver. One without passes
-        reads AO 0, SE 0; one with a single replicate that counts has no spread to measure: SE 1."""
-        r = np.maximum(self.reps, 1)
-        ao = np.where(self.reps > 0, np.clip(1.0 - self.s1 / r, 0.0, 1.0), 0.0)
-        se = np.where(self.reps >= 2, standard_error(self.s1, self.s2, np.maximum(self.reps, 2)),
-                      np.where(self.reps == 1, 1.0, 0.0))
-        return ao, se, self.used
+        """(AO in [0, 1], standard error, samples: the rays that counted) per receiver, from channel 0 (the
+        occlusion weight). One without passes reads AO 0, SE 0."""
+        ao = np.where(self.reps > 0, np.clip(1.0 - self.means()[:, 0], 0.0, 1.0), 0.0)
+        return ao, self.errors()[:, 0], self.used
 
 
 def run_passes(scene: rays.RayScene, n: int, rays_for: RaysFor, active: np.ndarray, settings: RaySettings,
-               jobs: int = 1, progress: Callable[[int], None] | None = None, outside_only: bool = False) -> Passes:
-    """RQMC passes over receivers `active` of n: one pass, or adaptive passes while their standard error is
-    above `target_error` and another pass fits `max_samples`. Blocks of receivers run on `jobs` threads;
-    a receiver's rays depend only on its identity, so results do not depend on the blocking.
+               jobs: int = 1, progress: Callable[[int], None] | None = None, outside_only: bool = False,
+               moments: Moments = WEIGHT) -> Passes:
+    """RQMC passes over receivers `active` of n: one pass, or adaptive passes while their standard error
+    (`moments.error`) is above `target_error` and another pass fits `max_samples`. Blocks of receivers run
+    on `jobs` threads; a receiver's rays depend only on its identity, so results do not depend on the
+    blocking. Each replicate keeps the mean of `moments.values` over its rays.
 
     outside_only: rays starting inside geometry (`weights_outside`) are left out, each replicate's mean
     taken over the rest (a ratio estimator), and a replicate with none left does not count. For receivers
@@ -151,7 +174,9 @@ def run_passes(scene: rays.RayScene, n: int, rays_for: RaysFor, active: np.ndarr
     """
     m = settings.net_size
     per_pass = sampling.REPLICATES * m
-    acc = Passes(np.zeros(n), np.zeros(n), np.zeros(n, np.int64), np.zeros(n, np.int64), np.zeros(n, np.int64))
+    c = moments.channels
+    acc = Passes(np.zeros((n, c)), np.zeros((n, c)), np.zeros(n, np.int64), np.zeros(n, np.int64),
+                 np.zeros(n, np.int64))
     while len(active):
         first = acc.passes[active[0]] * sampling.REPLICATES
         replicate_ids = np.arange(first, first + sampling.REPLICATES)
@@ -164,25 +189,27 @@ def run_passes(scene: rays.RayScene, n: int, rays_for: RaysFor, active: np.ndarr
                 w, ok = weights(scene, org, dirs, settings), None
             if progress:
                 progress(len(w))
-            w = w.reshape(len(chunk), sampling.REPLICATES, m)
+            vals = moments.values(w, dirs).reshape(len(chunk), sampling.REPLICATES, m, c)
             if ok is None:
-                return np.stack([w.mean(axis=2), np.full(w.shape[:2], m)], axis=2)
-            ok = ok.reshape(w.shape)
+                return np.concatenate([vals.mean(axis=2), np.full((len(chunk), sampling.REPLICATES, 1), m)], axis=2)
+            ok = ok.reshape(vals.shape[:3])
             count = ok.sum(axis=2)
-            return np.stack([np.where(ok, w, 0).sum(axis=2) / np.maximum(count, 1), count], axis=2)
+            sums = np.where(ok[..., None], vals, 0).sum(axis=2)
+            return np.concatenate([sums / np.maximum(count, 1)[..., None], count[..., None]], axis=2)
 
         out = np.concatenate(rays.parallel_map(run, _blocks(active, per_pass), jobs))
-        means, counted = out[..., 0], out[..., 1]
-        good = counted > 0
+        means, counted = out[..., :c], out[..., c]
+        good = (counted > 0)[..., None]
         acc.used[active] += counted.sum(axis=1).astype(np.int64)
         acc.s1[active] += (means * good).sum(axis=1)
         acc.s2[active] += (np.square(means) * good).sum(axis=1)
-        acc.reps[active] += good.sum(axis=1).astype(np.int64)
+        acc.reps[active] += good[..., 0].sum(axis=1).astype(np.int64)
         acc.passes[active] += 1
         acc.rays += len(active) * per_pass
         if settings.target_error is None:
             break
-        r = acc.reps[active]
-        se = np.where(r >= 2, standard_error(acc.s1[active], acc.s2[active], np.maximum(r, 2)), np.inf)
+        r = acc.reps[active, None]
+        se = moments.error(np.where(r >= 2, standard_error(acc.s1[active], acc.s2[active], np.maximum(r, 2)),
+                                    np.inf))
         active = active[(se > settings.target_error) & ((acc.passes[active] + 1) * per_pass <= settings.max_samples)]
     return acc

@@ -14,6 +14,7 @@ from typing import Callable
 
 from . import __version__, config as config_mod, output, report, settings as settings_mod, vertex_ao
 from .files import BakeError, atomic_write, canonical_json
+from .fields import stage as ao_fields
 from .lightmaps import pages, stage as lightmap_ao
 from .scene import Level, SceneObject, load_level
 
@@ -22,9 +23,10 @@ NOT_SELECTED = "not selected (--only)"
 #: The stages in run order. Each has NAME, CODE_VERSION, Settings, tasks(level, settings_for), estimate_rays(task)
 #: bake_tasks(tasks, jobs, progress), result_bytes(result) and load_result(task, data) for the cache, and
 #: report_row(result) with the keys of COUNTS summed per stage.
-STAGES = {vertex_ao.NAME: vertex_ao, lightmap_ao.NAME: lightmap_ao}
-#: Where lightmap pages are written, inside OUT.
+STAGES = {vertex_ao.NAME: vertex_ao, lightmap_ao.NAME: lightmap_ao, ao_fields.NAME: ao_fields}
+#: Where lightmap pages and AO fields are written, inside OUT.
 LIGHTMAPS = "lightmaps"
+FIELDS = "fields"
 
 
 @dataclass
@@ -148,25 +150,45 @@ def run(plan: Plan, jobs: int = 1, progress: Callable[[str, int], Callable[[int]
     files = {f"{LIGHTMAPS}/{name}": data for name, data in (atlas.exr.items() if atlas else [])}
     files["level.glb"] = output.level_glb(plan.level, results.get(vertex_ao.NAME, []), lm_rows, atlas)
     extras = {lightmap_ao.NAME: {"pages": page_stats(atlas)}} if atlas else {}
+    field_rows = results.get(ao_fields.NAME, [])
+    if field_rows:
+        fields = _field_files(plan, field_rows)
+        files.update(fields)
+        extras[ao_fields.NAME] = {"files": sorted(fields)}
     rep = report.build(plan, results, walls, jobs, time.perf_counter() - start, extras)
     files["report.json"] = canonical_json(rep)
     files["report.html"] = report.html_bytes(rep).encode()
     for name, data in files.items():
         atomic_write(out / name, data)
     prune_cache(plan)
-    prune_pages(plan, set(files))
+    prune_outputs(plan, set(files), lightmap_ao.NAME, LIGHTMAPS, "page_*.exr")
+    prune_outputs(plan, set(files), ao_fields.NAME, FIELDS, "*")
     output.write_manifest(plan, results, __version__, {name: st.CODE_VERSION for name, st in STAGES.items()},
                           extras)
     return rep
 
 
+def _exr_attributes(plan: Plan, stage, settings) -> dict[str, str]:
+    """EXR header attributes of a stage's images: stage, code version, settings and input hash."""
+    return {"bake_stage": stage.NAME, "bake_code_version": stage.CODE_VERSION,
+            "bake_settings": canonical_json(settings_mod.as_dict(settings)).decode().strip(),
+            "bake_input_sha256": plan.level.input_hash}
+
+
 def _atlas(plan: Plan, rows: list[tuple]) -> pages.Atlas:
     """The lightmap pages of this run's lightmap results; EXR headers carry settings and input hash."""
     sp = next(sp for sp in plan.stages if sp.name == lightmap_ao.NAME)
-    attributes = {"bake_stage": lightmap_ao.NAME, "bake_code_version": lightmap_ao.CODE_VERSION,
-                  "bake_settings": canonical_json(settings_mod.as_dict(sp.settings)).decode().strip(),
-                  "bake_input_sha256": plan.level.input_hash}
-    return pages.build([(t.name, r.image, r.flags) for t, r in rows], sp.settings.page_size, attributes)
+    return pages.build([(t.name, r.image, r.flags) for t, r in rows], sp.settings.page_size,
+                       _exr_attributes(plan, lightmap_ao, sp.settings))
+
+
+def _field_files(plan: Plan, rows: list[tuple]) -> dict[str, bytes]:
+    """Each field's EXR atlas and per-instance JSON sidecars (`fields.stage.files`); the EXR header carries
+    the object's own settings (with its overrides)."""
+    out = {}
+    for t, r in rows:
+        out.update(ao_fields.files(t, r, FIELDS, _exr_attributes(plan, ao_fields, t.settings)))
+    return out
 
 
 def page_stats(atlas: pages.Atlas) -> list[dict]:
@@ -176,14 +198,15 @@ def page_stats(atlas: pages.Atlas) -> list[dict]:
             for name, (page, w, h) in zip(atlas.exr, atlas.pages)]  # both in page order
 
 
-def prune_pages(plan: Plan, written: set[str]) -> None:
-    """Delete lightmap pages this run did not write (fewer pages now, or no lightmaps), unless the lightmap
-    stage was left out by --only (its outputs are kept then)."""
-    if any(sp.name == lightmap_ao.NAME and sp.skipped == NOT_SELECTED for sp in plan.stages):
+def prune_outputs(plan: Plan, written: set[str], stage: str, subdir: str, pattern: str) -> None:
+    """Delete a stage's files in OUT/subdir matching `pattern` that this run did not write (fewer pages,
+    a field object removed, or the stage no longer runs), unless --only left the stage out (its outputs
+    are kept then)."""
+    if any(sp.name == stage and sp.skipped == NOT_SELECTED for sp in plan.stages):
         return
-    folder = plan.out / LIGHTMAPS
-    for path in sorted(folder.glob("page_*.exr")) if folder.is_dir() else []:
-        if f"{LIGHTMAPS}/{path.name}" not in written:
+    folder = plan.out / subdir
+    for path in sorted(folder.glob(pattern)) if folder.is_dir() else []:
+        if f"{subdir}/{path.name}" not in written and not path.name.startswith("."):
             path.unlink()
     if folder.is_dir() and not any(folder.iterdir()):
         folder.rmdir()

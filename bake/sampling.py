@@ -69,27 +69,40 @@ def tangent_frames(normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return t, bt
 
 
-def hemisphere_directions(normals: np.ndarray, net: np.ndarray, shifts: np.ndarray) -> np.ndarray:
-    """World directions, float32 (n * R * m, 3), cosine-distributed about each unit normal (n, 3).
-
-    net: (m, >= 2) points of [0, 1)^d, its first two coordinates used; shifts: (n, R, >= 2) per receiver and
-    replicate; normals (n, 3) per receiver or (n, R * m, 3) per ray. The point u, shifted to
-    frac(u + s), maps to r = sqrt(u1), phi = 2 pi u2, z = sqrt(1 - u1) (density cos(theta)/pi). The shift
-    of u2 is a rotation by 2 pi s2 about the normal, so phi's cosine and sine come from angle sums of the
-    net's and the shift's (a few float32 multiplies per ray instead of trigonometry per ray).
-    Ordering: receiver-major, then replicate, then net point.
-    """
-    n, reps, m = len(normals), shifts.shape[1], len(net)
+def _local_directions(net: np.ndarray, shifts: np.ndarray, sphere: bool) -> np.ndarray:
+    """Unit directions (n, R, m, 3) float32 from net points (m, >= 2) shifted per receiver and replicate by
+    shifts (n, R, >= 2): u = frac(net + shift), phi = 2 pi u2. Cosine hemisphere about +z: r = sqrt(u1),
+    z = sqrt(1 - u1) (density cos(theta)/pi); uniform sphere: z = 1 - 2 u1, r = 2 sqrt(u1 (1 - u1))
+    (density 1/(4 pi), Archimedes' hat-box map). The shift of u2 is a rotation by 2 pi s2 about z, so
+    phi's cosine and sine come from angle sums of the net's and the shift's (a few float32 multiplies per
+    ray instead of trigonometry per ray)."""
+    n, reps, m = shifts.shape[0], shifts.shape[1], len(net)
     u = net[None, None, :, 0].astype(np.float32) + shifts[:, :, None, 0].astype(np.float32)
     u -= u >= 1.0
     c0, s0 = np.cos(2 * np.pi * net[:, 1]).astype(np.float32), np.sin(2 * np.pi * net[:, 1]).astype(np.float32)
     c1 = np.cos(2 * np.pi * shifts[:, :, 1:2]).astype(np.float32)
     s1 = np.sin(2 * np.pi * shifts[:, :, 1:2]).astype(np.float32)
     local = np.empty((n, reps, m, 3), np.float32)  # written in place: no stacked temporaries
-    r = np.sqrt(u)
+    if sphere:
+        r = np.float32(2.0) * np.sqrt(np.maximum(u * (np.float32(1.0) - u), np.float32(0.0)))
+        np.subtract(np.float32(1.0), np.float32(2.0) * u, out=local[..., 2])
+    else:
+        r = np.sqrt(u)
+        np.sqrt(np.maximum(np.float32(1.0) - u, np.float32(0.0)), out=local[..., 2])
     np.multiply(r, c0 * c1 - s0 * s1, out=local[..., 0])
     np.multiply(r, s0 * c1 + c0 * s1, out=local[..., 1])
-    np.sqrt(np.maximum(np.float32(1.0) - u, np.float32(0.0)), out=local[..., 2])
+    return local
+
+
+def hemisphere_directions(normals: np.ndarray, net: np.ndarray, shifts: np.ndarray) -> np.ndarray:
+    """World directions, float32 (n * R * m, 3), cosine-distributed about each unit normal (n, 3).
+
+    net: (m, >= 2) points of [0, 1)^d, its first two coordinates used; shifts: (n, R, >= 2) per receiver and
+    replicate; normals (n, 3) per receiver or (n, R * m, 3) per ray (`_local_directions`).
+    Ordering: receiver-major, then replicate, then net point.
+    """
+    n, reps, m = len(normals), shifts.shape[1], len(net)
+    local = _local_directions(net, shifts, sphere=False)
     if normals.ndim == 3:
         flat = normals.reshape(-1, 3).astype(np.float32)
         t, b = tangent_frames(flat)
@@ -98,3 +111,9 @@ def hemisphere_directions(normals: np.ndarray, net: np.ndarray, shifts: np.ndarr
     t, b = tangent_frames(normals)
     frame = np.stack([t, b, normals], axis=1).astype(np.float32)
     return np.matmul(local.reshape(n, reps * m, 3), frame).reshape(-1, 3)
+
+
+def sphere_directions(net: np.ndarray, shifts: np.ndarray) -> np.ndarray:
+    """World directions, float32 (n * R * m, 3), uniform over the whole sphere, for n receivers with
+    shifts (n, R, >= 2) (`_local_directions`). Same ordering as `hemisphere_directions`."""
+    return _local_directions(net, shifts, sphere=True).reshape(-1, 3)

@@ -38,8 +38,9 @@ class SceneObject:
     """One node with a mesh, in world space (float64), as the bake stages see it.
 
     vertices: (n, 3) world positions; normals: (n, 3) unit world normals; faces: (m, 3) int64 into vertices.
-    local_vertices / linear: the mesh's own vertices and the node's world linear part (3x3), so that
-    instanced meshes can be baked once. tags: the object's tags; settings: extras.bake per stage.
+    linear / translation: the node's world transform (3x3 linear part, translation; identity for skinned
+    meshes, whose vertices are posed into world space), so that instanced meshes can be baked once and a
+    field baked in the object's frame moves with it. tags: the object's tags; settings: extras.bake per stage.
     """
 
     name: str
@@ -52,6 +53,7 @@ class SceneObject:
     tags: frozenset[str]
     settings: dict = field(default_factory=dict)
     linear: np.ndarray = field(default_factory=lambda: np.eye(3))
+    translation: np.ndarray = field(default_factory=lambda: np.zeros(3))
     skinned: bool = False
     #: (n, 2) the input's TEXCOORD_1 (lightmap UVs) when every primitive has one, else None.
     uv1: np.ndarray | None = None
@@ -271,9 +273,9 @@ def _load_object(doc: gltf.Document, i: int, name: str, world: np.ndarray, world
         blend = _skin_blend(doc, node, prims, worlds, name, len(local))
         world_v = np.einsum("vij,vj->vi", blend[:, :3, :3], local) + blend[:, :3, 3]
         world_n = np.einsum("vji,vj->vi", np.linalg.inv(blend[:, :3, :3]), local_n)
-        linear = np.eye(3)
+        linear, translation = np.eye(3), np.zeros(3)
     else:
-        linear = world[:3, :3]
+        linear, translation = world[:3, :3], world[:3, 3]
         if abs(np.linalg.det(linear)) <= 1e-12 * np.prod(np.linalg.norm(linear, axis=0)) or not linear.any():
             warnings.append(f"{name}: skipped: zero scale (a hidden object)")
             return None
@@ -288,7 +290,7 @@ def _load_object(doc: gltf.Document, i: int, name: str, world: np.ndarray, world
         length[broken] = 1.0
     faces_all = _drop_degenerate(world_v, faces_all, name, warnings)
     return SceneObject(name, i, mesh_index, world_v, world_n / length[:, None], faces_all, prims, frozenset(),
-                       linear=linear, skinned=skinned, uv1=_uv1(doc, prims, name))
+                       linear=linear, translation=translation, skinned=skinned, uv1=_uv1(doc, prims, name))
 
 
 def _uv1(doc: gltf.Document, prims: list[Primitive], name: str) -> np.ndarray | None:

@@ -1,0 +1,249 @@
+"""ao_fields stage: a directional AO volume per `field` object (Hill 2010: "average + directional visibility,
+like second order SH"), so a moving table still darkens the floor under it.
+
+Per node of the object's grid (`grid`): full-sphere RQMC rays (uniform directions from the shared Sobol
+net, rotated per node and replicate) against the object alone, occlusion weighted by w(t) = (1 - t/D)^p
+(DESIGN.md, "The AO quantity"). Kept per replicate: mean w and mean w * direction, so
+Vbar = 1 - mean(w) and v = -mean(w * direction): the integral of the direction over the sphere is exactly
+0, so a node nothing occludes is exactly the identity. Boundary nodes are the identity by construction
+(`grid`) and cast no rays. A node whose probe rays mostly hit closed back faces is inside the object: it
+takes the mean of its outside 6-neighbours, ring by ring inward (extrapolation from outside, so a
+receiver beside the object is not darkened by the inside, which nobody sees).
+A receiver's AO error, whatever its normal, is at most se(Vbar) + 2 |se(v)| (AO = Vbar + 2 v.n).
+"""
+from __future__ import annotations
+
+import io
+import json
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from .. import estimator, images, rays, sampling, tasks as tasks_mod
+from ..files import BakeError, canonical_json, code_version
+from ..scene import Level, SceneObject
+from ..tasks import Task
+from . import field as field_mod, grid as grid_mod
+
+NAME = "ao_fields"
+CODE_VERSION = code_version([sys.modules[__name__], grid_mod, field_mod, estimator, tasks_mod, sampling, rays],
+                            ["embreex", "numpy", "scipy"])
+#: Node flags in a result.
+BOUNDARY, INSIDE = 1, 2
+#: Largest nodes per axis: 512^3 RGBA half is 1 GiB.
+MAX_NODES = 512
+
+
+@dataclass(frozen=True)
+class Settings(estimator.RaySettings):
+    """ao_fields parameters (pipeline.yaml `stages.ao_fields`, or `extras.bake.ao_fields` per object).
+
+    `distance` is the field's reach D (world units, finite): the box is the object's bounds grown by D.
+    `inside_threshold`: a node whose 16 probe rays hit closed back faces more often than this is inside
+    the object and is filled from its outside neighbours (None: no test, every node is traced).
+    """
+
+    receivers: tuple[str, ...] = ("field",)
+    #: Largest node spacing in world units.
+    voxel_size: float = 0.25
+    #: Nodes along the box's longest side instead of `voxel_size` (None: use voxel_size).
+    resolution: int | None = None
+    #: Most nodes per axis; a bigger box gets wider voxels, with a warning.
+    max_resolution: int = 64
+    distance: float = 1.0
+
+    def __post_init__(self):
+        super().__post_init__()
+        if not 0 < self.distance < math.inf:
+            raise ValueError(f"'distance' must be finite and > 0 (a field's box is its object grown by D), "
+                             f"got {self.distance}")
+        if not 0 < self.voxel_size < math.inf:
+            raise ValueError(f"'voxel_size' must be a finite number > 0, got {self.voxel_size}")
+        if not 2 <= self.max_resolution <= MAX_NODES:
+            raise ValueError(f"'max_resolution' must be in [2, {MAX_NODES}], got {self.max_resolution}")
+        if self.resolution is not None and not 2 <= self.resolution <= self.max_resolution:
+            raise ValueError(f"'resolution' must be in [2, max_resolution = {self.max_resolution}] or null, "
+                             f"got {self.resolution}")
+
+
+#: Per ray: occlusion weight, and weight times direction; error bound of the AO whatever the normal.
+MOMENTS = estimator.Moments(4, lambda w, d: np.concatenate([w[:, None], w[:, None] * d], axis=1),
+                            lambda se: se[:, 0] + 2.0 * np.linalg.norm(se[:, 1:4], axis=1))
+
+
+@dataclass
+class Result:
+    """One field: grid (object space), the world voxel size used, A per node (count, 4) float32 in storage
+    order (x fastest), flags per node (BOUNDARY, INSIDE); per interior (non-boundary) node, ids ascending in
+    `interior`: the AO error bound (an inside node's is its neighbours') and the rays that counted;
+    warnings: clamped or under-resolved grids."""
+
+    grid: grid_mod.Grid
+    voxel: float
+    values: np.ndarray
+    flags: np.ndarray
+    interior: np.ndarray
+    se: np.ndarray
+    samples: np.ndarray
+    warnings: list[str] = field(default_factory=list)
+    rays: int = 0
+    seconds: float = 0.0
+    cached: bool = False
+
+    COUNTS = ("nodes", "inside_nodes")
+
+    @property
+    def receivers(self) -> int:
+        return len(self.interior)
+
+    def report_fields(self) -> dict:
+        """Per field: dims, nodes, world voxel size, nodes inside the object, rays per node that counted, and
+        the mean visibility Vbar over all nodes."""
+        return {"dims": list(self.grid.dims), "nodes": self.grid.count, "voxel_size": self.voxel,
+                "inside_nodes": int(np.count_nonzero(self.flags & INSIDE)),
+                "samples": float(self.samples.mean()) if self.samples.size else 0.0,
+                "mean_visibility": float(self.values[:, 3].mean())}
+
+
+def _local(obj: SceneObject) -> np.ndarray:
+    """The object's vertices in its own frame."""
+    return (obj.vertices - obj.translation) @ np.linalg.inv(obj.linear).T
+
+
+def object_grid(obj: SceneObject, s: Settings) -> tuple[grid_mod.Grid, float]:
+    """The grid of `obj` under settings `s` (`grid.make_grid`)."""
+    return grid_mod.make_grid(_local(obj), obj.linear, s.distance, s.voxel_size, s.resolution, s.max_resolution)
+
+
+def tasks(level: Level, settings_for: Callable[[SceneObject], Settings]) -> list[Task]:
+    """One task per field object, instances of one mesh with the same shape sharing it (`bake.tasks.group`);
+    the occluder is always the object alone, even when it is also structural."""
+    out = tasks_mod.group(level, settings_for, NAME, CODE_VERSION)
+    for t in out:
+        t.occluders, t.structural = [t.objects[0]], False
+    return out
+
+
+def grid_warnings(name: str, s: Settings, voxel: float) -> list[str]:
+    """What a user should know about a field's grid: voxels widened to fit max_resolution, or wider than D."""
+    out = []
+    asked = s.voxel_size if s.resolution is None else None
+    if asked is not None and voxel > asked * (1 + 1e-9):
+        out.append(f"{name}: field voxel size raised from {asked:g} to {voxel:.4g} to fit max_resolution "
+                   f"{s.max_resolution} nodes per axis")
+    if voxel > s.distance:
+        out.append(f"{name}: field voxels ({voxel:.4g}) are wider than its reach D = {s.distance:g}, so the "
+                   f"field cannot resolve its falloff")
+    return out
+
+
+def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = None,
+         scene: rays.RayScene | None = None) -> Result:
+    """Trace the interior nodes of one object's field, fill inside nodes, encode."""
+    start = time.perf_counter()
+    obj, s = task.objects[0], task.settings
+    grid, voxel = object_grid(obj, s)
+    scene = scene or tasks_mod.occluder_scene([obj])
+    origins = scene.to_local(grid.nodes() @ obj.linear.T + obj.translation)
+    flags = np.where(grid.boundary(), BOUNDARY, 0).astype(np.uint8)
+    traced = np.flatnonzero(flags == 0)
+    key = sampling.object_key(s.seed, task.name)
+
+    def rays_for(net: np.ndarray, salt: np.uint64) -> estimator.RaysFor:
+        def make(chunk: np.ndarray, replicate_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            shifts = sampling.receiver_shifts(key ^ salt, chunk, replicate_ids)
+            return np.repeat(origins[chunk], len(replicate_ids) * len(net), axis=0), \
+                sampling.sphere_directions(net, shifts)
+        return make
+
+    probe_rays = 0
+    if s.inside_threshold is not None and len(traced):
+        probe = rays_for(sampling.sobol_net(estimator.INSIDE_RAYS, s.seed + 1), estimator.INSIDE_SALT)
+        inside = estimator.back_fraction(scene, probe, traced, jobs, progress) > s.inside_threshold
+        flags[traced[inside]] |= INSIDE
+        probe_rays = len(traced) * estimator.INSIDE_RAYS
+    outside = np.flatnonzero(flags == 0)
+    acc = estimator.run_passes(scene, grid.count, rays_for(sampling.sobol_net(s.net_size, s.seed), np.uint64(0)),
+                               outside, s, jobs, progress, moments=MOMENTS)
+    means = acc.means()  # untraced nodes read 0 occlusion: the identity
+    # v in the object's frame: directions turn with the object (`field.rotation`).
+    values = field_mod.encode(1.0 - means[:, 0], -means[:, 1:4] @ field_mod.rotation(obj.linear))
+    se = MOMENTS.error(acc.errors())
+    filled, _ = tasks_mod.fill_from_neighbours(np.c_[values, se], ~(flags & INSIDE).astype(bool), grid.edges())
+    values = filled[:, :4].astype(np.float32)
+    interior = np.flatnonzero(~(flags & BOUNDARY).astype(bool))
+    return Result(grid, voxel, values, flags, interior, filled[interior, 4].astype(np.float32),
+                  acc.used[interior].astype(np.int32), grid_warnings(task.name, s, voxel), acc.rays + probe_rays,
+                  time.perf_counter() - start)
+
+
+def estimate_rays(task: Task) -> int:
+    """Rays the first pass of `task` will cast: its interior nodes times rays per node."""
+    s = task.settings
+    nx, ny, nz = object_grid(task.objects[0], s)[0].dims
+    probe = estimator.INSIDE_RAYS if s.inside_threshold is not None else 0
+    return (nx - 2) * (ny - 2) * (nz - 2) * (sampling.REPLICATES * s.net_size + probe)
+
+
+def bake_tasks(tasks: list[Task], jobs: int = 1, progress: Callable[[int], None] | None = None) -> list[Result]:
+    """Bake several tasks, results in input order (`bake.tasks.bake_all`)."""
+    return tasks_mod.bake_all(tasks, bake, estimate_rays, jobs, progress)
+
+
+def result_bytes(result: Result) -> bytes:
+    """A result as cache bytes: .npy arrays (grid and warnings as JSON text first). No timings."""
+    g = result.grid
+    meta = json.dumps({"lo": g.lo.tolist(), "hi": g.hi.tolist(), "dims": list(g.dims), "voxel": result.voxel,
+                       "warnings": result.warnings}, sort_keys=True)
+    buf = io.BytesIO()
+    for arr in (np.array(meta), result.values, result.flags, result.interior, result.se, result.samples):
+        np.save(buf, arr, allow_pickle=False)
+    return buf.getvalue()
+
+
+def load_result(task: Task, data: bytes) -> Result:
+    """A cached result of `task` (0 rays and 0 s this run), from `result_bytes` output."""
+    buf = io.BytesIO(data)
+    try:
+        meta = json.loads(str(np.load(buf, allow_pickle=False)))
+        values, flags, interior, se, samples = (np.load(buf, allow_pickle=False) for _ in range(5))
+    except ValueError:
+        raise BakeError(f"{task.name}: cached field is unreadable; delete OUT/cache and re-bake") from None
+    grid = grid_mod.Grid(np.array(meta["lo"]), np.array(meta["hi"]), tuple(meta["dims"]))
+    if values.shape != (grid.count, 4):
+        raise BakeError(f"{task.name}: cached field does not match its grid; delete OUT/cache and re-bake")
+    return Result(grid, meta["voxel"], values, flags, interior, se, samples, meta["warnings"], cached=True)
+
+
+def files(task: Task, result: Result, folder: str, attributes: dict[str, str]) -> dict[str, bytes]:
+    """The field's outputs, paths relative to OUT: `<folder>/<task>.exr`, the half RGBA slice atlas
+    (`grid.to_atlas`) with string header `attributes`, shared by the task's instances, and one
+    `<folder>/<object>.json` sidecar per instance with its own transform."""
+    g, s = result.grid, task.settings
+    atlas = grid_mod.to_atlas(result.values, g.dims, field_mod.IDENTITY)
+    texture = f"{task.name}.exr"
+    out = {f"{folder}/{texture}": images.exr_bytes({c: atlas[..., i] for i, c in enumerate("RGBA")},
+                                                   {**attributes, "bake_object": task.name})}
+    columns, rows = grid_mod.atlas_shape(g.dims)
+    corners = np.array([[(g.lo, g.hi)[(k >> a) & 1][a] for a in range(3)] for k in range(8)])
+    for obj in task.objects:
+        m = field_mod.transform_matrix(obj.linear, obj.translation)
+        world = corners @ obj.linear.T + obj.translation
+        out[f"{folder}/{obj.name}.json"] = canonical_json({
+            "object": obj.name, "texture": texture, "encoding": field_mod.ENCODING,
+            "dims": list(g.dims), "grid": "nodes: node i of n along an axis at lo + i (hi - lo) / (n - 1); "
+                                          "boundary nodes on the box hold the identity (0, 0, 0, 1)",
+            "bounds_object": [g.lo.tolist(), g.hi.tolist()],
+            "bounds_world": [world.min(axis=0).tolist(), world.max(axis=0).tolist()],
+            "transform": m.tolist(),
+            "atlas": {"columns": columns, "rows": rows, "width": columns * g.dims[0], "height": rows * g.dims[1],
+                      "order": "z-major: slice z is the tile at column z % columns, row z // columns, row 0 "
+                               "at the top; in a tile, column = x node, row = y node"},
+            "distance": s.distance, "falloff": s.falloff, "samples": s.samples,
+            "voxel_size": result.voxel, "spacing_world": g.spacing(obj.linear).tolist(),
+        })
+    return out
