@@ -73,7 +73,9 @@ def load(path: Path) -> Field:
     path = Path(path)
     meta = json.loads(path.read_text())
     channels, _ = images.read_exr(path.parent / meta["texture"])
-    image = np.stack([channels[c] for c in "RGBA"], axis=2).astype(np.float32)
+    # OpenEXR's File API reads R, G, B, A back as one interleaved "RGBA" channel.
+    image = channels["RGBA"] if "RGBA" in channels else np.stack([channels[c] for c in "RGBA"], axis=2)
+    image = image.astype(np.float32)
     dims = tuple(meta["dims"])
     return Field(meta["object"], grid_mod.from_atlas(image, dims), np.array(meta["bounds_object"][0]),
                  np.array(meta["bounds_object"][1]), np.array(meta["transform"]), float(meta["distance"]),
