@@ -67,7 +67,7 @@ def bake_objects(tmp: Path, objects: list[dict], jobs: int = 1, **settings) -> d
     tmp.mkdir(parents=True, exist_ok=True)
     level_path = write_level(tmp / "level.glb", objects)
     cfg = config.Config(stages={"vertex_ao": {"receivers": ["rigid", "structural"], **settings},
-                                "lightmap_ao": {"receivers": []}})
+                                "lightmap_ao": {"receivers": []}, "ao_fields": {"receivers": []}})
     level = load_level(level_path, cfg.tags)
     plan = pipeline.make_plan(level, cfg, tmp / "out")
     pipeline.run(plan, jobs)
@@ -178,7 +178,8 @@ def bake_lightmaps(tmp: Path, objects: list[dict], jobs: int = 1, **settings):
     """Write `objects` as a level, bake lightmap_ao (vertex_ao off) with `settings`; (plan, report)."""
     tmp.mkdir(parents=True, exist_ok=True)
     level_path = write_level(tmp / "level.glb", objects)
-    cfg = config.Config(stages={"vertex_ao": {"receivers": []}, "lightmap_ao": settings})
+    cfg = config.Config(stages={"vertex_ao": {"receivers": []}, "lightmap_ao": settings,
+                                "ao_fields": {"receivers": []}})
     level = load_level(level_path, cfg.tags)
     plan = pipeline.make_plan(level, cfg, tmp / "out")
     return plan, pipeline.run(plan, jobs)

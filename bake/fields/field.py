@@ -158,21 +158,13 @@ def ao(fields: list[Field], points: np.ndarray, normals: np.ndarray, transforms:
                             if fields else np.zeros((0, len(points), 4)), product), normals)
 
 
-def interpolation_error(field: Field, points: np.ndarray, transform: np.ndarray | None = None) -> np.ndarray:
-    """An estimate of the trilinear interpolation error of the AO at world points (n,), whatever the
-    normal: (1/8) sum over axes of the largest second difference over the cell's corners (the classic
-    bound h^2/8 sum |f_ii|, with h^2 f_ii estimated by node differences; their noise makes it larger).
-    A change of A by (drgb, da) changes the AO by at most |da| + (2/sqrt(3)) |drgb|."""
-    v = field.values.astype(np.float64)
-    second = np.zeros(v.shape[:3] + (3,))
-    for axis in range(3):  # storage axes z, y, x; a box face reuses its inner neighbour's difference
-        if v.shape[2 - axis] < 3:
-            continue  # two nodes: both on the boundary, the identity, linear in between
-        d2 = np.diff(v, 2, axis=2 - axis)
-        d2 = np.concatenate([d2.take([0], axis=2 - axis), d2, d2.take([-1], axis=2 - axis)], axis=2 - axis)
-        second[..., axis] = np.abs(d2[..., 3]) + (2.0 / SQRT3) * np.linalg.norm(d2[..., :3], axis=-1)
+def corner_max(field: Field, node_values: np.ndarray, points: np.ndarray,
+               transform: np.ndarray | None = None) -> np.ndarray:
+    """The largest of per-node values (nz, ny, nx, k) over the 8 nodes of each world point's cell (n, k);
+    0 outside the box (a node standard error at a sampled point, say: a trilinear mix of estimates has at
+    most the largest error of its corners)."""
     inside, i0, frac = _cell(field, points, transform)
-    worst = np.zeros((len(inside), 3))
+    worst = np.zeros((len(inside), node_values.shape[-1]))
     for idx, _ in _corners(i0, frac):
-        worst = np.maximum(worst, second[idx[:, 2], idx[:, 1], idx[:, 0]])
-    return np.where(inside, worst.sum(axis=1) / 8.0, 0.0)
+        worst = np.maximum(worst, node_values[idx[:, 2], idx[:, 1], idx[:, 0]])
+    return np.where(inside[:, None], worst, 0.0)

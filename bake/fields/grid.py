@@ -64,10 +64,13 @@ def make_grid(local: np.ndarray, linear: np.ndarray, distance: float, voxel_size
     lo, hi = local.min(axis=0) - grow, local.max(axis=0) + grow
     extent = (hi - lo) * np.linalg.norm(linear, axis=0)  # world length of the box's sides
     voxel = voxel_size if voxel_size is not None else extent.max() / (resolution - 1)
-    longest = math.ceil(extent.max() / voxel - 1e-9) + 1
-    if longest > max_resolution:
+
+    def cells(e: float) -> int:  # a side of 32.0000005 voxels (float32 input) is 32, not 33
+        return math.ceil(e / voxel * (1.0 - 1e-6))
+
+    if cells(extent.max()) + 1 > max_resolution:
         voxel = extent.max() / (max_resolution - 1)
-    dims = tuple(int(max(2, min(max_resolution, math.ceil(e / voxel - 1e-9) + 1))) for e in extent)
+    dims = tuple(int(max(2, min(max_resolution, cells(e) + 1))) for e in extent)
     return Grid(lo, hi, dims), float(voxel)
 
 

@@ -141,17 +141,25 @@ def grid_warnings(name: str, s: Settings, voxel: float) -> list[str]:
     return out
 
 
-def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = None,
-         scene: rays.RayScene | None = None) -> Result:
-    """Trace the interior nodes of one object's field, fill inside nodes, encode."""
-    start = time.perf_counter()
-    obj, s = task.objects[0], task.settings
-    grid, voxel = object_grid(obj, s)
-    scene = scene or tasks_mod.occluder_scene([obj])
-    origins = scene.to_local(grid.nodes() @ obj.linear.T + obj.translation)
-    flags = np.where(grid.boundary(), BOUNDARY, 0).astype(np.uint8)
-    traced = np.flatnonzero(flags == 0)
-    key = sampling.object_key(s.seed, task.name)
+@dataclass
+class Visibility:
+    """Full-sphere visibility at points: A (n, 4) with rgb in the world frame, the AO error bound (n,)
+    (an inside point's is its neighbours' once filled), whether each point is inside the object, the rays
+    that counted per point, and all rays cast."""
+
+    values: np.ndarray
+    se: np.ndarray
+    inside: np.ndarray
+    samples: np.ndarray
+    rays: int
+
+
+def visibility(scene: rays.RayScene, points: np.ndarray, s: Settings, key: np.uint64, jobs: int = 1,
+               progress: Callable[[int], None] | None = None) -> Visibility:
+    """The encoded visibility moments at world points (n, 3) against `scene` (the field's nodes, or any
+    point a test wants the 2-band value of without a grid). Points inside (`inside_threshold`) cast no AO
+    rays and read the identity here; `bake` fills them. A point's rays depend on its index and `key`."""
+    origins = scene.to_local(points)
 
     def rays_for(net: np.ndarray, salt: np.uint64) -> estimator.RaysFor:
         def make(chunk: np.ndarray, replicate_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -160,25 +168,42 @@ def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = Non
                 sampling.sphere_directions(net, shifts)
         return make
 
+    n = len(points)
+    inside = np.zeros(n, bool)
     probe_rays = 0
-    if s.inside_threshold is not None and len(traced):
+    if s.inside_threshold is not None and n:
         probe = rays_for(sampling.sobol_net(estimator.INSIDE_RAYS, s.seed + 1), estimator.INSIDE_SALT)
-        inside = estimator.back_fraction(scene, probe, traced, jobs, progress) > s.inside_threshold
-        flags[traced[inside]] |= INSIDE
-        probe_rays = len(traced) * estimator.INSIDE_RAYS
-    outside = np.flatnonzero(flags == 0)
-    acc = estimator.run_passes(scene, grid.count, rays_for(sampling.sobol_net(s.net_size, s.seed), np.uint64(0)),
-                               outside, s, jobs, progress, moments=MOMENTS)
-    means = acc.means()  # untraced nodes read 0 occlusion: the identity
-    # v in the object's frame: directions turn with the object (`field.rotation`).
-    values = field_mod.encode(1.0 - means[:, 0], -means[:, 1:4] @ field_mod.rotation(obj.linear))
-    se = MOMENTS.error(acc.errors())
+        inside = estimator.back_fraction(scene, probe, np.arange(n), jobs, progress) > s.inside_threshold
+        probe_rays = n * estimator.INSIDE_RAYS
+    acc = estimator.run_passes(scene, n, rays_for(sampling.sobol_net(s.net_size, s.seed), np.uint64(0)),
+                               np.flatnonzero(~inside), s, jobs, progress, moments=MOMENTS)
+    means = acc.means()  # points without rays read 0 occlusion: the identity
+    return Visibility(field_mod.encode(1.0 - means[:, 0], -means[:, 1:4]), MOMENTS.error(acc.errors()), inside,
+                      acc.used, acc.rays + probe_rays)
+
+
+def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = None,
+         scene: rays.RayScene | None = None) -> Result:
+    """Trace the interior nodes of one object's field, fill inside nodes, encode in the object's frame."""
+    start = time.perf_counter()
+    obj, s = task.objects[0], task.settings
+    grid, voxel = object_grid(obj, s)
+    scene = scene or tasks_mod.occluder_scene([obj])
+    flags = np.where(grid.boundary(), BOUNDARY, 0).astype(np.uint8)
+    interior = np.flatnonzero(flags == 0)
+    vis = visibility(scene, grid.nodes()[interior] @ obj.linear.T + obj.translation, s,
+                     sampling.object_key(s.seed, task.name), jobs, progress)
+    flags[interior[vis.inside]] |= INSIDE
+    values = np.tile(field_mod.IDENTITY, (grid.count, 1))
+    values[interior] = vis.values
+    # rgb in the object's frame: directions turn with the object (`field.rotation`).
+    values[:, :3] = values[:, :3] @ field_mod.rotation(obj.linear)
+    se = np.zeros(grid.count)
+    se[interior] = vis.se
     filled, _ = tasks_mod.fill_from_neighbours(np.c_[values, se], ~(flags & INSIDE).astype(bool), grid.edges())
-    values = filled[:, :4].astype(np.float32)
-    interior = np.flatnonzero(~(flags & BOUNDARY).astype(bool))
-    return Result(grid, voxel, values, flags, interior, filled[interior, 4].astype(np.float32),
-                  acc.used[interior].astype(np.int32), grid_warnings(task.name, s, voxel), acc.rays + probe_rays,
-                  time.perf_counter() - start)
+    return Result(grid, voxel, filled[:, :4].astype(np.float32), flags, interior,
+                  filled[interior, 4].astype(np.float32), vis.samples.astype(np.int32),
+                  grid_warnings(task.name, s, voxel), vis.rays, time.perf_counter() - start)
 
 
 def estimate_rays(task: Task) -> int:
