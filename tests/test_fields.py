@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 import trimesh
 
-from bake import analytic, config, fields, pipeline, sampling, tasks as tasks_mod, vertex_ao
+from bake import analytic, config, fields, gltf, pipeline, sampling, tasks as tasks_mod, vertex_ao
 from bake.fields import grid as grid_mod, stage as ao_fields
 from bake.images import read_exr
-from bake.scene import load_level
+from bake.scene import add_mesh, load_level
 from conftest import FAMILY_ALPHA, assert_within_error, write_level
 
 #: Half-float storage error of a read AO: each of a and rgb is rounded to 11 significant bits (relative
@@ -318,3 +318,248 @@ def test_compose_is_the_talks_blend_for_two_and_order_independent():
         ident = np.broadcast_to(fields.IDENTITY, A.shape)
         np.testing.assert_array_equal(fields.compose(np.stack([A, ident]), product), A)
     np.testing.assert_array_equal(fields.compose(np.zeros((0, 3, 4))), np.tile(fields.IDENTITY, (3, 1)))
+
+
+def prop():
+    """An asymmetric prop: a crate 0.6 x 0.4 x 0.5 with a lid overhanging one side."""
+    return merge(box((-0.3, 0.0, -0.25), (0.3, 0.4, 0.25)), box((-0.3, 0.4, -0.25), (0.5, 0.45, 0.35)))
+
+
+def moved_matrix(angle=0.9, axis=(1.0, 2.0, -0.5), offset=(1000.0, 3.0, -250.0)):
+    """A rotation about an oblique axis and a translation far from the origin (row-major 4x4)."""
+    m = np.eye(4)
+    m[:3, :3] = trimesh.transformations.rotation_matrix(angle, axis)[:3, :3]
+    m[:3, 3] = offset
+    return m
+
+
+def test_moved_field_gives_the_ao_of_the_moved_object_baked(tmp_path):
+    """A field carried by its object's new transform (`sample(..., transform)`) against a bake of the object
+    at that transform, far from the origin. Both grids are the same object-space lattice, so the difference
+    is Monte Carlo alone (each point's SE: the largest of its cell's nodes, in both fields)."""
+    v, f = prop()
+    m = moved_matrix()
+    plan, _ = bake_fields(tmp_path / "here", [{"name": "prop", "vertices": v, "faces": f, "tags": ["field"]}],
+                          distance=0.8, falloff=0.0, voxel_size=0.1)
+    plan_m, _ = bake_fields(tmp_path / "moved", [{"name": "prop", "vertices": v, "faces": f, "tags": ["field"],
+                                                 "matrix": m}], distance=0.8, falloff=0.0, voxel_size=0.1)
+    (f0, _, s0), (f1, _, s1) = baked(plan, "prop"), baked(plan_m, "prop")
+    np.testing.assert_allclose(f1.lo, f0.lo, atol=1e-6)
+    np.testing.assert_allclose(f1.hi, f0.hi, atol=1e-6)
+    np.testing.assert_allclose(f1.transform, m, atol=1e-6)
+    rng = np.random.default_rng(5)
+    local = rng.uniform(f0.lo, f0.hi, (4000, 3))
+    outside = ~((np.abs(local[:, 0]) < 0.52) & (local[:, 1] > -0.02) & (local[:, 1] < 0.47) & (np.abs(local[:, 2]) < 0.37))
+    pts = local[outside] @ m[:3, :3].T + m[:3, 3]
+    normals = unit(rng.normal(size=(len(pts), 3)))
+    carried = fields.ao([f0], pts, normals, [m])
+    rebaked = fields.ao([f1], pts, normals)
+    se = np.sqrt(point_se(f0, s0, pts, m) ** 2 + point_se(f1, s1, pts) ** 2)
+    assert_within_error(carried - rebaked, se, np.full(len(pts), 256), np.full(len(pts), -2 * HALF),
+                        np.full(len(pts), 2 * HALF), "moved field vs field of the moved object")
+    # The baked field is not the identity there: the test compares something.
+    assert np.mean(rebaked < 0.9) > 0.1
+
+
+def test_instances_share_one_atlas_and_carry_their_own_transforms(tmp_path):
+    """Two nodes of one mesh: one bake, one EXR, a JSON per instance with its own transform and world bounds."""
+    v, f = prop()
+    m = moved_matrix(offset=(4.0, 0.0, 0.0))
+    w = gltf.Writer()
+    add_mesh(w, "prop_a", v, f, extras={"bake": {"tags": ["field"]}})
+    w.json["nodes"].append({"name": "prop_b", "mesh": 0, "matrix": [float(x) for x in m.T.ravel()],
+                            "extras": {"bake": {"tags": ["field"]}}})
+    w.json["scenes"][0]["nodes"].append(1)
+    tmp_path.mkdir(exist_ok=True)
+    (tmp_path / "level.glb").write_bytes(w.glb())
+    cfg = config.Config(stages={"vertex_ao": {"receivers": []}, "lightmap_ao": {"receivers": []},
+                                "ao_fields": {"distance": 0.5}})
+    plan = pipeline.make_plan(load_level(tmp_path / "level.glb", cfg.tags), cfg, tmp_path / "out")
+    rep = pipeline.run(plan)
+    out = plan.out / "fields"
+    assert sorted(p.name for p in out.iterdir()) == ["prop_a.exr", "prop_a.json", "prop_b.json"]
+    a, b = (json.loads((out / f"{n}.json").read_text()) for n in ("prop_a", "prop_b"))
+    assert a["texture"] == b["texture"] == "prop_a.exr"
+    np.testing.assert_allclose(np.array(b["transform"]), m, atol=1e-6)
+    fa, fb = fields.load(out / "prop_a.json"), fields.load(out / "prop_b.json")
+    world = np.array([[0.0, 0.2, 0.4], [0.45, 0.2, 0.0], [0.0, -0.1, 0.0]]) @ m[:3, :3].T + m[:3, 3]
+    np.testing.assert_allclose(fields.sample(fb, world), fields.sample(fa, world, m), atol=1e-12)
+    lo, hi = np.array(b["bounds_world"])
+    corners = np.array([[(fa.lo, fa.hi)[(k >> i) & 1][i] for i in range(3)] for k in range(8)]) @ m[:3, :3].T + m[:3, 3]
+    np.testing.assert_allclose(lo, corners.min(axis=0), atol=1e-9)
+    np.testing.assert_allclose(hi, corners.max(axis=0), atol=1e-9)
+    assert [o["instances"] for o in rep["stages"]["ao_fields"]["objects"]] == [["prop_a", "prop_b"]]
+
+
+def crate(size=0.5):
+    return box((-size / 2, 0.0, -size / 2), (size / 2, size, size / 2))
+
+
+def test_reach_tiny_against_the_voxels_is_warned_and_the_field_is_the_identity(tmp_path):
+    """D = 1 mm with 0.25 m voxels: no node is within reach of the crate, so every outside node is exactly
+    the identity, inside nodes take it from their neighbours, and the user is told the grid cannot resolve
+    the falloff."""
+    v, f = crate(1.0)
+    plan, rep = bake_fields(tmp_path, [{"name": "crate", "vertices": v, "faces": f, "tags": ["field"]}],
+                            distance=0.001, voxel_size=0.25)
+    fld, res, _ = baked(plan, "crate")
+    assert any("crate: field voxels (0.25) are wider than its reach D = 0.001" in w for w in rep["warnings"])
+    np.testing.assert_array_equal(fld.values, np.broadcast_to(fields.IDENTITY, fld.values.shape))
+    assert res.flags.any()  # some nodes were inside, and filled
+
+
+def test_reach_huge_is_clamped_to_max_resolution_and_stays_right_far_away(tmp_path):
+    """D = 100 around a 0.5 m crate with max_resolution 24: the voxels widen (warned) to 200.5 / 23 m.
+    Far receivers facing the crate still read its AO: within the 2-band bound (|2-band - AO| <= 1 - Vbar),
+    Monte Carlo and the trilinear error across one cell. The truth is Embree's; the bound is loose but
+    derived, and the values stay finite and in [0, 1]."""
+    v, f = crate(0.5)
+    plan, rep = bake_fields(tmp_path, [{"name": "crate", "vertices": v, "faces": f, "tags": ["field"]}],
+                            distance=100.0, falloff=0.0, voxel_size=0.25, max_resolution=24, samples=1024)
+    fld, res, se = baked(plan, "crate")
+    assert max(fld.dims) == 24 and any("voxel size raised from 0.25 to 8.717" in w for w in rep["warnings"])
+    assert np.all(np.isfinite(fld.values))
+    pts = np.array([[3.0, 0.25, 0.0], [0.0, 0.25, -5.0], [3.0, 3.0, 3.0]])
+    normals = -unit(pts - [0.0, 0.25, 0.0])
+    got = fields.ao([fld], pts, normals)
+    truth, truth_se, two, _ = reference_ao(plan.level.objects[0], pts, normals, 4096, distance=100.0,
+                                           falloff=0.0)
+    vbar = fields.sample(fld, pts)[:, 3]
+    # The interpolation error of a cell is at most the spread of its corner nodes' AO.
+    nodes = fields.evaluate(fld.values.reshape(-1, 4), np.zeros((fld.values[..., 0].size, 3)))
+    spread = fields.corner_max(fld, (1.0 - nodes).reshape(fld.values.shape[:3] + (1,)), pts)[:, 0]
+    tol = (1.0 - vbar) + 6 * (point_se(fld, se, pts) + truth_se) + spread + HALF
+    print(f"far receivers: field {got.round(5)}, truth {truth.round(5)}, tol {tol.round(5)}")
+    assert np.all(np.abs(got - truth) <= tol) and np.all(truth < 1.0)
+
+
+@pytest.mark.parametrize("thickness", [0.0, 0.1])
+def test_flat_plate_field_matches_the_two_band_value_under_it(tmp_path, thickness):
+    """A 1 x 1 plate at y = 0.5, zero thickness (an open quad) or one voxel thick (a closed box): floor
+    receivers at y = 0.2 on the node lattice read the 2-band value there within Monte Carlo, and the hemisphere
+    truth within the 2-band bound 1 - Vbar; under the plate it is dark."""
+    if thickness:
+        v, f = box((-0.5, 0.5 - thickness / 2, -0.5), (0.5, 0.5 + thickness / 2, 0.5))
+    else:
+        v, f = np.array([[-0.5, 0.5, -0.5], [0.5, 0.5, -0.5], [0.5, 0.5, 0.5], [-0.5, 0.5, 0.5]]), \
+            np.array([[0, 2, 1], [0, 3, 2]])
+    plan, _ = bake_fields(tmp_path, [{"name": "plate", "vertices": v, "faces": f, "tags": ["field"]}],
+                          distance=0.5, falloff=0.0, voxel_size=0.1)
+    fld, res, se = baked(plan, "plate")
+    assert res.grid.dims[1] == (11 if thickness == 0 else 12)
+    y = 0.2 if thickness == 0 else 0.15  # a node plane: y = lo + 0.1 j
+    g = np.arange(-9, 10) * 0.1
+    X, Z = np.meshgrid(g, g, indexing="ij")
+    pts = np.stack([X.ravel(), np.full(X.size, y), Z.ravel()], 1)
+    normals = np.tile([0.0, 1.0, 0.0], (len(pts), 1))
+    got = fields.ao([fld], pts, normals)
+    got_se = point_se(fld, se, pts)
+    truth, truth_se, two, two_se = reference_ao(plan.level.objects[0], pts, normals, 1024, distance=0.5,
+                                                falloff=0.0)
+    assert_within_error(got, np.sqrt(got_se ** 2 + two_se ** 2), np.full(len(pts), 256), two - HALF, two + HALF,
+                        f"plate {thickness} field vs 2-band")
+    bound = 1.0 - fields.sample(fld, pts)[:, 3] + 6 * (got_se + truth_se) + HALF
+    assert np.all(np.abs(got - truth) <= bound)
+    assert got[np.argmin(np.linalg.norm(pts[:, [0, 2]], axis=1))] < 0.5
+
+
+def test_huge_object_is_clamped_to_max_resolution_with_a_warning(tmp_path):
+    """A 200 m slab with 0.25 m voxels would need 800+ nodes a side: max_resolution caps it, and the
+    warning names the object and the voxel size used."""
+    v, f = box((-100.0, 0.0, -100.0), (100.0, 1.0, 100.0))
+    plan, rep = bake_fields(tmp_path, [{"name": "slab", "vertices": v, "faces": f, "tags": ["field"]}],
+                            distance=1.0, voxel_size=0.25, max_resolution=16, samples=16)
+    fld, res, _ = baked(plan, "slab")
+    assert fld.dims[0] == fld.dims[2] == 16 and fld.dims[1] == 2
+    assert any(w.startswith("slab: field voxel size raised from 0.25 to 13.47") for w in rep["warnings"])
+
+
+def test_boundary_and_outside_read_the_identity_exactly(tmp_path):
+    """Boundary nodes hold (0, 0, 0, 1) in the file itself; receivers on the box's faces, outside it, and NaN
+    receivers read exactly the identity, so AO = 1 whatever the normal: no visible box edge."""
+    v, f = crate(0.5)
+    plan, _ = bake_fields(tmp_path, [{"name": "crate", "vertices": v, "faces": f, "tags": ["field"]}],
+                          distance=0.4, voxel_size=0.1)
+    fld, res, _ = baked(plan, "crate")
+    node_values = fld.values.reshape(-1, 4)
+    np.testing.assert_array_equal(node_values[res.grid.boundary()], np.tile(fields.IDENTITY, (int(res.grid.boundary().sum()), 1)))
+    assert not np.all(node_values == fields.IDENTITY)
+    rng = np.random.default_rng(6)
+    face = rng.uniform(fld.lo, fld.hi, (600, 3))
+    axis = rng.integers(0, 3, 600)
+    face[np.arange(600), axis] = np.where(rng.random(600) < 0.5, fld.lo[axis], fld.hi[axis])
+    beyond = rng.uniform(fld.lo - 1.0, fld.hi + 1.0, (600, 3))
+    beyond = beyond[np.any((beyond < fld.lo) | (beyond > fld.hi), axis=1)]
+    pts = np.concatenate([face, beyond, [[np.nan, 0.0, 0.0], [np.inf, 1.0, 1.0]]])
+    values = fields.sample(fld, pts)
+    np.testing.assert_array_equal(values, np.tile(fields.IDENTITY, (len(pts), 1)))
+    np.testing.assert_array_equal(fields.evaluate(values, unit(rng.normal(size=(len(pts), 3)))), 1.0)
+
+
+def test_atlas_layout_round_trips_for_odd_slice_counts():
+    """z-major tiles, columns = ceil(sqrt(nz)); tiles past the last slice hold the fill value."""
+    dims = (3, 2, 5)
+    values = np.arange(3 * 2 * 5 * 4, dtype=np.float64).reshape(-1, 4)
+    img = grid_mod.to_atlas(values, dims, np.array([-1.0, -1, -1, -1]))
+    assert img.shape == (2 * 2, 3 * 3, 4)
+    slices = values.reshape(5, 2, 3, 4)
+    np.testing.assert_array_equal(img[0:2, 3:6], slices[1])  # slice 1: row 0, column 1
+    np.testing.assert_array_equal(img[2:4, 3:6], slices[4])  # slice 4: row 1, column 1
+    assert (img[2:4, 6:9] == -1).all()  # no slice 5
+    np.testing.assert_array_equal(grid_mod.from_atlas(img, dims), slices)
+
+
+def test_outputs_manifest_report_determinism_and_pruning(tmp_path):
+    """EXR: half RGBA, the atlas size of its sidecar, bake parameters in the header; JSON: what an engine
+    needs; the manifest lists both; the report gives time, rays and error per field; two threads give the
+    same bytes; a prop that loses its field tag loses its files."""
+    v, f = prop()
+    t, tf = table()
+    objs = [{"name": "prop", "vertices": v, "faces": f, "tags": ["field"]},
+            {"name": "table", "vertices": t, "faces": tf, "tags": ["field"], "matrix": moved_matrix(offset=(3, 0, 0))}]
+    plan, rep = bake_fields(tmp_path / "a", objs, jobs=1, distance=0.5, voxel_size=0.2, samples=64)
+    out = plan.out
+    meta = json.loads((out / "fields" / "table.json").read_text())
+    channels, header = read_exr(out / "fields" / "table.exr")
+    img = channels["RGBA"]
+    assert img.dtype == np.float16 and img.shape == (meta["atlas"]["height"], meta["atlas"]["width"], 4)
+    assert header["bake_stage"] == "ao_fields" and header["bake_object"] == "table"
+    assert json.loads(header["bake_settings"])["distance"] == 0.5
+    assert header["bake_input_sha256"] == plan.level.input_hash
+    for k in ("object", "texture", "encoding", "dims", "bounds_object", "bounds_world", "transform", "atlas",
+              "distance", "falloff", "samples", "voxel_size"):
+        assert k in meta
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert {"fields/prop.exr", "fields/prop.json", "fields/table.exr", "fields/table.json"} <= set(manifest["files"])
+    assert manifest["stages"]["ao_fields"]["files"] == sorted(manifest["stages"]["ao_fields"]["files"])
+    rows = rep["stages"]["ao_fields"]["objects"]
+    for row in rows:
+        assert row["rays"] > 0 and row["seconds"] > 0 and 0 < row["mean_se"] <= row["p95_se"] < 0.2
+    plan2, _ = bake_fields(tmp_path / "b", objs, jobs=2, distance=0.5, voxel_size=0.2, samples=64)
+    for name in ("prop.exr", "prop.json", "table.exr", "table.json"):
+        assert (out / "fields" / name).read_bytes() == (plan2.out / "fields" / name).read_bytes()
+    objs[1]["tags"] = []
+    write_level(tmp_path / "a" / "level.glb", objs)
+    cfg = config.Config(stages={"vertex_ao": {"receivers": []}, "lightmap_ao": {"receivers": []},
+                                "ao_fields": {"distance": 0.5, "voxel_size": 0.2, "samples": 64}})
+    rep = pipeline.run(pipeline.make_plan(load_level(tmp_path / "a" / "level.glb", cfg.tags), cfg, out))
+    assert sorted(p.name for p in (out / "fields").iterdir()) == ["prop.exr", "prop.json"]
+    assert rep["stages"]["ao_fields"]["totals"]["cached"] == 1
+
+
+@pytest.mark.parametrize("setting, message", [
+    ("ao_fields.distance=inf", "'distance' must be finite and > 0"),
+    ("ao_fields.voxel_size=0", "'voxel_size' must be a finite number > 0"),
+    ("ao_fields.resolution=1", "'resolution' must be in [2, max_resolution = 64]"),
+    ("ao_fields.max_resolution=1000", "'max_resolution' must be in [2, 512]"),
+])
+def test_bad_field_settings_are_one_line_exit_2(tmp_path, setting, message):
+    from click.testing import CliRunner
+
+    from cli.main import main
+
+    v, f = crate()
+    level = write_level(tmp_path / "level.glb", [{"name": "crate", "vertices": v, "faces": f, "tags": ["field"]}])
+    res = CliRunner().invoke(main, ["level", str(level), "-o", str(tmp_path / "o"), "--set", setting])
+    assert res.exit_code == 2 and message in res.output and len(res.output.strip().splitlines()) == 1
+    assert not (tmp_path / "o").exists()

@@ -36,7 +36,8 @@ def test_market_content():
 
 def test_market_bakes_and_validates(tmp_path):
     cfg = config.load(MARKET.parents[1] / "pipeline.yaml", set(pipeline.STAGES))
-    cfg = config.with_overrides(cfg, ["vertex_ao.samples=16", "lightmap_ao.samples=16"], set(pipeline.STAGES))
+    cfg = config.with_overrides(cfg, ["vertex_ao.samples=16", "lightmap_ao.samples=16", "ao_fields.samples=16"],
+                                set(pipeline.STAGES))
     report = pipeline.bake_level(MARKET / "market.glb", cfg, tmp_path, jobs=2)
     totals = report["stages"]["vertex_ao"]["totals"]
     assert totals["objects"] > 30 and totals["rays"] > 0
@@ -47,3 +48,8 @@ def test_market_bakes_and_validates(tmp_path):
     t = lightmaps["totals"]
     assert t["invalid_filled"] + t["invalid_unresolved"] == t["invalid_found"] > 0
     assert validate(tmp_path / "level.glb")["issues"]["numErrors"] == 0
+    fields = report["stages"]["ao_fields"]
+    names = {n for o in fields["objects"] for n in o["instances"]}
+    assert {"table", "crate", "barrel", "stall", "cart"} <= {n.split("_")[0] for n in names}
+    assert all((tmp_path / "fields" / f"{n}.json").is_file() for n in names)
+    assert len(fields["objects"]) < len(names)  # instanced crates and barrels share one field each

@@ -86,33 +86,36 @@ def _cell(field: Field, points: np.ndarray, transform: np.ndarray | None):
     """Per world point (n, 3): whether it is inside the box, its cell's lower node index (n, 3) and the
     fractions (n, 3) within the cell, in the frame of `transform` (object -> world; None: as baked)."""
     m = field.transform if transform is None else np.asarray(transform, np.float64)
-    local = (np.asarray(points, np.float64) - m[:3, 3]) @ np.linalg.inv(m[:3, :3]).T
     top = np.array(field.dims) - 1
-    g = (local - field.lo) / (field.hi - field.lo) * top
-    inside = np.all((g >= 0) & (g <= top), axis=1)  # NaN points are outside: they read the identity
+    with np.errstate(invalid="ignore", over="ignore"):  # NaN and inf points are outside
+        local = (np.asarray(points, np.float64) - m[:3, 3]) @ np.linalg.inv(m[:3, :3]).T
+        g = (local - field.lo) / (field.hi - field.lo) * top
+        inside = np.all((g >= 0) & (g <= top), axis=1)
     g = np.where(inside[:, None], g, 0.0)
     i0 = np.minimum(np.floor(g).astype(np.int64), top - 1)
     return inside, i0, g - i0
 
 
-def _corners(i0: np.ndarray, frac: np.ndarray):
-    """The 8 corners of each cell as (index (n, 3), trilinear weight (n,)) pairs."""
-    for corner in itertools.product((0, 1), repeat=3):
-        c = np.array(corner)
-        yield i0 + c, np.prod(np.where(c == 1, frac, 1.0 - frac), axis=1)
+def _corners(i0: np.ndarray):
+    """The 8 node indices (n, 3) of each cell, x fastest: corner k has offset ((k & 1), (k >> 1) & 1, k >> 2)."""
+    for k in range(8):
+        yield i0 + np.array([k & 1, (k >> 1) & 1, k >> 2])
 
 
 def sample(field: Field, points: np.ndarray, transform: np.ndarray | None = None) -> np.ndarray:
     """A (n, 4) at world points (n, 3): trilinear over the nodes, rgb turned into the world frame.
 
     transform: the object's current object -> world matrix (4, 4); None: where it was baked. Points
-    outside the box (or NaN) read the identity, as do points on its boundary, whose nodes hold it.
+    outside the box (or NaN) read the identity, as do points on its boundary, whose nodes hold it: the
+    lerps a + t (b - a), along x, then y, then z, return equal corners exactly.
     """
     m = field.transform if transform is None else np.asarray(transform, np.float64)
     inside, i0, frac = _cell(field, points, m)
-    out = np.zeros((len(inside), 4))
-    for idx, w in _corners(i0, frac):
-        out += w[:, None] * field.values[idx[:, 2], idx[:, 1], idx[:, 0]]
+    c = [field.values[i[:, 2], i[:, 1], i[:, 0]].astype(np.float64) for i in _corners(i0)]
+    for axis in range(3):
+        t = frac[:, axis:axis + 1]
+        c = [a + t * (b - a) for a, b in zip(c[0::2], c[1::2])]
+    out = c[0]
     out[~inside] = IDENTITY
     out[:, :3] = out[:, :3] @ rotation(m[:3, :3]).T
     return out
@@ -163,8 +166,8 @@ def corner_max(field: Field, node_values: np.ndarray, points: np.ndarray,
     """The largest of per-node values (nz, ny, nx, k) over the 8 nodes of each world point's cell (n, k);
     0 outside the box (a node standard error at a sampled point, say: a trilinear mix of estimates has at
     most the largest error of its corners)."""
-    inside, i0, frac = _cell(field, points, transform)
+    inside, i0, _ = _cell(field, points, transform)
     worst = np.zeros((len(inside), node_values.shape[-1]))
-    for idx, _ in _corners(i0, frac):
+    for idx in _corners(i0):
         worst = np.maximum(worst, node_values[idx[:, 2], idx[:, 1], idx[:, 0]])
     return np.where(inside[:, None], worst, 0.0)
