@@ -23,7 +23,7 @@ from typing import Callable
 
 import numpy as np
 
-from .. import estimator, images, rays, sampling, tasks as tasks_mod
+from .. import estimator, images, rays, sampling, tasks as tasks_mod, vertex_ao
 from ..files import BakeError, canonical_json, code_version
 from ..scene import Level, SceneObject
 from ..tasks import Task
@@ -36,6 +36,10 @@ CODE_VERSION = code_version([sys.modules[__name__], grid_mod, field_mod, estimat
 BOUNDARY, INSIDE = 1, 2
 #: Largest nodes per axis: 512^3 RGBA half is 1 GiB.
 MAX_NODES = 512
+#: Occluded nodes (at most) where the 2-band representation is checked against hemisphere AO, per field.
+CHECK_NODES = 128
+#: The normals it is checked for: the six axis directions (world).
+CHECK_NORMALS = np.concatenate([np.eye(3), -np.eye(3)])
 
 
 @dataclass(frozen=True)
@@ -80,6 +84,7 @@ class Result:
     """One field: grid (object space), the world voxel size used, A per node (count, 4) float32 in storage
     order (x fastest), flags per node (BOUNDARY, INSIDE); per interior (non-boundary) node, ids ascending in
     `interior`: the AO error bound (an inside node's is its neighbours') and the rays that counted;
+    check: the field's error against hemisphere AO measured beside some nodes (`check_error`);
     warnings: clamped or under-resolved grids."""
 
     grid: grid_mod.Grid
@@ -89,6 +94,7 @@ class Result:
     interior: np.ndarray
     se: np.ndarray
     samples: np.ndarray
+    check: dict = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
     rays: int = 0
     seconds: float = 0.0
@@ -106,7 +112,7 @@ class Result:
         return {"dims": list(self.grid.dims), "nodes": self.grid.count, "voxel_size": self.voxel,
                 "inside_nodes": int(np.count_nonzero(self.flags & INSIDE)),
                 "samples": float(self.samples.mean()) if self.samples.size else 0.0,
-                "mean_visibility": float(self.values[:, 3].mean())}
+                "mean_visibility": float(self.values[:, 3].mean()), "check_error": self.check}
 
 
 def _local(obj: SceneObject) -> np.ndarray:
@@ -160,12 +166,17 @@ def visibility(scene: rays.RayScene, points: np.ndarray, s: Settings, key: np.ui
     point a test wants the 2-band value of without a grid). Points inside (`inside_threshold`) cast no AO
     rays and read the identity here; `bake` fills them. A point's rays depend on its index and `key`."""
     origins = scene.to_local(points)
+    # Each ray starts a few ULPs along its own direction (`rays.offset_step`): a node that happens to lie
+    # on a face's plane (aligned sizes make that common) then sees the face from the side each ray leaves
+    # to, as a point just off it would, instead of Embree's either-way hit at t = 0.
+    steps = rays.offset_step(np.abs(origins).max(axis=1, initial=0.0))
 
     def rays_for(net: np.ndarray, salt: np.uint64) -> estimator.RaysFor:
         def make(chunk: np.ndarray, replicate_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             shifts = sampling.receiver_shifts(key ^ salt, chunk, replicate_ids)
-            return np.repeat(origins[chunk], len(replicate_ids) * len(net), axis=0), \
-                sampling.sphere_directions(net, shifts)
+            dirs = sampling.sphere_directions(net, shifts)
+            per = len(replicate_ids) * len(net)
+            return np.repeat(origins[chunk], per, axis=0) + dirs * np.repeat(steps[chunk], per)[:, None], dirs
         return make
 
     n = len(points)
@@ -201,9 +212,44 @@ def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = Non
     se = np.zeros(grid.count)
     se[interior] = vis.se
     filled, _ = tasks_mod.fill_from_neighbours(np.c_[values, se], ~(flags & INSIDE).astype(bool), grid.edges())
-    return Result(grid, voxel, filled[:, :4].astype(np.float32), flags, interior,
-                  filled[interior, 4].astype(np.float32), vis.samples.astype(np.int32),
-                  grid_warnings(task.name, s, voxel), vis.rays, time.perf_counter() - start)
+    values = filled[:, :4].astype(np.float32)
+    baked = field_mod.Field(task.name, values.reshape(grid.dims[::-1] + (4,)), grid.lo, grid.hi,
+                            field_mod.transform_matrix(obj.linear, obj.translation), s.distance, s.falloff)
+    occluded = interior[~vis.inside & (vis.values[:, 3] < 1.0)]
+    check, check_rays = check_error(baked, scene, grid, occluded, s,
+                                    sampling.object_key(s.seed, task.name + "\0check"))
+    return Result(grid, voxel, values, flags, interior,
+                  filled[interior, 4].astype(np.float32), vis.samples.astype(np.int32), check,
+                  grid_warnings(task.name, s, voxel), vis.rays + check_rays, time.perf_counter() - start)
+
+
+def check_error(field: field_mod.Field, scene: rays.RayScene, grid: grid_mod.Grid, candidates: np.ndarray,
+                s: Settings, key: np.uint64) -> tuple[dict, int]:
+    """The field's own error where receivers read it, measured (REFERENCES.md: the 2-band error "is
+    inherent and must be measured and reported"): at up to CHECK_NODES points, one beside each of some
+    occluded outside nodes `candidates` (evenly spread over them), offset by (0.31, 0.17, 0.43) of a cell
+    so no point sits on a node or, by an aligned size, on a face's plane, the sampled field's AO for the six
+    axis normals against hemisphere AO there (`vertex_ao.estimate`, same D, p and samples; points it finds
+    inside the object are left out). 2-band representation, interpolation and sampling error together.
+    Returns ({points, mean, p95, max of |field - AO|, mean_se of the reference}, rays cast)."""
+    none = {"points": 0, "mean": 0.0, "p95": 0.0, "max": 0.0, "mean_se": 0.0}
+    if not len(candidates):
+        return none, 0
+    pick = candidates[np.unique(np.linspace(0, len(candidates) - 1, min(CHECK_NODES, len(candidates))).astype(int))]
+    cell = (grid.hi - grid.lo) / (np.array(grid.dims) - 1)
+    local = grid.nodes()[pick] + np.array([0.31, 0.17, 0.43]) * cell
+    world = local @ field.transform[:3, :3].T + field.transform[:3, 3]
+    k = len(CHECK_NORMALS)
+    points, normals = np.repeat(world, k, axis=0), np.tile(CHECK_NORMALS, (len(pick), 1))
+    truth = vertex_ao.estimate(scene, points, normals, key,
+                               vertex_ao.Settings(samples=s.samples, distance=s.distance, falloff=s.falloff,
+                                                  seed=s.seed))
+    ok = ~truth.inside
+    if not ok.any():
+        return none, truth.rays
+    diff = np.abs(field_mod.evaluate(field_mod.sample(field, points[ok]), normals[ok]) - truth.ao[ok])
+    return {"points": int(ok.sum()), "mean": float(diff.mean()), "p95": float(np.percentile(diff, 95)),
+            "max": float(diff.max()), "mean_se": float(truth.se[ok].mean())}, truth.rays
 
 
 def estimate_rays(task: Task) -> int:
@@ -223,7 +269,7 @@ def result_bytes(result: Result) -> bytes:
     """A result as cache bytes: .npy arrays (grid and warnings as JSON text first). No timings."""
     g = result.grid
     meta = json.dumps({"lo": g.lo.tolist(), "hi": g.hi.tolist(), "dims": list(g.dims), "voxel": result.voxel,
-                       "warnings": result.warnings}, sort_keys=True)
+                       "check": result.check, "warnings": result.warnings}, sort_keys=True)
     buf = io.BytesIO()
     for arr in (np.array(meta), result.values, result.flags, result.interior, result.se, result.samples):
         np.save(buf, arr, allow_pickle=False)
@@ -241,7 +287,8 @@ def load_result(task: Task, data: bytes) -> Result:
     grid = grid_mod.Grid(np.array(meta["lo"]), np.array(meta["hi"]), tuple(meta["dims"]))
     if values.shape != (grid.count, 4):
         raise BakeError(f"{task.name}: cached field does not match its grid; delete OUT/cache and re-bake")
-    return Result(grid, meta["voxel"], values, flags, interior, se, samples, meta["warnings"], cached=True)
+    return Result(grid, meta["voxel"], values, flags, interior, se, samples, meta["check"],
+                  meta["warnings"], cached=True)
 
 
 def files(task: Task, result: Result, folder: str, attributes: dict[str, str]) -> dict[str, bytes]:
