@@ -59,5 +59,5 @@ stages:
     target_error: null
     max_samples: 1024
     seed: 0
-    inside_threshold: 0.5  # nodes whose probe rays mostly hit closed back faces are inside the object and
-                           # take the mean of their outside neighbours
+    inside_threshold: 0.1  # nodes whose probe rays hit closed back faces more often are inside the object
+                           # (or on its surface) and take the mean of their outside neighbours

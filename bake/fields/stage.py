@@ -48,7 +48,10 @@ class Settings(estimator.RaySettings):
 
     `distance` is the field's reach D (world units, finite): the box is the object's bounds grown by D.
     `inside_threshold`: a node whose 16 probe rays hit closed back faces more often than this is inside
-    the object and is filled from its outside neighbours (None: no test, every node is traced).
+    the object and is filled from its outside neighbours (None: no test, every node is traced). Lower than
+    the surface stages' 0.5: a node on a face's plane (a table's legs standing on the floor plane, aligned
+    sizes) sends about half its rays into the object; its value is neither side's, and interpolated it
+    darkens the floor around the leg (market table_00 at 0.125 m voxels: floor RMSE 0.024 at 0.5, 0.012 at 0.1).
     """
 
     receivers: tuple[str, ...] = ("field",)
@@ -59,6 +62,7 @@ class Settings(estimator.RaySettings):
     #: Most nodes per axis; a bigger box gets wider voxels, with a warning.
     max_resolution: int = 64
     distance: float = 1.0
+    inside_threshold: float | None = 0.1
 
     def __post_init__(self):
         super().__post_init__()
