@@ -2,11 +2,14 @@
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import os
 import tempfile
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 
 def _file_mode() -> int:
@@ -76,3 +79,22 @@ def atomic_write(path: Path, data: bytes) -> None:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def npy_bundle(meta: dict, arrays: list) -> bytes:
+    """Cache bytes of a task result: `meta` as JSON text, then each array, all as consecutive .npy records
+    (no pickles, so a cache file can never run code)."""
+    buf = io.BytesIO()
+    for arr in [np.array(json.dumps(meta, sort_keys=True))] + list(arrays):
+        np.save(buf, arr, allow_pickle=False)
+    return buf.getvalue()
+
+
+def read_npy_bundle(data: bytes, count: int, what: str) -> tuple[dict, list]:
+    """(meta, `count` arrays) of `npy_bundle` bytes; unreadable bytes raise BakeError naming `what`."""
+    buf = io.BytesIO(data)
+    try:
+        meta = json.loads(str(np.load(buf, allow_pickle=False)))
+        return meta, [np.load(buf, allow_pickle=False) for _ in range(count)]
+    except ValueError:
+        raise BakeError(f"{what} is unreadable; delete OUT/cache and re-bake") from None

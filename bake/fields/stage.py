@@ -13,8 +13,6 @@ A receiver's AO error, whatever its normal, is at most se(Vbar) + 2 |se(v)| (AO 
 """
 from __future__ import annotations
 
-import io
-import json
 import math
 import sys
 import time
@@ -24,7 +22,7 @@ from typing import Callable
 import numpy as np
 
 from .. import estimator, images, rays, sampling, tasks as tasks_mod, vertex_ao
-from ..files import BakeError, canonical_json, code_version
+from ..files import BakeError, canonical_json, code_version, npy_bundle, read_npy_bundle
 from ..scene import Level, SceneObject
 from ..tasks import Task
 from . import field as field_mod, grid as grid_mod
@@ -270,24 +268,17 @@ def bake_tasks(tasks: list[Task], jobs: int = 1, progress: Callable[[int], None]
 
 
 def result_bytes(result: Result) -> bytes:
-    """A result as cache bytes: .npy arrays (grid and warnings as JSON text first). No timings."""
+    """A result as cache bytes (`files.npy_bundle`: grid, check and warnings as JSON, then the arrays). No
+    timings."""
     g = result.grid
-    meta = json.dumps({"lo": g.lo.tolist(), "hi": g.hi.tolist(), "dims": list(g.dims), "voxel": result.voxel,
-                       "check": result.check, "warnings": result.warnings}, sort_keys=True)
-    buf = io.BytesIO()
-    for arr in (np.array(meta), result.values, result.flags, result.interior, result.se, result.samples):
-        np.save(buf, arr, allow_pickle=False)
-    return buf.getvalue()
+    return npy_bundle({"lo": g.lo.tolist(), "hi": g.hi.tolist(), "dims": list(g.dims), "voxel": result.voxel,
+                       "check": result.check, "warnings": result.warnings},
+                      [result.values, result.flags, result.interior, result.se, result.samples])
 
 
 def load_result(task: Task, data: bytes) -> Result:
     """A cached result of `task` (0 rays and 0 s this run), from `result_bytes` output."""
-    buf = io.BytesIO(data)
-    try:
-        meta = json.loads(str(np.load(buf, allow_pickle=False)))
-        values, flags, interior, se, samples = (np.load(buf, allow_pickle=False) for _ in range(5))
-    except ValueError:
-        raise BakeError(f"{task.name}: cached field is unreadable; delete OUT/cache and re-bake") from None
+    meta, (values, flags, interior, se, samples) = read_npy_bundle(data, 5, f"{task.name}: cached field")
     grid = grid_mod.Grid(np.array(meta["lo"]), np.array(meta["hi"]), tuple(meta["dims"]))
     if values.shape != (grid.count, 4):
         raise BakeError(f"{task.name}: cached field does not match its grid; delete OUT/cache and re-bake")

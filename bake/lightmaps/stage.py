@@ -12,8 +12,6 @@ at write time (`pages`).
 """
 from __future__ import annotations
 
-import io
-import json
 import math
 import sys
 import time
@@ -23,7 +21,7 @@ from typing import Callable
 import numpy as np
 
 from .. import estimator, rays, sampling, tasks as tasks_mod
-from ..files import BakeError, code_version, sha256_bytes
+from ..files import BakeError, code_version, npy_bundle, read_npy_bundle, sha256_bytes
 from ..scene import Level, SceneObject
 from ..tasks import Task
 from . import charts, fill, raster, seams
@@ -245,27 +243,18 @@ def bake_tasks(tasks: list[Task], jobs: int = 1, progress: Callable[[int], None]
 
 
 def result_bytes(result: Result) -> bytes:
-    """A result as cache bytes: a sequence of .npy arrays (stats and warnings as JSON text). No timings."""
+    """A result as cache bytes (`files.npy_bundle`: stats and warnings as JSON, then the arrays). No timings."""
     lay = result.layout
-    meta = json.dumps({"stats": result.stats, "warnings": result.warnings, "width": lay.width,
+    return npy_bundle({"stats": result.stats, "warnings": result.warnings, "width": lay.width,
                        "height": lay.height, "density": lay.density, "from_input_uvs": lay.from_input_uvs},
-                      sort_keys=True)
-    buf = io.BytesIO()
-    for arr in (np.array(meta), lay.vmap, lay.faces, lay.uv, lay.chart, result.image, result.flags,
-                result.texels, result.se, result.samples):
-        np.save(buf, arr, allow_pickle=False)
-    return buf.getvalue()
+                      [lay.vmap, lay.faces, lay.uv, lay.chart, result.image, result.flags, result.texels,
+                       result.se, result.samples])
 
 
 def load_result(task: Task, data: bytes) -> Result:
     """A cached result of `task` (0 rays and 0 s this run), from `result_bytes` output."""
-    buf = io.BytesIO(data)
-    try:
-        meta = json.loads(str(np.load(buf, allow_pickle=False)))
-        vmap, faces, uv, chart, image, flags, texels, se, samples = (np.load(buf, allow_pickle=False)
-                                                                      for _ in range(9))
-    except ValueError:
-        raise BakeError(f"{task.name}: cached lightmap is unreadable; delete OUT/cache and re-bake") from None
+    meta, arrays = read_npy_bundle(data, 9, f"{task.name}: cached lightmap")
+    vmap, faces, uv, chart, image, flags, texels, se, samples = arrays
     if len(faces) != len(task.objects[0].faces) or vmap.max(initial=0) >= len(task.objects[0].vertices):
         raise BakeError(f"{task.name}: cached lightmap does not match the object; delete OUT/cache and re-bake")
     lay = charts.Layout(vmap, faces, uv, chart, meta["width"], meta["height"], meta["density"],
