@@ -33,8 +33,10 @@ MISS = np.float32(1e37)
 class RayScene:
     """An Embree scene of world-space triangles, stored relative to `centre` (world units, float64).
 
-    front: (triangles, 3) float32, each triangle's front direction (the sum of its vertex normals, so a
-    mesh whose winding disagrees with its normals is still judged by its normals); primID indexes it.
+    front: (triangles, 3) float32, each triangle's front direction: its geometric normal, turned to the side
+    its vertex normals point to (so a mesh whose winding disagrees with its normals is still judged by its
+    normals, and a grazing ray on a smooth-shaded box, whose corner normals lean 55 degrees off a face, is
+    judged by the face's own plane); primID indexes it.
     closed: (triangles,) whether each of the triangle's edges is shared with another triangle (by position):
     only a closed surface has an inside, so only its back faces say a point is inside geometry.
     """
@@ -59,11 +61,20 @@ def build_scene(parts: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> R
     offsets = np.cumsum([0] + [len(v) for v, _, _ in parts[:-1]])
     verts = np.concatenate([v for v, _, _ in parts]) - centre
     faces = np.concatenate([f + o for (_, f, _), o in zip(parts, offsets)])
-    front = np.concatenate([n[f].sum(axis=1) for _, f, n in parts]).astype(np.float32)
+    front = np.concatenate([_front(v, f, n) for v, f, n in parts]).astype(np.float32)
     closed = np.concatenate([closed_triangles(v, f) for v, f, _ in parts])
     scene = rtcs.EmbreeScene()
     TriangleMesh(scene, verts.astype(np.float32), faces.astype(np.int32))
     return RayScene(scene, centre, len(faces), front, closed)
+
+
+def _front(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """Per face: the geometric normal (v1 - v0) x (v2 - v0), negated where it disagrees with the sum of the
+    face's vertex normals (`RayScene.front`)."""
+    tri = vertices[faces]
+    geo = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    side = np.einsum("ij,ij->i", geo, normals[faces].sum(axis=1))
+    return np.where((side < 0)[:, None], -geo, geo)
 
 
 def closed_triangles(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
