@@ -78,3 +78,20 @@ def test_passes_count_only_the_rays_that_started_outside():
     plain = estimator.run_passes(scene, 3, rays_for, np.arange(3), settings)
     assert list(plain.finish()[2]) == [per, per, per]
     assert plain.finish()[0][0] == 0.0 and plain.finish()[0][2] < 0.6  # counted, rays inside hit the box
+
+
+def test_back_faces_are_judged_by_the_face_plane_on_smooth_shaded_boxes():
+    """A box with shared corners and averaged corner normals (55 degrees off each face): rays from outside,
+    grazing included, never see a back face first; rays from inside always do. With the vertex normals'
+    sum as the front, a grazing ray at a face read as a back hit, and fields took outside nodes for inside."""
+    b = trimesh.creation.box(bounds=[(-0.5, -0.5, -0.5), (0.5, 0.5, 0.5)])
+    v, f = np.asarray(b.vertices), np.asarray(b.faces)
+    scene = rays.build_scene([(v, f, v / np.linalg.norm(v, axis=1, keepdims=True))])
+    rng = np.random.default_rng(0)
+    dirs = rng.normal(size=(20000, 3))
+    dirs = (dirs / np.linalg.norm(dirs, axis=1, keepdims=True)).astype(np.float32)
+    outside = np.tile(np.array([[0.0, -0.6, 0.3]], np.float32), (len(dirs), 1))
+    inside = np.tile(np.array([[0.1, 0.2, -0.3]], np.float32), (len(dirs), 1))
+    t, back = rays.hits(scene, scene.to_local(outside), dirs, math.inf)
+    assert (t < 1e30).sum() > 1000 and not back.any()
+    assert rays.back_hits(scene, scene.to_local(inside), dirs, math.inf).all()
