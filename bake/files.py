@@ -5,6 +5,7 @@ import hashlib
 import io
 import json
 import os
+import re
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -98,3 +99,21 @@ def read_npy_bundle(data: bytes, count: int, what: str) -> tuple[dict, list]:
         return meta, [np.load(buf, allow_pickle=False) for _ in range(count)]
     except ValueError:
         raise BakeError(f"{what} is unreadable; delete OUT/cache and re-bake") from None
+
+
+def file_stems(names: list[str]) -> dict[str, str]:
+    """A safe, distinct file name stem for each object name: characters other than letters, digits, '.',
+    '_' and '-' become '_', leading dots go (no hidden files, no '..'), and names that then collide, even
+    only in case (case-insensitive file systems), get '_2', '_3', ... in order. A node name never picks a
+    path outside its folder."""
+    out: dict[str, str] = {}
+    taken: set[str] = set()
+    for name in names:
+        stem = re.sub(r"[^A-Za-z0-9._-]", "_", name).lstrip(".") or "object"
+        candidate, k = stem, 1
+        while candidate.lower() in taken:
+            k += 1
+            candidate = f"{stem}_{k}"
+        taken.add(candidate.lower())
+        out[name] = candidate
+    return out

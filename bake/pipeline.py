@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Callable
 
 from . import __version__, config as config_mod, output, report, settings as settings_mod, vertex_ao
-from .files import BakeError, atomic_write, canonical_json
+from .files import BakeError, atomic_write, canonical_json, file_stems
 from .fields import stage as ao_fields
 from .lightmaps import pages, stage as lightmap_ao
 from .scene import Level, SceneObject, load_level
@@ -161,8 +161,8 @@ def run(plan: Plan, jobs: int = 1, progress: Callable[[str, int], Callable[[int]
     for name, data in files.items():
         atomic_write(out / name, data)
     prune_cache(plan)
-    prune_outputs(plan, set(files), lightmap_ao.NAME, LIGHTMAPS, "page_*.exr")
-    prune_outputs(plan, set(files), ao_fields.NAME, FIELDS, "*")
+    prune_outputs(plan, set(files), lightmap_ao.NAME, LIGHTMAPS, ("page_*.exr",))
+    prune_outputs(plan, set(files), ao_fields.NAME, FIELDS, ("*.exr", "*.json"))
     output.write_manifest(plan, results, __version__, {name: st.CODE_VERSION for name, st in STAGES.items()},
                           extras)
     return rep
@@ -185,9 +185,10 @@ def _atlas(plan: Plan, rows: list[tuple]) -> pages.Atlas:
 def _field_files(plan: Plan, rows: list[tuple]) -> dict[str, bytes]:
     """Each field's EXR atlas and per-instance JSON sidecars (`fields.stage.files`); the EXR header carries
     the object's own settings (with its overrides)."""
+    stems = file_stems([o.name for t, _ in rows for o in t.objects])
     out = {}
     for t, r in rows:
-        out.update(ao_fields.files(t, r, FIELDS, _exr_attributes(plan, ao_fields, t.settings)))
+        out.update(ao_fields.files(t, r, FIELDS, _exr_attributes(plan, ao_fields, t.settings), stems))
     return out
 
 
@@ -198,15 +199,15 @@ def page_stats(atlas: pages.Atlas) -> list[dict]:
             for name, (page, w, h) in zip(atlas.exr, atlas.pages)]  # both in page order
 
 
-def prune_outputs(plan: Plan, written: set[str], stage: str, subdir: str, pattern: str) -> None:
-    """Delete a stage's files in OUT/subdir matching `pattern` that this run did not write (fewer pages,
+def prune_outputs(plan: Plan, written: set[str], stage: str, subdir: str, patterns: tuple[str, ...]) -> None:
+    """Delete a stage's files in OUT/subdir matching `patterns` that this run did not write (fewer pages,
     a field object removed, or the stage no longer runs), unless --only left the stage out (its outputs
-    are kept then)."""
+    are kept then). Anything else there (an engine's .meta files, folders) is left alone."""
     if any(sp.name == stage and sp.skipped == NOT_SELECTED for sp in plan.stages):
         return
     folder = plan.out / subdir
-    for path in sorted(folder.glob(pattern)) if folder.is_dir() else []:
-        if f"{subdir}/{path.name}" not in written and not path.name.startswith("."):
+    for path in sorted(p for pattern in patterns for p in folder.glob(pattern)) if folder.is_dir() else []:
+        if f"{subdir}/{path.name}" not in written and not path.name.startswith(".") and path.is_file():
             path.unlink()
     if folder.is_dir() and not any(folder.iterdir()):
         folder.rmdir()

@@ -182,13 +182,13 @@ TABLE = dict(distance=1.0, falloff=0.0, voxel_size=0.1, samples=256)
 def reference_ao(obj, points, normals, samples, **settings):
     """Independent references at world points from Embree against `obj` alone: the hemisphere AO
     (`vertex_ao.estimate`, the ground truth) and the 2-band value with no grid (`ao_fields.visibility`);
-    each with its SE."""
+    each with its SE, and the 2-band reference's Vbar."""
     scene = tasks_mod.occluder_scene([obj])
     key = sampling.object_key(7, "reference")
     truth = vertex_ao.estimate(scene, points, normals, key,
                                vertex_ao.Settings(samples=samples, inside_threshold=None, **settings))
     vis = ao_fields.visibility(scene, points, ao_fields.Settings(samples=samples, **settings), key ^ np.uint64(1))
-    return truth.ao, truth.se, fields.evaluate(vis.values, normals), vis.se
+    return truth.ao, truth.se, fields.evaluate(vis.values, normals), vis.se, vis.values[:, 3]
 
 
 def test_table_field_on_the_floor_against_embree(tmp_path):
@@ -215,7 +215,7 @@ def test_table_field_on_the_floor_against_embree(tmp_path):
         normals = np.tile(up, (len(pts), 1))
         got = fields.ao([fld], pts, normals)
         got_se = point_se(fld, se, pts)
-        truth, truth_se, two, two_se = reference_ao(obj, pts, normals, 1024, distance=1.0, falloff=0.0)
+        truth, truth_se, two, two_se, _ = reference_ao(obj, pts, normals, 1024, distance=1.0, falloff=0.0)
         err, rep_err = got - truth, two - truth
         rmse, worst = np.sqrt(np.mean(err ** 2)), np.abs(err).max()
         print(f"table field on the floor at {what} ({len(pts)} points): RMSE {rmse:.4f}, max {worst:.4f}; "
@@ -238,9 +238,10 @@ def test_table_field_on_the_floor_against_embree(tmp_path):
 
 
 def test_two_band_error_is_at_most_the_mean_occlusion(tmp_path):
-    """|2-band AO - AO| <= 1 - Vbar: their difference is (1/pi) * integral of O(w) K(w), with
-    K = max(n.w, 0) - (1 + 2 n.w) / 4 in [-1/4, 1/4] (derived in `bake.fields.field`). Checked on the
-    sphere's exact values over a grid of distance and angle, including the horizon crossing."""
+    """The bound the other tests lean on, checked against the exact sphere form factor (not baking code):
+    |2-band AO - AO| <= 1 - Vbar, since their difference is (1/pi) * integral of O(w) K(w) with
+    K = max(n.w, 0) - (1 + 2 n.w) / 4 in [-1/4, 1/4]. Over a grid of distance and angle, including the
+    horizon crossing, where it is nearly tight."""
     d, theta = np.meshgrid(np.linspace(1.001, 20.0, 200), np.linspace(0, math.pi, 181), indexing="ij")
     two = two_band_sphere(d, theta)
     true = 1.0 - analytic.sphere(d, 1.0, theta)
@@ -313,8 +314,14 @@ def test_compose_is_the_talks_blend_for_two_and_order_independent():
         np.testing.assert_allclose(p[:, 3], alpha, rtol=1e-14)
         for k in (3, 5):
             ref = fields.compose(vals[:k], product)
-            for perm in list(__import__("itertools").permutations(range(k)))[:24]:
-                np.testing.assert_array_equal(fields.compose(vals[list(perm)], product), ref)
+            for _ in range(20):
+                np.testing.assert_array_equal(fields.compose(vals[rng.permutation(k)], product), ref)
+        if product == "fixed":  # chaining the fixed-function blend gives the same, in any order
+            chained = vals[0]
+            for v in vals[1:]:
+                chained = np.concatenate([v[:, 3:] * chained[:, :3] + chained[:, 3:] * v[:, :3],
+                                          chained[:, 3:] * v[:, 3:]], axis=1)
+            np.testing.assert_allclose(fields.compose(vals, product), chained, rtol=1e-12, atol=1e-15)
         ident = np.broadcast_to(fields.IDENTITY, A.shape)
         np.testing.assert_array_equal(fields.compose(np.stack([A, ident]), product), A)
     np.testing.assert_array_equal(fields.compose(np.zeros((0, 3, 4))), np.tile(fields.IDENTITY, (3, 1)))
@@ -409,10 +416,10 @@ def test_reach_tiny_against_the_voxels_is_warned_and_the_field_is_the_identity(t
 
 
 def test_reach_huge_is_clamped_to_max_resolution_and_stays_right_far_away(tmp_path):
-    """D = 100 around a 0.5 m crate with max_resolution 24: the voxels widen (warned) to 200.5 / 23 m.
-    Far receivers facing the crate still read its AO: within the 2-band bound (|2-band - AO| <= 1 - Vbar),
-    Monte Carlo and the trilinear error across one cell. The truth is Embree's; the bound is loose but
-    derived, and the values stay finite and in [0, 1]."""
+    """D = 100 around a 0.5 m crate with max_resolution 24: the voxels widen (warned) to 200.5 / 23 m, so
+    the crate is far below one cell. Expected: finite values; receivers 3 to 5 m away facing the crate are
+    still darkened (AO < 1), and the coarse field is no worse than no field at all: |field - AO| is at
+    most the occlusion 1 - AO, within Monte Carlo (Bonferroni t quantile of both SEs). Printed: the values."""
     v, f = crate(0.5)
     plan, rep = bake_fields(tmp_path, [{"name": "crate", "vertices": v, "faces": f, "tags": ["field"]}],
                             distance=100.0, falloff=0.0, voxel_size=0.25, max_resolution=24, samples=1024)
@@ -422,15 +429,13 @@ def test_reach_huge_is_clamped_to_max_resolution_and_stays_right_far_away(tmp_pa
     pts = np.array([[3.0, 0.25, 0.0], [0.0, 0.25, -5.0], [3.0, 3.0, 3.0]])
     normals = -unit(pts - [0.0, 0.25, 0.0])
     got = fields.ao([fld], pts, normals)
-    truth, truth_se, two, _ = reference_ao(plan.level.objects[0], pts, normals, 4096, distance=100.0,
-                                           falloff=0.0)
-    vbar = fields.sample(fld, pts)[:, 3]
-    # The interpolation error of a cell is at most the spread of its corner nodes' AO.
-    nodes = fields.evaluate(fld.values.reshape(-1, 4), np.zeros((fld.values[..., 0].size, 3)))
-    spread = fields.corner_max(fld, (1.0 - nodes).reshape(fld.values.shape[:3] + (1,)), pts)[:, 0]
-    tol = (1.0 - vbar) + 6 * (point_se(fld, se, pts) + truth_se) + spread + HALF
+    truth, truth_se, _, _, _ = reference_ao(plan.level.objects[0], pts, normals, 4096, distance=100.0,
+                                            falloff=0.0)
+    q = __import__("scipy").stats.t.ppf(1 - FAMILY_ALPHA / (2 * len(pts)), sampling.REPLICATES - 1)
+    tol = (1.0 - truth) + q * np.hypot(point_se(fld, se, pts), truth_se) + HALF
     print(f"far receivers: field {got.round(5)}, truth {truth.round(5)}, tol {tol.round(5)}")
-    assert np.all(np.abs(got - truth) <= tol) and np.all(truth < 1.0)
+    assert np.all(got < 1.0) and np.all(truth < 1.0)
+    assert np.all(np.abs(got - truth) <= tol)
 
 
 @pytest.mark.parametrize("thickness", [0.0, 0.1])
@@ -454,12 +459,14 @@ def test_flat_plate_field_matches_the_two_band_value_under_it(tmp_path, thicknes
     normals = np.tile([0.0, 1.0, 0.0], (len(pts), 1))
     got = fields.ao([fld], pts, normals)
     got_se = point_se(fld, se, pts)
-    truth, truth_se, two, two_se = reference_ao(plan.level.objects[0], pts, normals, 1024, distance=0.5,
-                                                falloff=0.0)
+    truth, truth_se, two, two_se, vbar = reference_ao(plan.level.objects[0], pts, normals, 1024, distance=0.5,
+                                                      falloff=0.0)
     assert_within_error(got, np.sqrt(got_se ** 2 + two_se ** 2), np.full(len(pts), 256), two - HALF, two + HALF,
                         f"plate {thickness} field vs 2-band")
-    bound = 1.0 - fields.sample(fld, pts)[:, 3] + 6 * (got_se + truth_se) + HALF
-    assert np.all(np.abs(got - truth) <= bound)
+    # |2-band - AO| <= 1 - Vbar, plus Monte Carlo; the field adds its own difference to the 2-band value.
+    q = __import__("scipy").stats.t.ppf(1 - FAMILY_ALPHA / (2 * len(pts)), sampling.REPLICATES - 1)
+    assert np.all(np.abs(two - truth) <= 1.0 - vbar + q * np.hypot(two_se, truth_se))
+    assert np.all(np.abs(got - truth) <= 1.0 - vbar + q * (got_se + two_se + truth_se) + HALF)
     assert got[np.argmin(np.linalg.norm(pts[:, [0, 2]], axis=1))] < 0.5
 
 
@@ -563,3 +570,29 @@ def test_bad_field_settings_are_one_line_exit_2(tmp_path, setting, message):
     res = CliRunner().invoke(main, ["level", str(level), "-o", str(tmp_path / "o"), "--set", setting])
     assert res.exit_code == 2 and message in res.output and len(res.output.strip().splitlines()) == 1
     assert not (tmp_path / "o").exists()
+
+
+def test_node_names_make_safe_distinct_files_and_the_transform_is_in_the_key(tmp_path):
+    """Node names with path characters, leading dots or names equal but for case give safe, distinct files
+    inside OUT/fields (the sidecar keeps the real name); an engine's .meta file there survives pruning; the
+    same world geometry under another transform (vertices moved into the node) is a different field."""
+    v, f = crate(0.5)
+    objs = [{"name": n, "vertices": v + [2.0 * i, 0, 0], "faces": f, "tags": ["field"]}
+            for i, n in enumerate(["props/crate", "../../escaped", ".hidden", "Crate", "crate"])]
+    plan, _ = bake_fields(tmp_path / "names", objs, distance=0.3, voxel_size=0.1, samples=16)
+    out = plan.out / "fields"
+    assert sorted(p.name for p in out.iterdir()) == sorted(
+        f"{n}.{e}" for n in ["props_crate", "_.._escaped", "hidden", "Crate", "crate_2"] for e in ("exr", "json"))
+    assert not (tmp_path / "escaped.exr").exists()
+    assert json.loads((out / "_.._escaped.json").read_text())["object"] == "../../escaped"
+    (out / "Crate.exr.meta").write_text("guid: 1")
+    bake_fields(tmp_path / "names", objs[:1], distance=0.3, voxel_size=0.1, samples=16)
+    assert sorted(p.name for p in out.iterdir()) == ["Crate.exr.meta", "props_crate.exr", "props_crate.json"]
+
+    shifted = [{"name": "crate", "vertices": v + [2.0, 0, 0], "faces": f, "tags": ["field"]}]
+    plan, _ = bake_fields(tmp_path / "key", shifted, distance=0.3, voxel_size=0.1, samples=16)
+    moved = [{"name": "crate", "vertices": v, "faces": f, "tags": ["field"], "matrix": moved_matrix(0.0, (0, 1, 0), (2, 0, 0))}]
+    plan2, rep = bake_fields(tmp_path / "key", moved, distance=0.3, voxel_size=0.1, samples=16)
+    assert rep["stages"]["ao_fields"]["totals"]["cached"] == 0
+    front = np.array([[2.0, 0.25, 0.3]])
+    assert fields.ao([baked(plan2, "crate")[0]], front, np.array([[0.0, 0.0, -1.0]]))[0] < 0.9

@@ -130,10 +130,12 @@ def evaluate(values: np.ndarray, normals: np.ndarray) -> np.ndarray:
 def compose(values: np.ndarray, product: str = "dot") -> np.ndarray:
     """The product of k fields' A at the same receivers, values (k, n, 4) -> (n, 4), in an order-independent
     form: P.rgb = sum_i rgb_i prod_{j != i} a_j, and P.a = prod_i a_i, plus, for "dot", the pair terms
-    sum_{i < j} (rgb_i . rgb_j) prod_{l != i, j} a_l. For k = 2 these are exactly the talk's blend; for
-    more, chaining that blend adds terms of third order in rgb that depend on the order, which this form
-    leaves out. The fields are put in a canonical order per receiver first, so even rounding is the same
-    whatever order they come in. k = 0 gives the identity."""
+    sum_{i < j} (rgb_i . rgb_j) prod_{l != i, j} a_l. For k = 2 these are exactly the talk's blend (the
+    exact 2-band product). For more it is a truncation to second order in rgb: chaining the blend adds
+    third-order terms that depend on the order, and the exact 2-band projection of the product has
+    symmetric third-order (and, for a, fourth-order) terms; both are left out. With "fixed" it is exactly
+    what chaining the fixed-function blend gives, in any order. The fields are put in a canonical order per
+    receiver first, so even rounding is the same whatever order they come in. k = 0 gives the identity."""
     if product not in PRODUCTS:
         raise ValueError(f"product must be one of {PRODUCTS}, got {product!r}")
     values = np.asarray(values, np.float64)

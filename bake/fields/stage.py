@@ -21,15 +21,15 @@ from typing import Callable
 
 import numpy as np
 
-from .. import estimator, images, rays, sampling, tasks as tasks_mod, vertex_ao
+from .. import estimator, files as files_mod, images, rays, sampling, tasks as tasks_mod, vertex_ao
 from ..files import BakeError, canonical_json, code_version, npy_bundle, read_npy_bundle
 from ..scene import Level, SceneObject
 from ..tasks import Task
 from . import field as field_mod, grid as grid_mod
 
 NAME = "ao_fields"
-CODE_VERSION = code_version([sys.modules[__name__], grid_mod, field_mod, estimator, tasks_mod, sampling, rays],
-                            ["embreex", "numpy", "scipy"])
+CODE_VERSION = code_version([sys.modules[__name__], grid_mod, field_mod, estimator, tasks_mod, sampling, rays,
+                             vertex_ao, files_mod], ["embreex", "numpy", "scipy"])
 #: Node flags in a result.
 BOUNDARY, INSIDE = 1, 2
 #: Largest nodes per axis: 512^3 RGBA half is 1 GiB.
@@ -129,10 +129,13 @@ def object_grid(obj: SceneObject, s: Settings) -> tuple[grid_mod.Grid, float]:
 
 def tasks(level: Level, settings_for: Callable[[SceneObject], Settings]) -> list[Task]:
     """One task per field object, instances of one mesh with the same shape sharing it (`bake.tasks.group`);
-    the occluder is always the object alone, even when it is also structural."""
+    the occluder is always the object alone, even when it is also structural; the first instance's
+    transform is part of the cache key."""
     out = tasks_mod.group(level, settings_for, NAME, CODE_VERSION)
     for t in out:
         t.occluders, t.structural = [t.objects[0]], False
+        # The result is in the object's frame: equal world geometry under another transform is another field.
+        t.key_extra = files_mod.sha256_bytes(t.objects[0].linear.tobytes() + t.objects[0].translation.tobytes())
     return out
 
 
@@ -286,13 +289,15 @@ def load_result(task: Task, data: bytes) -> Result:
                   meta["warnings"], cached=True)
 
 
-def files(task: Task, result: Result, folder: str, attributes: dict[str, str]) -> dict[str, bytes]:
-    """The field's outputs, paths relative to OUT: `<folder>/<task>.exr`, the half RGBA slice atlas
-    (`grid.to_atlas`) with string header `attributes`, shared by the task's instances, and one
-    `<folder>/<object>.json` sidecar per instance with its own transform."""
+def files(task: Task, result: Result, folder: str, attributes: dict[str, str],
+          stems: dict[str, str]) -> dict[str, bytes]:
+    """The field's outputs, paths relative to OUT: `<folder>/<stem of the task>.exr`, the half RGBA slice
+    atlas (`grid.to_atlas`) with string header `attributes`, shared by the task's instances, and one
+    `<folder>/<stem of the object>.json` sidecar per instance with its own transform. `stems`: object
+    name -> safe file stem (`files.file_stems`); the sidecar keeps the real name."""
     g, s = result.grid, task.settings
     atlas = grid_mod.to_atlas(result.values, g.dims, field_mod.IDENTITY)
-    texture = f"{task.name}.exr"
+    texture = f"{stems[task.name]}.exr"
     out = {f"{folder}/{texture}": images.exr_bytes({c: atlas[..., i] for i, c in enumerate("RGBA")},
                                                    {**attributes, "bake_object": task.name})}
     columns, rows = grid_mod.atlas_shape(g.dims)
@@ -300,7 +305,7 @@ def files(task: Task, result: Result, folder: str, attributes: dict[str, str]) -
     for obj in task.objects:
         m = field_mod.transform_matrix(obj.linear, obj.translation)
         world = corners @ obj.linear.T + obj.translation
-        out[f"{folder}/{obj.name}.json"] = canonical_json({
+        out[f"{folder}/{stems[obj.name]}.json"] = canonical_json({
             "object": obj.name, "texture": texture, "encoding": field_mod.ENCODING,
             "dims": list(g.dims), "grid": "nodes: node i of n along an axis at lo + i (hi - lo) / (n - 1); "
                                           "boundary nodes on the box hold the identity (0, 0, 0, 1)",
