@@ -38,8 +38,7 @@ def main() -> None:
     obj, base = task.objects[0], task.settings
     scene = tasks.occluder_scene([obj])
     grid, _ = stage.object_grid(obj, base)
-    corners = np.array([[(grid.lo, grid.hi)[(k >> a) & 1][a] for a in range(3)] for k in range(8)])
-    world = corners @ obj.linear.T + obj.translation
+    world = grid.corners() @ obj.linear.T + obj.translation
     floor = obj.vertices[:, 1].min()
     xs = np.arange(world[:, 0].min(), world[:, 0].max(), args.spacing)
     zs = np.arange(world[:, 2].min(), world[:, 2].max(), args.spacing)

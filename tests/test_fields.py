@@ -392,7 +392,7 @@ def test_instances_share_one_atlas_and_carry_their_own_transforms(tmp_path):
     world = np.array([[0.0, 0.2, 0.4], [0.45, 0.2, 0.0], [0.0, -0.1, 0.0]]) @ m[:3, :3].T + m[:3, 3]
     np.testing.assert_allclose(fields.sample(fb, world), fields.sample(fa, world, m), atol=1e-12)
     lo, hi = np.array(b["bounds_world"])
-    corners = np.array([[(fa.lo, fa.hi)[(k >> i) & 1][i] for i in range(3)] for k in range(8)]) @ m[:3, :3].T + m[:3, 3]
+    corners = grid_mod.Grid(fa.lo, fa.hi, fa.dims).corners() @ m[:3, :3].T + m[:3, 3]
     np.testing.assert_allclose(lo, corners.min(axis=0), atol=1e-9)
     np.testing.assert_allclose(hi, corners.max(axis=0), atol=1e-9)
     assert [o["instances"] for o in rep["stages"]["ao_fields"]["objects"]] == [["prop_a", "prop_b"]]

@@ -34,6 +34,10 @@ class Grid:
         z, y, x = np.meshgrid(axes[2], axes[1], axes[0], indexing="ij")
         return np.stack([x.ravel(), y.ravel(), z.ravel()], axis=1)
 
+    def corners(self) -> np.ndarray:
+        """The box's 8 corners (8, 3), object space."""
+        return np.array([[(self.lo, self.hi)[(k >> a) & 1][a] for a in range(3)] for k in range(8)])
+
     def boundary(self) -> np.ndarray:
         """Whether each node (count,) lies on the box's surface."""
         idx = np.indices(self.dims[::-1]).reshape(3, -1)[::-1]  # rows: x, y, z index of each node

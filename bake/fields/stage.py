@@ -301,10 +301,9 @@ def files(task: Task, result: Result, folder: str, attributes: dict[str, str],
     out = {f"{folder}/{texture}": images.exr_bytes({c: atlas[..., i] for i, c in enumerate("RGBA")},
                                                    {**attributes, "bake_object": task.name})}
     columns, rows = grid_mod.atlas_shape(g.dims)
-    corners = np.array([[(g.lo, g.hi)[(k >> a) & 1][a] for a in range(3)] for k in range(8)])
     for obj in task.objects:
         m = field_mod.transform_matrix(obj.linear, obj.translation)
-        world = corners @ obj.linear.T + obj.translation
+        world = g.corners() @ obj.linear.T + obj.translation
         out[f"{folder}/{stems[obj.name]}.json"] = canonical_json({
             "object": obj.name, "texture": texture, "encoding": field_mod.ENCODING,
             "dims": list(g.dims), "grid": "nodes: node i of n along an axis at lo + i (hi - lo) / (n - 1); "
