@@ -596,3 +596,28 @@ def test_node_names_make_safe_distinct_files_and_the_transform_is_in_the_key(tmp
     assert rep["stages"]["ao_fields"]["totals"]["cached"] == 0
     front = np.array([[2.0, 0.25, 0.3]])
     assert fields.ao([baked(plan2, "crate")[0]], front, np.array([[0.0, 0.0, -1.0]]))[0] < 0.9
+
+
+def test_inside_nodes_take_the_mean_of_their_outside_neighbours(tmp_path):
+    """The defined value inside an object: extrapolated from outside. The 0.6 m crate's faces lie on node
+    planes: nodes on its surface count as inside too (`Settings.inside_threshold`). Each inside node next to
+    the outside holds the mean of its outside 6-neighbours (float32 rounding), deeper ones the mean of the
+    ring before; none is left fully occluded, so a receiver beside the crate is not darkened by the inside
+    nobody sees."""
+    v, f = crate(0.6)
+    plan, _ = bake_fields(tmp_path, [{"name": "crate", "vertices": v, "faces": f, "tags": ["field"]}],
+                          distance=0.5, voxel_size=0.1, samples=64)
+    fld, res, _ = baked(plan, "crate")
+    inside = (res.flags & ao_fields.INSIDE).astype(bool)
+    nodes = res.grid.nodes()
+    assert inside.sum() >= 5 ** 3 and np.all(np.abs(nodes[inside] - [0, 0.3, 0]).max(axis=1) < 0.3 + 1e-6)
+    edges = res.grid.edges()
+    values = res.values.astype(np.float64)
+    ring = 0
+    for i in np.flatnonzero(inside):
+        nb = np.concatenate([edges[edges[:, 0] == i, 1], edges[edges[:, 1] == i, 0]])
+        out = nb[~inside[nb]]
+        if len(out):
+            ring += 1
+            np.testing.assert_allclose(values[i], values[out].mean(axis=0), atol=1e-6)
+    assert ring > 0 and np.all(values[inside, 3] > 0.2)
