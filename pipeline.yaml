@@ -61,3 +61,18 @@ stages:
     seed: 0
     inside_threshold: 0.1  # nodes whose probe rays hit closed back faces more often are inside the object
                            # (or on its surface) and take the mean of their outside neighbours
+
+  # Character AO (DESIGN.md stage 6): ellipsoids on each character's primary bones and the unit sphere's
+  # 2-term zonal-harmonics table, OUT/characters/zh_table.exr (one row of float R = a, G = b over
+  # x = 1/d^2) and OUT/characters/<character>.json (ellipsoids in bone-local, world and bind space).
+  character_ao:
+    receivers: [character]
+    table_size: 256       # texels over x = sin^2(alpha) = 1/d^2 in [0, 1]
+    table_variant: auto   # zh (2-band projection), fit (least squares to the exact form factor), or auto:
+                          # whichever is closer to the exact form factor (both errors are reported)
+    mapping: cone         # cone: the receiver's exact tangent cone (solid angle); unit_sphere: the talk's
+    coverage: 0.9         # fraction of a part's surface area its ellipsoid holds
+    min_volume: 0.01      # primary bones: ellipsoids holding at least this share of the character's volume
+    bones: []             # or name the primary joints
+    check_samples: 256    # Embree rays per point of the error check around each character
+    seed: 0

@@ -16,11 +16,11 @@ import numpy as np
 import OpenEXR
 
 
-def exr_bytes(channels: dict[str, np.ndarray], attributes: dict[str, str]) -> bytes:
-    """A scanline EXR of `channels` (name -> (h, w) array, stored as half), ZIP-compressed, with string
-    header `attributes`. Equal inputs give equal bytes."""
+def exr_bytes(channels: dict[str, np.ndarray], attributes: dict[str, str], half: bool = True) -> bytes:
+    """A scanline EXR of `channels` (name -> (h, w) array, stored as half, or as 32-bit float with
+    half=False), ZIP-compressed, with string header `attributes`. Equal inputs give equal bytes."""
     header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage, **attributes}
-    pixels = {k: np.ascontiguousarray(v, np.float16) for k, v in channels.items()}
+    pixels = {k: np.ascontiguousarray(v, np.float16 if half else np.float32) for k, v in channels.items()}
     fd, tmp = tempfile.mkstemp(suffix=".exr")
     os.close(fd)
     try:
@@ -71,3 +71,12 @@ def read_png16(data: bytes) -> np.ndarray:
     if rows[:, 0].any():
         raise ValueError("PNG rows use a filter other than 0")
     return rows[:, 1:].copy().view(">u2").astype(np.float64) / 65535.0
+
+
+def png_rgb_bytes(rgb: np.ndarray) -> bytes:
+    """An 8-bit RGB PNG of rgb (h, w, 3) uint8 (debug pictures), encoded as `png16_bytes` is."""
+    h, w, _ = rgb.shape
+    rows = np.concatenate([np.zeros((h, 1), np.uint8), np.ascontiguousarray(rgb, np.uint8).reshape(h, 3 * w)], axis=1)
+    header = struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0)
+    return (b"\x89PNG\r\n\x1a\n" + _chunk(b"IHDR", header) + _chunk(b"IDAT", zlib.compress(rows.tobytes(), 9))
+            + _chunk(b"IEND", b""))

@@ -14,6 +14,7 @@ from typing import Callable
 
 from . import __version__, config as config_mod, output, report, settings as settings_mod, vertex_ao
 from .files import BakeError, atomic_write, canonical_json, file_stems
+from .characters import stage as character_ao
 from .fields import stage as ao_fields
 from .lightmaps import pages, stage as lightmap_ao
 from .scene import Level, SceneObject, load_level
@@ -23,10 +24,12 @@ NOT_SELECTED = "not selected (--only)"
 #: The stages in run order. Each has NAME, CODE_VERSION, Settings, tasks(level, settings_for), estimate_rays(task)
 #: bake_tasks(tasks, jobs, progress), result_bytes(result) and load_result(task, data) for the cache, and
 #: report_row(result) with the keys of COUNTS summed per stage.
-STAGES = {vertex_ao.NAME: vertex_ao, lightmap_ao.NAME: lightmap_ao, ao_fields.NAME: ao_fields}
-#: Where lightmap pages and AO fields are written, inside OUT.
+STAGES = {vertex_ao.NAME: vertex_ao, lightmap_ao.NAME: lightmap_ao, ao_fields.NAME: ao_fields,
+          character_ao.NAME: character_ao}
+#: Where lightmap pages, AO fields and character files are written, inside OUT.
 LIGHTMAPS = "lightmaps"
 FIELDS = "fields"
+CHARACTERS = "characters"
 
 
 @dataclass
@@ -53,7 +56,7 @@ def cache_path(out: Path, stage: str, key: str) -> Path:
     return out / "cache" / stage / f"{key}.npy"
 
 
-def _settings_for(stage, cfg: config_mod.Config) -> tuple[object, Callable[[SceneObject], object]]:
+def stage_settings(stage, cfg: config_mod.Config) -> tuple[object, Callable[[SceneObject], object]]:
     """The stage's settings from the pipeline file, and a function giving an object's (with its overrides)."""
     base = cfg.stages.get(stage.NAME, {})
     parsed = settings_mod.parse(stage.Settings, base, f"stages.{stage.NAME}")
@@ -74,7 +77,7 @@ def make_plan(level: Level, cfg: config_mod.Config, out: Path, only: tuple[str, 
         raise BakeError(f"--only: unknown stage(s) {unknown} (known: {sorted(STAGES)})")
     stages = []
     for name, stage in STAGES.items():
-        base, settings_for = _settings_for(stage, cfg)
+        base, settings_for = stage_settings(stage, cfg)
         sp = StagePlan(name, base)
         if only and name not in only:
             sp.skipped = NOT_SELECTED
@@ -155,6 +158,13 @@ def run(plan: Plan, jobs: int = 1, progress: Callable[[str, int], Callable[[int]
         fields = _field_files(plan, field_rows)
         files.update(fields)
         extras[ao_fields.NAME] = {"files": sorted(fields)}
+    character_rows = results.get(character_ao.NAME, [])
+    if character_rows:
+        sp = next(sp for sp in plan.stages if sp.name == character_ao.NAME)
+        chars, entry = character_ao.files(character_rows, CHARACTERS, _exr_attributes(plan, character_ao, sp.settings),
+                                          file_stems([t.name for t, _ in character_rows]), sp.settings)
+        files.update(chars)
+        extras[character_ao.NAME] = {**entry, "files": sorted(chars)}
     rep = report.build(plan, results, walls, jobs, time.perf_counter() - start, extras)
     files["report.json"] = canonical_json(rep)
     files["report.html"] = report.html_bytes(rep).encode()
@@ -163,6 +173,7 @@ def run(plan: Plan, jobs: int = 1, progress: Callable[[str, int], Callable[[int]
     prune_cache(plan)
     prune_outputs(plan, set(files), lightmap_ao.NAME, LIGHTMAPS, ("page_*.exr",))
     prune_outputs(plan, set(files), ao_fields.NAME, FIELDS, ("*.exr", "*.json"))
+    prune_outputs(plan, set(files), character_ao.NAME, CHARACTERS, ("*.exr", "*.json"))
     output.write_manifest(plan, results, __version__, {name: st.CODE_VERSION for name, st in STAGES.items()},
                           extras)
     return rep

@@ -34,6 +34,19 @@ class Primitive:
 
 
 @dataclass
+class Skin:
+    """A skinned object's rig at the level's pose: joint node names (J,), their world matrices (J, 4, 4)
+    (joint local -> world), inverse bind matrices (J, 4, 4) (world at bind -> joint local), and per vertex
+    its joint indices and weights (n, k)."""
+
+    joint_names: list[str]
+    joint_worlds: np.ndarray
+    inverse_binds: np.ndarray
+    joints: np.ndarray
+    weights: np.ndarray
+
+
+@dataclass
 class SceneObject:
     """One node with a mesh, in world space (float64), as the bake stages see it.
 
@@ -57,6 +70,8 @@ class SceneObject:
     skinned: bool = False
     #: (n, 2) the input's TEXCOORD_1 (lightmap UVs) when every primitive has one, else None.
     uv1: np.ndarray | None = None
+    #: The rig of a skinned object (None otherwise).
+    skin: Skin | None = None
 
     def geometry_hash(self) -> str:
         """Content hash of the world-space geometry (positions, normals, faces)."""
@@ -148,8 +163,9 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return acc / np.where(length == 0, 1.0, length)[:, None]
 
 
-def _skin_matrices(doc: gltf.Document, skin_index: int, worlds: dict[int, np.ndarray], what: str) -> np.ndarray:
-    """Joint matrices (J, 4, 4) = world(joint) @ inverseBindMatrix(joint): skinning at the level's pose."""
+def _skin_rig(doc: gltf.Document, skin_index: int, worlds: dict[int, np.ndarray],
+              what: str) -> tuple[list[str], np.ndarray, np.ndarray]:
+    """(joint names, joint world matrices (J, 4, 4), inverse bind matrices (J, 4, 4)) of a skin."""
     skins = doc.json.get("skins", [])
     if isinstance(skin_index, bool) or not isinstance(skin_index, int) or not 0 <= skin_index < len(skins):
         raise BakeError(f"{what}: skin {skin_index!r} does not exist")
@@ -157,9 +173,14 @@ def _skin_matrices(doc: gltf.Document, skin_index: int, worlds: dict[int, np.nda
     joints = skin.get("joints", [])
     if "inverseBindMatrices" in skin:
         ibm = gltf.accessor(doc, skin["inverseBindMatrices"], what).reshape(-1, 4, 4).transpose(0, 2, 1)
+        if len(ibm) < len(joints):
+            raise BakeError(f"{what}: skin {skin_index} has fewer inverse bind matrices than joints")
     else:
         ibm = np.broadcast_to(np.eye(4), (len(joints), 4, 4))
-    return np.stack([worlds.get(j, np.eye(4)) @ ibm[k] for k, j in enumerate(joints)])
+    nodes = doc.json.get("nodes", [])
+    names = [str(nodes[j].get("name") or f"node_{j}") if isinstance(j, int) and 0 <= j < len(nodes) else f"joint_{k}"
+             for k, j in enumerate(joints)]
+    return names, np.stack([worlds.get(j, np.eye(4)) for j in joints]), np.array(ibm[:len(joints)])
 
 
 def _object_name(doc_json: dict, i: int, used: set[str]) -> str:
@@ -223,11 +244,15 @@ def _missing_normals(prims: list[Primitive], raw: list, meshes: list) -> dict[in
     return out
 
 
-def _skin_blend(doc: gltf.Document, node: dict, prims: list[Primitive], worlds, name: str, n: int) -> np.ndarray:
-    """Per-vertex skinning matrices (n, 4, 4) at the level's pose: sum_k w_k world(joint_k) IBM(joint_k)."""
-    mats = _skin_matrices(doc, node["skin"], worlds, name)
+def _skin_blend(doc: gltf.Document, node: dict, prims: list[Primitive], worlds, name: str,
+                n: int) -> tuple[np.ndarray, Skin]:
+    """Per-vertex skinning matrices (n, 4, 4) at the level's pose, sum_k w_k world(joint_k) IBM(joint_k),
+    and the rig."""
+    names, joint_worlds, ibm = _skin_rig(doc, node["skin"], worlds, name)
+    mats = joint_worlds @ ibm
     meshes = doc.json["meshes"]
     blend = np.zeros((n, 4, 4))
+    all_j, all_w = np.zeros((n, 4), np.int64), np.zeros((n, 4))
     for q in prims:
         attrs = meshes[q.mesh]["primitives"][q.primitive]["attributes"]
         if "WEIGHTS_0" not in attrs:
@@ -237,10 +262,12 @@ def _skin_blend(doc: gltf.Document, node: dict, prims: list[Primitive], worlds, 
         if j.shape != w.shape or j.max(initial=0) >= len(mats):
             raise BakeError(f"{name}: JOINTS_0 names a joint the skin lacks, or does not match WEIGHTS_0")
         blend[q.start:q.start + q.count] = np.einsum("vk,vkij->vij", w, mats[j])
+        all_j[q.start:q.start + q.count, :j.shape[1]] = j[:, :4]
+        all_w[q.start:q.start + q.count, :w.shape[1]] = w[:, :4]
     weightless = np.abs(np.linalg.det(blend[:, :3, :3])) < 1e-12
     if weightless.any():
         raise BakeError(f"{name}: {int(weightless.sum())} vertices have zero skin weights or a singular pose")
-    return blend
+    return blend, Skin(names, joint_worlds, ibm, all_j, all_w)
 
 
 def _load_object(doc: gltf.Document, i: int, name: str, world: np.ndarray, worlds, warnings: list[str]):
@@ -269,8 +296,9 @@ def _load_object(doc: gltf.Document, i: int, name: str, world: np.ndarray, world
     faces_all = np.concatenate([r[2] + q.start for r, q in zip(raw, prims)])
     skinned = "skin" in node and all("JOINTS_0" in meshes[mesh_index]["primitives"][q.primitive]["attributes"]
                                      for q in prims)
+    rig = None
     if skinned:
-        blend = _skin_blend(doc, node, prims, worlds, name, len(local))
+        blend, rig = _skin_blend(doc, node, prims, worlds, name, len(local))
         world_v = np.einsum("vij,vj->vi", blend[:, :3, :3], local) + blend[:, :3, 3]
         world_n = np.einsum("vji,vj->vi", np.linalg.inv(blend[:, :3, :3]), local_n)
         linear, translation = np.eye(3), np.zeros(3)
@@ -290,7 +318,8 @@ def _load_object(doc: gltf.Document, i: int, name: str, world: np.ndarray, world
         length[broken] = 1.0
     faces_all = _drop_degenerate(world_v, faces_all, name, warnings)
     return SceneObject(name, i, mesh_index, world_v, world_n / length[:, None], faces_all, prims, frozenset(),
-                       linear=linear, translation=translation, skinned=skinned, uv1=_uv1(doc, prims, name))
+                       linear=linear, translation=translation, skinned=skinned, uv1=_uv1(doc, prims, name),
+                       skin=rig)
 
 
 def _uv1(doc: gltf.Document, prims: list[Primitive], name: str) -> np.ndarray | None:

@@ -33,7 +33,7 @@ def main() -> None:
 
     cfg = config.load(args.pipeline, set(pipeline.STAGES))
     level = load_level(args.level, cfg.tags)
-    _, settings_for = pipeline._settings_for(stage, cfg)
+    _, settings_for = pipeline.stage_settings(stage, cfg)
     task = next(t for t in stage.tasks(level, settings_for) if t.name == args.object)
     obj, base = task.objects[0], task.settings
     scene = tasks.occluder_scene([obj])

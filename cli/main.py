@@ -105,5 +105,29 @@ def plan(level: Path, config_path, out, sets, only) -> None:
     click.echo("\n".join(pipeline.describe(the_plan)))
 
 
+@main.command()
+@click.argument("level", type=click.Path(path_type=Path))
+@click.argument("name")
+@click.option("--png", "png", required=True, type=click.Path(dir_okay=False, path_type=Path),
+              help="Where to write the picture.")
+@click.option("-c", "--config", "config_path", type=click.Path(dir_okay=False, path_type=Path),
+              help="Pipeline file (default: ./pipeline.yaml if present, else built-in defaults).")
+@click.option("--set", "sets", multiple=True, metavar="STAGE.KEY=VALUE", help="Override a parameter (repeatable).")
+@click.option("--size", default=512, show_default=True, help="Pixels per view (two views side by side).")
+def ellipsoids(level: Path, name: str, png: Path, config_path, sets, size: int) -> None:
+    """Debug picture of character NAME's ellipsoids over its mesh (front and side views)."""
+    from bake.characters import picture, stage as character_ao
+    from bake.files import atomic_write
+
+    try:
+        the_plan = _plan(level, config_path, Path("build") / level.stem, sets, (character_ao.NAME,))
+        _, settings_for = pipeline.stage_settings(character_ao, the_plan.config)
+        data, ells = picture.debug_png(the_plan.level, settings_for, name, size)
+    except BakeError as e:
+        _fail(str(e))
+    atomic_write(png, data)
+    click.echo(f"{png}: {len(ells)} ellipsoids ({', '.join(e.bone for e in ells)})")
+
+
 if __name__ == "__main__":
     main()
