@@ -3,20 +3,21 @@
 Each bone's part is the set of triangles it dominates: the joint with the largest weight at most of the
 triangle's corners (the first corner's on a three-way tie). The part's surface is sampled by area
 (SAMPLES_PER_FACE points per triangle, the centroids of its 4 x 4 subdivision), and the fitting rule is:
-centre at the area-weighted mean, axes the principal axes of the area-weighted covariance, radii
-sqrt(eigenvalue) times the `coverage` quantile of the samples' Mahalanobis distance, so that fraction of
-the part's surface area lies inside (by construction; the surface of an ellipsoid is all at one
-Mahalanobis distance, so its radii come back exactly). Sampling the area, not the vertices, keeps the
-fit independent of the tessellation (a capsule whose vertices all sit on its caps). A bone is primary
-when its ellipsoid holds at least `min_volume` of the character's total ellipsoid volume, or when `bones`
-names it. An object without a skin gets one ellipsoid for its whole surface. Radii are at least
-MIN_RADIUS of the largest, so a flat part stays a (thin) ellipsoid.
+keep the `coverage` fraction of the area nearest the part's centre (area-weighted mean, distances in the
+metric of the area-weighted covariance), and take the minimum-volume ellipsoid enclosing the triangles
+those samples lie in (Khachiyan's algorithm on their corners' convex hull). So at least that fraction of
+the part's surface lies inside, and a tessellated ellipsoid (coverage 1) gives back that ellipsoid. A bone is
+primary when its ellipsoid holds at least `min_volume` of the character's total ellipsoid volume, or when
+`bones` names it. An object without a skin gets one ellipsoid for its whole surface. A flat part (no
+volume to enclose) gets its covariance ellipsoid scaled to cover the kept samples; radii are at least
+MIN_RADIUS of the largest, so it stays a (thin) ellipsoid.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
+from scipy import spatial
 
 #: Smallest radius, relative to the ellipsoid's largest: keeps flat parts invertible.
 MIN_RADIUS = 1e-6
@@ -68,25 +69,61 @@ _BARY = _subdivision_centroids(4)
 SAMPLES_PER_FACE = len(_BARY)
 
 
-def fit(points: np.ndarray, weights: np.ndarray, coverage: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(centre, rotation, radii) of the ellipsoid of weighted world points (n >= 1, 3) by the fitting rule
-    above; weights > 0 (areas)."""
-    points, w = np.asarray(points, np.float64), np.asarray(weights, np.float64)
+def fit(vertices: np.ndarray, faces: np.ndarray, coverage: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(centre, rotation, radii) of the ellipsoid of a part's triangles (world vertices, faces (m >= 1, 3))
+    by the fitting rule above: the enclosing ellipsoid is that of the corners of the triangles whose
+    samples are kept (they bound those samples), on the corners' convex hull."""
+    points, w = surface_samples(vertices, faces)
     w = w / w.sum() if w.sum() > 0 else np.full(len(points), 1.0 / len(points))
     centre = w @ points
     rel = points - centre
     lam, axes = np.linalg.eigh((rel * w[:, None]).T @ rel)
-    if np.linalg.det(axes) < 0:
-        axes[:, 0] = -axes[:, 0]  # a rotation, not a reflection
     if lam.max() <= 0:  # all samples at one point: a tiny sphere there
-        return centre, axes, np.full(3, MIN_RADIUS)
-    lam = np.maximum(lam, (MIN_RADIUS * np.sqrt(lam.max())) ** 2)
-    sigma = np.sqrt(lam)
+        return centre, np.eye(3), np.full(3, MIN_RADIUS)
+    sigma = np.sqrt(np.maximum(lam, (MIN_RADIUS * np.sqrt(lam.max())) ** 2))
     dist = np.linalg.norm(rel @ axes / sigma, axis=1)
     order = np.argsort(dist, kind="stable")
     k = min(int(np.searchsorted(np.cumsum(w[order]), coverage * (1.0 - 1e-12))), len(order) - 1)
-    radii = sigma * max(float(dist[order[k]]), 1e-12)
-    return centre, axes, np.maximum(radii, MIN_RADIUS * radii.max())
+    kept_faces = np.unique(order[:k + 1] // SAMPLES_PER_FACE)
+    corners = vertices[np.unique(faces[kept_faces])]
+    try:
+        hull = corners[spatial.ConvexHull(corners).vertices]
+    except spatial.QhullError:  # a flat (or degenerate) part: the covariance ellipsoid, scaled to cover it
+        reach = np.linalg.norm((corners - centre) @ axes / sigma, axis=1).max()
+        radii = sigma * max(float(reach), 1e-12)
+        return centre, _proper(axes), np.maximum(radii, MIN_RADIUS * radii.max())
+    centre, shape = _min_volume_ellipsoid(hull)
+    lam, axes = np.linalg.eigh(shape)
+    radii = 1.0 / np.sqrt(np.maximum(lam, 1e-300))
+    return centre, _proper(axes), np.maximum(radii, MIN_RADIUS * radii.max())
+
+
+def _proper(axes: np.ndarray) -> np.ndarray:
+    """The axes as a rotation, not a reflection."""
+    return axes * np.array([np.sign(np.linalg.det(axes)) or 1.0, 1.0, 1.0])
+
+
+def _min_volume_ellipsoid(points: np.ndarray, tol: float = 1e-5, iterations: int = 1000):
+    """The minimum-volume ellipsoid enclosing points (n, 3) (Khachiyan's algorithm, as in Todd & Yildirim
+    2007): (centre, A) with (x - centre)^T A (x - centre) <= 1 inside; slightly enlarged so every point is
+    inside despite the stopping tolerance."""
+    n = len(points)
+    q = np.c_[points, np.ones(n)].T
+    u = np.full(n, 1.0 / n)
+    for _ in range(iterations):
+        x = (q * u) @ q.T
+        m = np.einsum("ij,ji->i", q.T, np.linalg.solve(x, q))
+        j = int(np.argmax(m))
+        step = (m[j] - 4.0) / (4.0 * (m[j] - 1.0))
+        if step < tol:
+            break
+        u *= 1.0 - step
+        u[j] += step
+    centre = u @ points
+    rel = points - centre
+    a = np.linalg.inv((rel * u[:, None]).T @ rel) / 3.0
+    reach = np.einsum("ij,jk,ik->i", rel, a, rel).max()
+    return centre, a / max(reach, 1.0)
 
 
 def dominant_joints(weights: np.ndarray, joints: np.ndarray) -> np.ndarray:
@@ -106,10 +143,9 @@ def area_inside(e: "Ellipsoid", points: np.ndarray, weights: np.ndarray) -> floa
 
 
 def _ellipsoid(bone: str, joint: int, vertices: np.ndarray, faces: np.ndarray, coverage: float) -> Ellipsoid:
-    pts, w = surface_samples(vertices, faces)
-    centre, rotation, radii = fit(pts, w, coverage)
+    centre, rotation, radii = fit(vertices, faces, coverage)
     e = Ellipsoid(bone, joint, centre, rotation, radii, 0.0)
-    return Ellipsoid(bone, joint, centre, rotation, radii, area_inside(e, pts, w))
+    return Ellipsoid(bone, joint, centre, rotation, radii, area_inside(e, *surface_samples(vertices, faces)))
 
 
 def character_ellipsoids(obj, coverage: float, min_volume: float, bones: tuple[str, ...] = ()) -> list[Ellipsoid]:

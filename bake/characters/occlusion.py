@@ -59,8 +59,11 @@ def cone(e: Ellipsoid, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.n
     dual = rel_s[:, :, None] * rel_s[:, None, :] - b
     lam, vec = np.linalg.eigh(dual)
     top = lam[:, 2]
-    inside = top <= 0.0
-    safe = np.where(inside, 1.0, top)
+    # On the surface the top eigenvalue is 0 (the cone opens to a half-space, Omega = 2 pi): only a clearly
+    # negative one (beyond rounding of |e|^2) means inside.
+    tol = 1e-12 * (1.0 + np.einsum("ij,ij->i", rel_s, rel_s))
+    inside = top < -tol
+    safe = np.where(inside, 1.0, np.maximum(top, tol))
     t_wide = np.clip(-lam[:, 0] / safe, 0.0, None)
     t_narrow = np.clip(-lam[:, 1] / safe, 0.0, None)
     axis = vec[:, :, 2]
