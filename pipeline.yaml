@@ -71,7 +71,9 @@ stages:
     table_variant: auto   # zh (2-band projection), fit (least squares to the exact form factor), or auto:
                           # whichever is closer to the exact form factor (both errors are reported)
     mapping: cone         # cone: the receiver's exact tangent cone (solid angle); unit_sphere: the talk's
-    coverage: 0.9         # fraction of a part's surface area its ellipsoid holds
+    fit: inertia          # inertia: each part's equivalent ellipsoid of inertia (same volume moments);
+                          # cover: the smallest ellipsoid holding `coverage` of its surface area
+    coverage: 0.9         # with fit: cover, the fraction of a part's surface area its ellipsoid holds
     min_volume: 0.01      # primary bones: ellipsoids holding at least this share of the character's volume
     bones: []             # or name the primary joints
     check_samples: 256    # Embree rays per point of the error check around each character

@@ -14,7 +14,7 @@ from scipy import stats
 
 from bake import config, fields, pipeline, rays, sampling, vertex_ao
 from bake.characters import occlusion, stage as character_ao, table
-from bake.characters.ellipsoids import Ellipsoid, dominant_joints, fit, surface_samples
+from bake.characters.ellipsoids import Ellipsoid, dominant_joints, face_joints, fit, inertia_fit, surface_samples
 from bake.images import read_exr
 from bake.scene import load_level
 from cli.main import main
@@ -213,6 +213,23 @@ def test_fit_recovers_an_ellipsoid_and_holds_its_coverage():
     df = np.c_[np.zeros(32, int), np.arange(1, 33), np.r_[np.arange(2, 33), 1]]
     centre, axes, r = fit(dv, df, 1.0)
     assert np.all(np.isfinite(r)) and r.min() > 0 and r.max() == pytest.approx(1.0, rel=0.05)
+    assert inertia_fit(dv, df) is None  # no volume: the "cover" rule takes over
+
+
+def test_inertia_rule_gives_back_an_ellipsoid_and_a_box_its_known_ellipsoid():
+    """The inertia rule on a tessellated ellipsoid: its radii within the tessellation (the mesh is
+    inscribed); on a box of half-sizes h (12 triangles): radii sqrt(5/3) h exactly, its solid's moments."""
+    rot = trimesh.transformations.rotation_matrix(0.4, [3, 1, 2])[:3, :3]
+    radii = np.array([0.3, 0.8, 2.0])
+    s = trimesh.creation.icosphere(subdivisions=5)
+    centre, axes, got = inertia_fit((s.vertices * radii) @ rot.T + [1.0, 2.0, 3.0], s.faces)
+    np.testing.assert_allclose(centre, [1.0, 2.0, 3.0], atol=1e-6)
+    np.testing.assert_allclose(axes * got ** 2 @ axes.T, rot * radii ** 2 @ rot.T, rtol=2e-3, atol=2e-3)
+    h = np.array([0.17, 0.09, 0.1])
+    b = trimesh.creation.box(extents=2 * h)
+    centre, axes, got = inertia_fit(np.asarray(b.vertices) + 5.0, np.asarray(b.faces))
+    np.testing.assert_allclose(centre, [5.0, 5.0, 5.0], atol=1e-12)
+    np.testing.assert_allclose(np.sort(got), np.sort(np.sqrt(5 / 3) * h), rtol=1e-12)
 
 
 @pytest.fixture(scope="module")
@@ -226,9 +243,10 @@ def market_bake(tmp_path_factory):
 
 
 def test_market_characters_get_10_to_16_ellipsoids_that_cover_their_parts(market_bake):
-    """Each skinned humanoid: 10-16 ellipsoids, each holding at least `coverage` of its part's area; the
-    JSON's bone-local ellipsoid, mapped by its joint's world matrix, is the world one; at the bind pose
-    (the market's rest pose) the same."""
+    """Each skinned humanoid: 10-16 ellipsoids; each one's reported coverage is the share of its part's
+    surface inside it, recomputed here from a denser sampling (the market's parts are boxes, capsules and a
+    sphere: their inertia ellipsoids hold at least half of them); the JSON's bone-local ellipsoid, mapped by
+    its joint's world matrix, is the world one; at the bind pose (the market's rest pose) the same."""
     plan, rep = market_bake
     sp = next(s for s in plan.stages if s.name == character_ao.NAME)
     rows = rep["stages"][character_ao.NAME]["objects"]
@@ -237,9 +255,18 @@ def test_market_characters_get_10_to_16_ellipsoids_that_cover_their_parts(market
         obj = task.objects[0]
         meta = json.loads((plan.out / "characters" / f"{obj.name}.json").read_text())
         assert 10 <= len(meta["ellipsoids"]) <= 16
+        owner = face_joints(obj.faces, dominant_joints(obj.skin.weights, obj.skin.joints))
         for entry in meta["ellipsoids"]:
-            assert entry["coverage"] >= sp.settings.coverage - 1e-9
             j = obj.skin.joint_names.index(entry["bone"])
+            w = entry["world"]
+            e = Ellipsoid(entry["bone"], j, np.array(w["centre"]), np.array(w["rotation"]), np.array(w["radii"]), 0)
+            tri = obj.vertices[obj.faces[owner == j]]
+            k = max(400, 40000 // len(tri))  # independent uniform points on each triangle
+            bary = np.random.default_rng(j).dirichlet(np.ones(3), (len(tri), k))
+            area = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+            pts = np.einsum("mkc,mcd->mkd", bary, tri).reshape(-1, 3)
+            dense = np.repeat(area, k)[e.inside(pts)].sum() / (k * area.sum())
+            assert entry["coverage"] == pytest.approx(dense, abs=0.02) and entry["coverage"] >= 0.5
             m = obj.skin.joint_worlds[j]
             loc, world = entry["local"], entry["world"]
             np.testing.assert_allclose(m[:3, :3] @ loc["centre"] + m[:3, 3], world["centre"], atol=1e-9)

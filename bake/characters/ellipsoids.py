@@ -1,16 +1,20 @@
 """Ellipsoids on a character's primary bones (Hill 2010: the capsules an artist sees "are really ellipsoids").
 
 Each bone's part is the set of triangles it dominates: the joint with the largest weight at most of the
-triangle's corners (the first corner's on a three-way tie). The part's surface is sampled by area
-(SAMPLES_PER_FACE points per triangle, the centroids of its 4 x 4 subdivision), and the fitting rule is:
-keep the `coverage` fraction of the area nearest the part's centre (area-weighted mean, distances in the
-metric of the area-weighted covariance), and take the minimum-volume ellipsoid enclosing the triangles
-those samples lie in (Khachiyan's algorithm on their corners' convex hull). So at least that fraction of
-the part's surface lies inside, and a tessellated ellipsoid (coverage 1) gives back that ellipsoid. A bone is
+triangle's corners (the first corner's on a three-way tie). Two fitting rules:
+- "inertia" (`inertia_fit`): the part's equivalent ellipsoid of inertia, the solid ellipsoid with the same
+  volume centroid and second moments. It gives back a tessellated ellipsoid, and for other shapes matches
+  their bulk rather than their extremes (a box's is sqrt(5/3) times its half-sizes: its corners stick out),
+  which is what occlusion sees (market characters: check error 0.015 mean against 0.036 for "cover").
+- "cover" (`fit`): the `coverage` fraction of the part's area nearest its centre (area samples,
+  SAMPLES_PER_FACE per triangle; distances in the metric of the area-weighted covariance), enclosed by the
+  minimum-volume ellipsoid of the triangles those samples lie in (Khachiyan's algorithm on their corners'
+  convex hull): at least that fraction of the surface is inside.
+Either way each ellipsoid reports the fraction of its part's surface area inside it (`coverage`). A bone is
 primary when its ellipsoid holds at least `min_volume` of the character's total ellipsoid volume, or when
 `bones` names it. An object without a skin gets one ellipsoid for its whole surface. A flat part (no
-volume to enclose) gets its covariance ellipsoid scaled to cover the kept samples; radii are at least
-MIN_RADIUS of the largest, so it stays a (thin) ellipsoid.
+volume) takes the "cover" rule's covariance ellipsoid scaled to hold it; radii are at least MIN_RADIUS of
+the largest, so it stays a (thin) ellipsoid.
 """
 from __future__ import annotations
 
@@ -46,11 +50,14 @@ class Ellipsoid:
         return float(4.0 / 3.0 * np.pi * np.prod(self.radii))
 
 
-def surface_samples(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Area samples of triangles: points (m * SAMPLES_PER_FACE, 3) and their areas (weights)."""
+def surface_samples(vertices: np.ndarray, faces: np.ndarray, bary: np.ndarray | None = None
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Area samples of triangles: points (m * k, 3) at barycentrics `bary` (k, 3) (default the fit's
+    SAMPLES_PER_FACE) and their areas (weights)."""
+    bary = _BARY if bary is None else bary
     tri = vertices[faces]
     area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    return np.einsum("kc,mcd->mkd", _BARY, tri).reshape(-1, 3), np.repeat(area / len(_BARY), len(_BARY))
+    return np.einsum("kc,mcd->mkd", bary, tri).reshape(-1, 3), np.repeat(area / len(bary), len(bary))
 
 
 def _subdivision_centroids(k: int) -> np.ndarray:
@@ -67,6 +74,8 @@ def _subdivision_centroids(k: int) -> np.ndarray:
 
 _BARY = _subdivision_centroids(4)
 SAMPLES_PER_FACE = len(_BARY)
+#: Finer samples for the reported coverage (a 16 x 16 subdivision: a box's 12 triangles are big).
+_COVERAGE_BARY = _subdivision_centroids(16)
 
 
 def fit(vertices: np.ndarray, faces: np.ndarray, coverage: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -96,6 +105,31 @@ def fit(vertices: np.ndarray, faces: np.ndarray, coverage: float) -> tuple[np.nd
     lam, axes = np.linalg.eigh(shape)
     radii = 1.0 / np.sqrt(np.maximum(lam, 1e-300))
     return centre, _proper(axes), np.maximum(radii, MIN_RADIUS * radii.max())
+
+
+def inertia_fit(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """(centre, rotation, radii) of the part's equivalent ellipsoid of inertia: the solid ellipsoid with the
+    part's volume centroid and second moments (a solid ellipsoid's covariance is diag(r^2) / 5). The solid
+    is the union of the tetrahedra from the part's area centroid to its triangles (exact for a closed
+    part; an open part is closed by that cone at its cuts). None when it has no volume (a flat part)."""
+    points, w = surface_samples(vertices, faces)
+    if w.sum() <= 0:
+        return None
+    o = w @ points / w.sum()
+    tri = vertices[faces] - o
+    vol = np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])) / 6.0
+    total = vol.sum()
+    if abs(total) <= 1e-9 * float(np.ptp(vertices, axis=0).max()) ** 3:
+        return None
+    s = tri.sum(axis=1)
+    mean = (vol @ s) / (4.0 * total)
+    # Second moment of the tetrahedron (0, a, b, c): V/20 (a a^T + b b^T + c c^T + (a+b+c)(a+b+c)^T).
+    second = (np.einsum("m,mki,mkj->ij", vol, tri, tri) + np.einsum("m,mi,mj->ij", vol, s, s)) / (20.0 * total)
+    lam, axes = np.linalg.eigh(second - np.outer(mean, mean))
+    if lam.max() <= 0:
+        return None
+    radii = np.sqrt(5.0 * np.maximum(lam, (MIN_RADIUS * np.sqrt(lam.max())) ** 2))
+    return o + mean, _proper(axes), radii
 
 
 def _proper(axes: np.ndarray) -> np.ndarray:
@@ -142,18 +176,28 @@ def area_inside(e: "Ellipsoid", points: np.ndarray, weights: np.ndarray) -> floa
     return float(weights[e.inside(points)].sum() / weights.sum()) if weights.sum() > 0 else 1.0
 
 
-def _ellipsoid(bone: str, joint: int, vertices: np.ndarray, faces: np.ndarray, coverage: float) -> Ellipsoid:
-    centre, rotation, radii = fit(vertices, faces, coverage)
+RULES = ("inertia", "cover")
+
+
+def _ellipsoid(bone: str, joint: int, vertices: np.ndarray, faces: np.ndarray, rule: str,
+               coverage: float) -> Ellipsoid:
+    fitted = inertia_fit(vertices, faces) if rule == "inertia" else None
+    centre, rotation, radii = fitted if fitted is not None else fit(vertices, faces, coverage)
     e = Ellipsoid(bone, joint, centre, rotation, radii, 0.0)
-    return Ellipsoid(bone, joint, centre, rotation, radii, area_inside(e, *surface_samples(vertices, faces)))
+    return Ellipsoid(bone, joint, centre, rotation, radii,
+                     area_inside(e, *surface_samples(vertices, faces, _COVERAGE_BARY)))
 
 
-def character_ellipsoids(obj, coverage: float, min_volume: float, bones: tuple[str, ...] = ()) -> list[Ellipsoid]:
-    """The ellipsoids of one character object (`bake.scene.SceneObject`): per primary bone, or one."""
+def character_ellipsoids(obj, rule: str, coverage: float, min_volume: float,
+                         bones: tuple[str, ...] = ()) -> list[Ellipsoid]:
+    """The ellipsoids of one character object (`bake.scene.SceneObject`): per primary bone, or one; by
+    `rule`: "inertia" (`inertia_fit`; a flat part falls back to "cover") or "cover" (`fit`)."""
+    if rule not in RULES:
+        raise ValueError(f"rule must be one of {RULES}, got {rule!r}")
     if obj.skin is None:
-        return [_ellipsoid(obj.name, -1, obj.vertices, obj.faces, coverage)]
+        return [_ellipsoid(obj.name, -1, obj.vertices, obj.faces, rule, coverage)]
     owner = face_joints(obj.faces, dominant_joints(obj.skin.weights, obj.skin.joints))
-    parts = [_ellipsoid(name, j, obj.vertices, obj.faces[owner == j], coverage)
+    parts = [_ellipsoid(name, j, obj.vertices, obj.faces[owner == j], rule, coverage)
              for j, name in enumerate(obj.skin.joint_names) if np.count_nonzero(owner == j) >= 2]
     total = sum(e.volume() for e in parts)
     return [e for e in parts if e.bone in bones or (not bones and e.volume() >= min_volume * total)]

@@ -63,5 +63,5 @@ def debug_png(level, settings_for, name: str, size: int = 512) -> tuple[bytes, l
     if not 16 <= size <= 4096:
         raise BakeError(f"--size must be in [16, 4096], got {size}")
     s = settings_for(obj)
-    ells = character_ellipsoids(obj, s.coverage, s.min_volume, s.bones)
+    ells = character_ellipsoids(obj, s.fit, s.coverage, s.min_volume, s.bones)
     return images.png_rgb_bytes(render(obj, ells, size)), ells

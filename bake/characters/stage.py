@@ -42,7 +42,10 @@ class Settings:
     table_variant: str = "auto"
     #: How a receiver meets an ellipsoid: "cone" (its exact tangent cone's solid angle) or "unit_sphere".
     mapping: str = "cone"
-    #: Fraction of a part's surface area its ellipsoid holds (`ellipsoids`).
+    #: How a part's ellipsoid is fitted (`ellipsoids`): "inertia" (the solid's equivalent ellipsoid of
+    #: inertia) or "cover" (enclosing `coverage` of its surface area).
+    fit: str = "inertia"
+    #: With fit "cover": the fraction of a part's surface area its ellipsoid holds.
     coverage: float = 0.9
     #: A bone is primary when its ellipsoid holds at least this share of the character's ellipsoid volume.
     min_volume: float = 0.01
@@ -59,6 +62,8 @@ class Settings:
             raise ValueError(f"'table_variant' must be auto, zh or fit, got {self.table_variant!r}")
         if self.mapping not in occlusion.MAPPINGS:
             raise ValueError(f"'mapping' must be one of {list(occlusion.MAPPINGS)}, got {self.mapping!r}")
+        if self.fit not in ellipsoids_mod.RULES:
+            raise ValueError(f"'fit' must be one of {list(ellipsoids_mod.RULES)}, got {self.fit!r}")
         if not 0 < self.coverage <= 1:
             raise ValueError(f"'coverage' must be in (0, 1], got {self.coverage}")
         if not 0 <= self.min_volume < 1:
@@ -148,7 +153,7 @@ def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = Non
     """Fit one character's ellipsoids and check them."""
     start = time.perf_counter()
     obj, s = task.objects[0], task.settings
-    ells = ellipsoids_mod.character_ellipsoids(obj, s.coverage, s.min_volume, s.bones)
+    ells = ellipsoids_mod.character_ellipsoids(obj, s.fit, s.coverage, s.min_volume, s.bones)
     warnings = []
     missing = sorted(set(s.bones) - {e.bone for e in ells})
     if missing:
