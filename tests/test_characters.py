@@ -90,24 +90,29 @@ def ellipsoid_scene(radii, subdivisions=6):
     return rays.build_scene([(v, s.faces, nrm)]), v, s.faces
 
 
-def test_tangent_cone_solid_angle_matches_ray_counts():
-    """The cone mapping's core: the solid angle of an ellipsoid (aspect 1 to 100, and a flat disc as the
-    limit) from outside points, against the fraction of 65,536 uniform sphere rays that hit its mesh
-    (binomial SE; the mesh is inscribed, so its solid angle is at most the ellipsoid's, by the relative
-    tessellation gap)."""
+def test_tangent_cone_solid_angle_and_axis_match_ray_counts():
+    """The cone mapping's core: the solid angle of an ellipsoid (aspect 1 to 100, a near-disc) from points
+    placed relative to its radii (so each sees a good part of it), against the fraction of 65,536 uniform
+    sphere rays that hit its mesh: within 5 binomial SEs plus 1% (the mesh is inscribed: at 6 subdivisions
+    its solid angle is below the ellipsoid's by under 1%); and the cone's axis against the mean direction
+    of the hits (an elliptic cone's centroid lies on its axis), within 0.05 rad."""
     rng = np.random.default_rng(1)
     dirs = unit(rng.normal(size=(1 << 16, 3))).astype(np.float32)
     for radii in ([1, 1, 1], [1, 0.5, 0.5], [1, 0.1, 0.1], [1, 0.01, 0.01], [1, 0.7, 0.3], [1, 1, 0.001]):
         radii = np.array(radii, float)
         scene, v, _ = ellipsoid_scene(radii, 6)
         e = Ellipsoid("e", -1, np.zeros(3), np.eye(3), radii, 1.0)
-        pts = np.array([[0.0, 1.5, 0.0], [2.0, 0.3, 0.1], [0.5, 0.9, 1.1], [3.0, 3.0, 3.0], [1.2, 0.0, 0.0]])
+        pts = np.array([[0.0, 1.5, 0.0], [0.7, 1.2, 0.0], [0.5, 0.9, 1.1], [0.3, 2.0, 2.0], [0.9, 0.6, 0.0]]) * radii
+        pts[:, 2] += np.where(radii[2] < 0.01, 0.2, 0.0)  # off the near-disc's plane
         omega, axis, inside = occlusion.cone(e, pts)
         assert not inside.any()
-        for p, om in zip(pts, omega):
+        for p, om, ax in zip(pts, omega, axis):
             hit = rays.occluded(scene, np.tile(scene.to_local(p[None]), (len(dirs), 1)), dirs, np.inf)
-            frac, se = hit.mean(), np.sqrt(max(hit.mean() * (1 - hit.mean()), 1e-12) / len(dirs))
-            assert frac - 5 * se - 0.003 <= om / (4 * np.pi) <= frac + 5 * se + 0.01, (radii, p, om / (4 * np.pi), frac)
+            frac = hit.mean()
+            se = np.sqrt(frac * (1 - frac) / len(dirs))
+            assert frac > 6 * se and abs(om / (4 * np.pi) - frac) <= 5 * se + 0.01 * frac, (radii, p, om, frac)
+            mean_dir = unit(dirs[hit].mean(axis=0, dtype=np.float64))
+            assert np.arccos(np.clip(mean_dir @ ax, -1, 1)) < 0.05, (radii, p)
 
 
 def _receivers(radii, rng, n):
@@ -314,6 +319,58 @@ def test_self_occlusion_leaves_out_the_receivers_own_part(market_bake):
         if e.joint != dom[k] and not e.inside(obj.vertices[k:k + 1])[0]:
             by_hand *= 1 - occlusion.occlusion(e, tab, obj.vertices[k:k + 1], obj.normals[k:k + 1])[0]
     assert ao[k] == pytest.approx(by_hand, abs=1e-12)
+
+
+def test_bone_local_and_bind_frames_of_a_posed_rig():
+    """A joint posed away from its bind pose (level pose = R * bind): the JSON's local ellipsoid is the world
+    one in the joint's frame, and world_bind is it carried back to the bind pose, not the level pose."""
+    from bake.scene import SceneObject, Skin
+    from bake.tasks import Task
+
+    bind = np.eye(4)
+    bind[:3, 3] = [0.0, 1.0, 0.0]
+    pose = np.eye(4)
+    pose[:3, :3] = trimesh.transformations.rotation_matrix(0.8, [0, 0, 1])[:3, :3]
+    world = pose @ bind  # the joint's world matrix at the level's pose
+    s = trimesh.creation.icosphere(subdivisions=4)
+    local_v = s.vertices * [0.1, 0.4, 0.1] + [0.0, 0.4, 0.0]  # a limb along the joint's y
+    v = local_v @ world[:3, :3].T + world[:3, 3]
+    n = len(v)
+    skin = Skin(["arm"], world[None], np.linalg.inv(bind)[None], np.zeros((n, 4), np.int64),
+                np.c_[np.ones(n), np.zeros((n, 3))])
+    obj = SceneObject("c", 0, 0, v, unit(v), np.asarray(s.faces), [], frozenset({"character"}), skin=skin)
+    settings = character_ao.Settings()
+    res = character_ao.bake(Task(character_ao.NAME, "", "c", [obj], settings, [obj], False))
+    files, _ = character_ao.files([(Task(character_ao.NAME, "", "c", [obj], settings, [obj], False), res)],
+                                  "characters", {}, {"c": "c"}, settings)
+    entry = json.loads(files["characters/c.json"])["ellipsoids"][0]
+
+    def shape(f):
+        lin = np.array(f["rotation"]) * f["radii"]
+        return lin @ lin.T
+
+    np.testing.assert_allclose(entry["local"]["centre"], [0.0, 0.4, 0.0], atol=1e-3)
+    np.testing.assert_allclose(np.sort(entry["local"]["radii"]), [0.1, 0.1, 0.4], rtol=0.01)
+    np.testing.assert_allclose(shape(entry["local"]), np.diag(np.array([0.1, 0.4, 0.1]) ** 2), atol=2e-3)
+    np.testing.assert_allclose(entry["world_bind"]["centre"], [0.0, 1.4, 0.0], atol=1e-3)
+    np.testing.assert_allclose(shape(entry["world_bind"]), shape(entry["local"]), atol=1e-9)
+    w = world[:3, :3]
+    np.testing.assert_allclose(shape(entry["world"]), w @ shape(entry["local"]) @ w.T, atol=1e-9)
+    assert entry["joint"] == 0
+
+
+def test_duplicate_joint_slots_are_summed_and_field_values_survive_nan():
+    """A vertex naming one joint in two slots (0.3 + 0.3) is dominated by it, not by another at 0.4; NaN and
+    infinite points give the identity A in the field encoding."""
+    joints = np.array([[1, 1, 2, 0]])
+    weights = np.array([[0.3, 0.3, 0.4, 0.0]])
+    assert dominant_joints(weights, joints)[0] == 1
+    e = Ellipsoid("e", -1, np.zeros(3), np.eye(3), np.array([1.0, 0.3, 0.3]), 1.0)
+    pts = np.array([[np.nan, 0, 0], [np.inf, 0, 0], [2.0, 0, 0]])
+    for mapping in occlusion.MAPPINGS:
+        vals = occlusion.field_values(e, TAB["fit"], pts, mapping)
+        np.testing.assert_array_equal(vals[:2], np.tile(fields.IDENTITY, (2, 1)))
+        assert np.all(np.isfinite(vals)) and vals[2, 3] < 1
 
 
 def test_unskinned_character_gets_one_ellipsoid_and_no_characters_no_table(tmp_path):

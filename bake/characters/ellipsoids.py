@@ -101,7 +101,9 @@ def fit(vertices: np.ndarray, faces: np.ndarray, coverage: float) -> tuple[np.nd
         reach = np.linalg.norm((corners - centre) @ axes / sigma, axis=1).max()
         radii = sigma * max(float(reach), 1e-12)
         return centre, _proper(axes), np.maximum(radii, MIN_RADIUS * radii.max())
-    centre, shape = _min_volume_ellipsoid(hull)
+    origin = hull.mean(axis=0)  # centred: Khachiyan's lifted matrix is ill-conditioned far from the origin
+    centre, shape = _min_volume_ellipsoid(hull - origin)
+    centre = centre + origin
     lam, axes = np.linalg.eigh(shape)
     radii = 1.0 / np.sqrt(np.maximum(lam, 1e-300))
     return centre, _proper(axes), np.maximum(radii, MIN_RADIUS * radii.max())
@@ -161,8 +163,11 @@ def _min_volume_ellipsoid(points: np.ndarray, tol: float = 1e-5, iterations: int
 
 
 def dominant_joints(weights: np.ndarray, joints: np.ndarray) -> np.ndarray:
-    """Per vertex, the joint whose weight is largest (ties: the first)."""
-    return joints[np.arange(len(joints)), np.argmax(weights, axis=1)]
+    """Per vertex, the joint whose summed weight is largest (a joint named in several of a vertex's slots
+    counts all of them; ties: the first slot)."""
+    same = joints[:, :, None] == joints[:, None, :]
+    total = np.einsum("vkl,vl->vk", same, weights)
+    return joints[np.arange(len(joints)), np.argmax(total, axis=1)]
 
 
 def face_joints(faces: np.ndarray, vertex_joints: np.ndarray) -> np.ndarray:

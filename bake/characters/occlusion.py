@@ -136,11 +136,15 @@ def self_ao(ellipsoids: list[Ellipsoid], tab: np.ndarray, points: np.ndarray, no
 def field_values(e: Ellipsoid, tab: np.ndarray, points: np.ndarray, mapping: str = "cone") -> np.ndarray:
     """The ellipsoid's occlusion at world points in the AO-field encoding (n, 4) (`bake.fields`):
     A = (-(sqrt(3)/2) b s, 1 - a), so that fields.evaluate(A, n) = 1 - clamp(a + b n.s) and characters
-    compose with fields by the same blend. Inside points read A = (0, 0, 0, 0). With "unit_sphere", s is
+    compose with fields by the same blend. Inside points read A = (0, 0, 0, 0), NaN or infinite ones the
+    identity. With "unit_sphere", s is
     the world direction that cos theta is proportional to (exact for spheres)."""
     points = np.asarray(points, np.float64)
-    x, _, inside, s = _mapped(e, points, np.zeros_like(points) + [0.0, 0.0, 1.0], mapping)
+    ok = np.isfinite(points).all(axis=1)
+    out = np.tile([0.0, 0.0, 0.0, 1.0], (len(points), 1))  # NaN or infinite points: nothing occludes
+    x, _, inside, s = _mapped(e, points[ok], np.tile([0.0, 0.0, 1.0], (int(ok.sum()), 1)), mapping)
     a, b = table_mod.lookup(tab, x)
-    out = np.concatenate([-(SQRT3 / 2.0) * b[:, None] * s, (1.0 - a)[:, None]], axis=1)
-    out[inside] = 0.0
+    vals = np.concatenate([-(SQRT3 / 2.0) * b[:, None] * s, (1.0 - a)[:, None]], axis=1)
+    vals[inside] = 0.0
+    out[ok] = vals
     return out

@@ -103,18 +103,27 @@ class Result:
 @functools.lru_cache(maxsize=4)
 def table(size: int, variant: str) -> tuple[np.ndarray, str, dict]:
     """(the table (size, 2), the variant written, errors of both against the exact form factor, with the
-    written table's half-float storage error): computed once per process."""
+    written table's float32 storage error and what half floats would add): computed once per process."""
     built = {v: table_mod.build(size, v) for v in table_mod.VARIANTS}
     errs = {v: table_mod.errors(t) for v, t in built.items()}
     chosen = min(table_mod.VARIANTS, key=lambda v: errs[v]["rms"]) if variant == "auto" else variant
     tab = built[chosen]
-    errs["half_float"] = float(np.abs(tab.astype(np.float16).astype(np.float64) - tab).max())
+    # The file stores 32-bit floats; a half-float copy (what a GPU texture might hold) would err by this.
+    errs["float32_storage"] = float(np.abs(tab.astype(np.float32).astype(np.float64) - tab).max())
+    errs["half_float_storage"] = float(np.abs(tab.astype(np.float16).astype(np.float64) - tab).max())
     return tab, chosen, errs
 
 
 def tasks(level: Level, settings_for: Callable[[SceneObject], Settings]) -> list[Task]:
-    """One task per character object (skinned objects are never instanced); its occluder is itself."""
-    return tasks_mod.group(level, settings_for, NAME, CODE_VERSION)
+    """One task per character object (skinned objects are never instanced); its occluder is itself. The
+    table is one per bake: its settings cannot differ between objects."""
+    out = tasks_mod.group(level, settings_for, NAME, CODE_VERSION)
+    for t in out[1:]:
+        first = out[0].settings
+        if (t.settings.table_size, t.settings.table_variant) != (first.table_size, first.table_variant):
+            raise BakeError(f"{t.name}: extras.bake.character_ao sets table_size or table_variant; the table is "
+                            f"one per bake, set them in stages.character_ao")
+    return out
 
 
 def _check_points(obj: SceneObject, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
@@ -157,7 +166,7 @@ def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = Non
     warnings = []
     missing = sorted(set(s.bones) - {e.bone for e in ells})
     if missing:
-        warnings.append(f"{obj.name}: bones {missing} dominate fewer than 4 vertices or are not joints of its skin")
+        warnings.append(f"{obj.name}: bones {missing} dominate fewer than 2 triangles or are not joints of its skin")
     if not ells:
         raise BakeError(f"{obj.name}: no primary bone (try a lower character_ao.min_volume)")
     inside = np.zeros(len(obj.vertices), bool)
@@ -224,14 +233,19 @@ def files(rows: list[tuple], folder: str, attributes: dict[str, str], stems: dic
         obj = task.objects[0]
         entries = []
         for e in res.ellipsoids:
-            if obj.skin is not None and e.joint >= 0:
-                to_local = np.linalg.inv(obj.skin.joint_worlds[e.joint])
-                bind = np.linalg.inv(obj.skin.inverse_binds[e.joint]) @ to_local
-            else:
-                to_local = np.linalg.inv(np.block([[obj.linear, obj.translation[:, None]], [np.zeros((1, 3)), 1.0]]))
-                bind = np.eye(4)
-            entries.append({"bone": e.bone, "coverage": e.coverage, "local": _in_frame(e, to_local),
-                            "world": _in_frame(e, np.eye(4)), "world_bind": _in_frame(e, bind)})
+            try:
+                if obj.skin is not None and e.joint >= 0:
+                    to_local = np.linalg.inv(obj.skin.joint_worlds[e.joint])
+                    bind = np.linalg.inv(obj.skin.inverse_binds[e.joint]) @ to_local
+                else:
+                    to_local = np.linalg.inv(np.block([[obj.linear, obj.translation[:, None]],
+                                                       [np.zeros((1, 3)), 1.0]]))
+                    bind = np.eye(4)
+            except np.linalg.LinAlgError:
+                raise BakeError(f"{obj.name}: joint {e.bone} has a singular world or inverse bind matrix") from None
+            entries.append({"bone": e.bone, "joint": e.joint, "coverage": e.coverage,
+                            "local": _in_frame(e, to_local), "world": _in_frame(e, np.eye(4)),
+                            "world_bind": _in_frame(e, bind)})
         out[f"{folder}/{stems[obj.name]}.json"] = canonical_json({
             "object": obj.name, "table": TABLE_FILE, "mapping": task.settings.mapping, "ellipsoids": entries,
             "space": "local: the bone's joint frame (the object's frame without a skin); world: the level's "
@@ -247,7 +261,7 @@ def load(path: Path) -> tuple[list[Ellipsoid], np.ndarray, str]:
     meta = json.loads(path.read_text())
     channels, _ = images.read_exr(path.parent / meta["table"])
     tab = np.stack([channels["R"][0], channels["G"][0]], axis=1).astype(np.float64)
-    ells = [Ellipsoid(e["bone"], -1, np.array(e["world"]["centre"]), np.array(e["world"]["rotation"]),
+    ells = [Ellipsoid(e["bone"], e["joint"], np.array(e["world"]["centre"]), np.array(e["world"]["rotation"]),
                       np.array(e["world"]["radii"]), e["coverage"]) for e in meta["ellipsoids"]]
     return ells, tab, meta["mapping"]
 

@@ -35,11 +35,14 @@ def zh(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def exact(x: np.ndarray, theta: np.ndarray) -> np.ndarray:
-    """The exact form factor of a unit sphere at x = 1/d^2 (x = 0: 0), normal at angle theta to it."""
+    """The exact form factor of a unit sphere at x = 1/d^2 (x = 0: 0), normal at angle theta to it; at x = 1
+    (touching, where `analytic.sphere`'s d > r does not hold) its limit (1 + cos theta) / 2."""
     x, theta = np.broadcast_arrays(np.asarray(x, np.float64), np.asarray(theta, np.float64))
     out = np.zeros(x.shape)
-    far = x > 0
+    far = (x > 0) & (x < 1)
     out[far] = analytic.sphere(1.0 / np.sqrt(x[far]), 1.0, theta[far])
+    touching = x >= 1
+    out[touching] = (1.0 + np.cos(theta[touching])) / 2.0
     return out
 
 
@@ -72,9 +75,9 @@ def build(n: int, variant: str) -> np.ndarray:
 
 def lookup(table: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(a, b) at x in [0, 1] (clamped), linear between texels (what a GPU's linear filter does on texel
-    centres (i + 0.5) / N)."""
+    centres (i + 0.5) / N). NaN reads x = 0 (nothing)."""
     n = len(table)
-    g = np.clip(np.asarray(x, np.float64), 0.0, 1.0) * (n - 1)
+    g = np.clip(np.nan_to_num(np.asarray(x, np.float64), nan=0.0), 0.0, 1.0) * (n - 1)
     i = np.minimum(np.floor(g).astype(np.int64), n - 2)
     t = g - i
     lo, hi = table[i], table[i + 1]
