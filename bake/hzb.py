@@ -1,0 +1,204 @@
+"""Hierarchical-Z occlusion culling, the numpy reference (Hill 2010; DESIGN.md "Runtime visibility").
+
+Conventions, shared with the previewer:
+- Cameras are glTF's: a camera looks down its local -Z, +Y up. `view` (4x4) maps world to view space
+  (the inverse of the camera's world matrix); `proj` (4x4) is a glTF perspective projection (`perspective`).
+- Depth is the view-space distance along the view axis, d = -z_view (> 0 in front; +inf where nothing
+  is hit). Larger is farther. The pyramid keeps the farthest depth (max) of the texels it covers.
+- Pixels: column i covers NDC x in [2i/W - 1, 2(i+1)/W - 1]; row 0 is the top (NDC y = +1). Buffers are
+  rendered with one ray per pixel centre (`render`).
+- Level L texel t covers level-0 pixels [t 2^L, (t+1) 2^L - 1]: every level halves with ceil, and an odd
+  level's last texel reads its one remaining child (the edge is replicated), so no texel is ever dropped.
+A box is culled only if its nearest depth is behind the farthest occluder depth of every texel its
+screen rectangle touches, read at the finest level where the rectangle touches at most 4 x 4 (or 2 x 2)
+texels (every one of them is read: niagara's floor-to-ceil fix is built in). Boxes crossing the near plane or
+behind the camera, and boxes with NaN bounds (warned), are visible; a box entirely off screen has no
+pixel and is culled.
+"""
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import rays
+
+
+class HZBWarning(UserWarning):
+    """Bounds the test could not judge (NaN): reported visible."""
+
+
+def perspective(yfov: float, aspect: float, znear: float, zfar: float | None = None) -> np.ndarray:
+    """glTF's perspective projection (infinite when zfar is None), row-major 4x4 (yfov in radians)."""
+    f = 1.0 / math.tan(yfov / 2.0)
+    m = np.zeros((4, 4))
+    m[0, 0], m[1, 1], m[3, 2] = f / aspect, f, -1.0
+    if zfar is None:
+        m[2, 2], m[2, 3] = -1.0, -2.0 * znear
+    else:
+        m[2, 2], m[2, 3] = (zfar + znear) / (znear - zfar), 2.0 * zfar * znear / (znear - zfar)
+    return m
+
+
+def look_at(eye, target, up=(0.0, 1.0, 0.0)) -> np.ndarray:
+    """The view matrix (world -> view) of a camera at `eye` looking at `target` (down its -Z)."""
+    eye, target, up = (np.asarray(v, np.float64) for v in (eye, target, up))
+    back = eye - target
+    back /= np.linalg.norm(back)
+    right = np.cross(up, back)
+    if np.linalg.norm(right) < 1e-12:
+        right = np.cross([1.0, 0.0, 0.0], back)
+    right /= np.linalg.norm(right)
+    true_up = np.cross(back, right)
+    world = np.eye(4)
+    world[:3, 0], world[:3, 1], world[:3, 2], world[:3, 3] = right, true_up, back, eye
+    return np.linalg.inv(world)
+
+
+def build_pyramid(depth: np.ndarray) -> list[np.ndarray]:
+    """The farthest-depth MIP chain of a depth buffer (H, W): level 0 is the buffer (float32), each next
+    level ceil(H/2) x ceil(W/2) holds the max of its (up to) 2 x 2 children, down to 1 x 1."""
+    level = np.asarray(depth, np.float32)
+    if level.ndim != 2 or 0 in level.shape:
+        raise ValueError(f"depth must be a non-empty 2D array, got shape {level.shape}")
+    out = [level]
+    while level.shape != (1, 1):
+        h, w = level.shape
+        padded = np.pad(level, ((0, h % 2), (0, w % 2)), mode="edge")
+        level = padded.reshape((h + 1) // 2, 2, (w + 1) // 2, 2).max(axis=(1, 3))
+        out.append(level)
+    return out
+
+
+@dataclass
+class ScreenBoxes:
+    """Boxes on screen: whether each is forced visible (crossing the near plane, behind the camera, NaN),
+    off screen, its nearest depth, and its touched pixel rectangle [x0, x1] x [y0, y1] (inclusive, clamped)."""
+
+    forced: np.ndarray
+    offscreen: np.ndarray
+    near: np.ndarray
+    x0: np.ndarray
+    x1: np.ndarray
+    y0: np.ndarray
+    y1: np.ndarray
+    nan: np.ndarray
+
+
+def project_boxes(view: np.ndarray, proj: np.ndarray, aabbs: np.ndarray, near: float, width: int,
+                  height: int) -> ScreenBoxes:
+    """Screen rectangles of world AABBs (N, 2, 3) (min and max corners) for a width x height buffer. The
+    projection's w row must give the view depth (glTF's: w = -z_view), so x_ndc = clip.x / d."""
+    aabbs = np.asarray(aabbs, np.float64).reshape(-1, 2, 3)
+    nan = ~np.isfinite(aabbs.reshape(-1, 6).sum(axis=1))  # a NaN or an infinity anywhere
+    boxes = np.where(nan[:, None, None], 0.0, aabbs)
+    # Columns as contiguous arrays: the sums below are plain elementwise numpy (tiny matmuls are slow).
+    c = [np.ascontiguousarray(boxes[:, 0, i] + boxes[:, 1, i]) * 0.5 for i in range(3)]
+    h = [np.ascontiguousarray(boxes[:, 1, i] - boxes[:, 0, i]) * 0.5 for i in range(3)]
+    signs = [(((np.arange(8) >> i) & 1) * 2.0 - 1.0)[:, None] for i in range(3)]  # the corners' offsets
+
+    def corners(row: np.ndarray) -> np.ndarray:
+        """A view- or clip-space coordinate (the affine row of a 4x4 applied to world points) of the 8
+        corners, (8, N): the centre's value plus signed half-extent terms. Corner-major, so reductions
+        over the corners run along the long axis."""
+        base = c[0] * row[0] + c[1] * row[1] + c[2] * row[2] + row[3]
+        return base + signs[0] * (h[0] * row[0]) + signs[1] * (h[1] * row[1]) + signs[2] * (h[2] * row[2])
+
+    m = proj @ view
+    # The nearest depth in closed form: the centre's depth less the half-extents' reach along the view axis.
+    z = view[2]
+    nearest = -(c[0] * z[0] + c[1] * z[1] + c[2] * z[2] + z[3]) - \
+        (np.abs(h[0] * z[0]) + np.abs(h[1] * z[1]) + np.abs(h[2] * z[2]))
+    forced = nan | (nearest <= near)
+    safe = 1.0 / np.where(forced, 1.0, -corners(view[2]))
+    x = corners(m[0]) * safe
+    y = corners(m[1]) * safe
+    u0, u1 = (x.min(axis=0) + 1.0) / 2.0 * width, (x.max(axis=0) + 1.0) / 2.0 * width
+    v0, v1 = (1.0 - y.max(axis=0)) / 2.0 * height, (1.0 - y.min(axis=0)) / 2.0 * height
+    offscreen = ~forced & ((u1 < 0) | (u0 > width) | (v1 < 0) | (v0 > height))
+    x0 = np.clip(np.floor(u0), 0, width - 1).astype(np.int64)
+    x1 = np.clip(np.floor(u1), 0, width - 1).astype(np.int64)
+    y0 = np.clip(np.floor(v0), 0, height - 1).astype(np.int64)
+    y1 = np.clip(np.floor(v1), 0, height - 1).astype(np.int64)
+    return ScreenBoxes(forced, offscreen, nearest, x0, x1, y0, y1, nan)
+
+
+def test_aabbs(pyramid: list[np.ndarray], view: np.ndarray, proj: np.ndarray, aabbs: np.ndarray,
+               near: float, texels: int = 4) -> np.ndarray:
+    """Visible mask (N,) of world AABBs (N, 2, 3) against a farthest-depth pyramid (`build_pyramid`) of the
+    occluders seen by the camera (view, proj, near plane distance `near`). See the module's conventions.
+    The level read is the finest where the rectangle touches at most `texels` texels per axis (4, DESIGN's
+    4 x 4; 2 reads at most 2 x 2 but culls less: 88% of the full-resolution culls on the test's 1023 x 511
+    buffers, against 94.5% with 4), and every touched texel there is read.
+    NaN bounds are visible, with an HZBWarning naming how many."""
+    if texels < 2:
+        raise ValueError(f"texels must be >= 2, got {texels}")
+    height, width = pyramid[0].shape
+    sb = project_boxes(view, proj, aabbs, near, width, height)
+    if sb.nan.any():
+        warnings.warn(f"{int(sb.nan.sum())} box(es) with NaN bounds: treated as visible", HZBWarning, stacklevel=2)
+    level = np.zeros(len(sb.near), np.int64)
+    for lv in range(1, len(pyramid)):
+        wide = ((sb.x1 >> (lv - 1)) - (sb.x0 >> (lv - 1)) >= texels) | \
+            ((sb.y1 >> (lv - 1)) - (sb.y0 >> (lv - 1)) >= texels)
+        level += wide
+    farthest = np.full(len(level), -np.inf, np.float32)
+    for lv in np.unique(level):
+        sel = np.flatnonzero(level == lv)
+        tex = pyramid[lv]
+        th, tw = tex.shape
+        tx0, ty0 = sb.x0[sel] >> lv, sb.y0[sel] >> lv
+        for dy in range(texels):
+            ty = np.minimum(ty0 + dy, np.minimum(sb.y1[sel] >> lv, th - 1))
+            for dx in range(texels):
+                tx = np.minimum(tx0 + dx, np.minimum(sb.x1[sel] >> lv, tw - 1))
+                farthest[sel] = np.maximum(farthest[sel], tex[ty, tx])
+    culled = ~sb.forced & (sb.offscreen | (sb.near > farthest))
+    return ~culled
+
+
+def brute_force_visible(depth: np.ndarray, view: np.ndarray, proj: np.ndarray, aabbs: np.ndarray,
+                        near: float) -> np.ndarray:
+    """The same test at full resolution, box by box (for tests and validation): a box is culled iff its
+    nearest depth is behind the occluder depth at every pixel of its rectangle."""
+    height, width = depth.shape
+    sb = project_boxes(view, proj, aabbs, near, width, height)
+    visible = np.ones(len(sb.near), bool)
+    for k in range(len(visible)):
+        if sb.forced[k]:
+            continue
+        if sb.offscreen[k]:
+            visible[k] = False
+            continue
+        visible[k] = not sb.near[k] > depth[sb.y0[k]:sb.y1[k] + 1, sb.x0[k]:sb.x1[k] + 1].max()
+    return visible
+
+
+def pixel_rays(view: np.ndarray, proj: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One ray per pixel centre: world origins (H*W, 3) (the camera position), unit world directions, and
+    each direction's cosine to the view axis (view depth = hit distance * cosine). Row-major from the top."""
+    cam = np.linalg.inv(view)
+    u = ((np.arange(width) + 0.5) / width) * 2.0 - 1.0
+    v = 1.0 - ((np.arange(height) + 0.5) / height) * 2.0
+    X, Y = np.meshgrid(u / proj[0, 0], v / proj[1, 1])
+    local = np.stack([X.ravel(), Y.ravel(), -np.ones(X.size)], axis=1)
+    local /= np.linalg.norm(local, axis=1, keepdims=True)
+    dirs = local @ cam[:3, :3].T
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    return np.tile(cam[:3, 3], (len(dirs), 1)), dirs, -local[:, 2]
+
+
+def render(scene: rays.RayScene, view: np.ndarray, proj: np.ndarray, width: int, height: int,
+           near: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """(view depth (H, W) float32, +inf where nothing is hit; the primID hit per pixel, -1 for none) of an
+    Embree scene, one ray per pixel centre, starting at the near plane."""
+    origins, dirs, cos = pixel_rays(view, proj, width, height)
+    start = near / cos
+    org = scene.to_local(origins + dirs * start[:, None])
+    out = scene.embree.run(org, dirs.astype(np.float32), dists=np.full(len(dirs), rays.MISS, np.float32),
+                           query="INTERSECT", output=1)
+    prim = out["primID"]
+    depth = np.where(prim >= 0, (out["tfar"] + start) * cos, np.inf).astype(np.float32)
+    return depth.reshape(height, width), prim.reshape(height, width)

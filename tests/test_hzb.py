@@ -1,0 +1,105 @@
+"""The HZB reference against brute force: pyramids of odd and even sizes, random boxes, stiff boxes."""
+from __future__ import annotations
+
+import math
+import warnings
+
+import numpy as np
+import pytest
+
+from bake import hzb
+
+PROJ_NEAR = 0.1
+
+
+def _random_depth(rng, h, w):
+    """A far background with a few near occluder rectangles at random depths, and mild noise."""
+    d = np.full((h, w), 100.0)
+    for _ in range(12):
+        y0, x0 = rng.integers(0, h), rng.integers(0, w)
+        y1, x1 = min(h, y0 + rng.integers(1, max(2, h // 2))), min(w, x0 + rng.integers(1, max(2, w // 2)))
+        d[y0:y1, x0:x1] = np.minimum(d[y0:y1, x0:x1], rng.uniform(2.0, 30.0))
+    return (d * rng.uniform(0.98, 1.02, d.shape)).astype(np.float32)
+
+
+@pytest.mark.parametrize("shape", [(1, 1), (3, 5), (2, 2), (7, 1), (1, 9), (64, 33), (511, 1023)])
+def test_pyramid_levels_hold_the_farthest_depth_of_exactly_their_pixels(shape):
+    """Level L texel t is the max over level-0 pixels [t 2^L, (t+1) 2^L - 1] (clamped): odd sizes drop nothing."""
+    rng = np.random.default_rng(0)
+    depth = rng.uniform(0, 1, shape).astype(np.float32)
+    pyr = hzb.build_pyramid(depth)
+    assert pyr[-1].shape == (1, 1) and pyr[-1][0, 0] == depth.max()
+    for lv, tex in enumerate(pyr):
+        assert tex.shape == (math.ceil(shape[0] / 2 ** lv), math.ceil(shape[1] / 2 ** lv))
+        s = 2 ** lv
+        for ty, tx in [(0, 0), (tex.shape[0] - 1, tex.shape[1] - 1), (tex.shape[0] // 2, tex.shape[1] // 3)]:
+            assert tex[ty, tx] == depth[ty * s:(ty + 1) * s, tx * s:(tx + 1) * s].max()
+
+
+def _camera(w, h):
+    return hzb.look_at([0.0, 0.0, 0.0], [0.0, 0.0, -1.0]), hzb.perspective(math.radians(60), w / h, PROJ_NEAR)
+
+
+@pytest.mark.parametrize("shape", [(1, 1), (5, 3), (64, 64), (257, 129), (511, 1023)])
+def test_pyramid_never_culls_what_brute_force_sees_and_culls_most_of_what_it_culls(shape):
+    """Random occluder depth and 3,000 random boxes: every box the full-resolution test finds visible is
+    visible; at least 90% of the boxes it culls are culled (fixed seed)."""
+    h, w = shape
+    rng = np.random.default_rng(1)
+    depth = _random_depth(rng, h, w)
+    view, proj = _camera(w, h)
+    n = 3000
+    centre = np.c_[rng.uniform(-30, 30, n), rng.uniform(-20, 20, n), -rng.uniform(1, 90, n)]
+    half = rng.uniform(0.01, 3.0, (n, 3)) * rng.choice([0.1, 1.0], (n, 1))
+    boxes = np.stack([centre - half, centre + half], axis=1)
+    pyr = hzb.build_pyramid(depth)
+    truth = hzb.brute_force_visible(depth, view, proj, boxes, PROJ_NEAR)
+    culled_truth = (~truth).sum()
+    assert culled_truth > 0
+    for texels in (2, 4):
+        fast = hzb.test_aabbs(pyr, view, proj, boxes, PROJ_NEAR, texels)
+        assert not np.any(truth & ~fast), "the pyramid culled a box the full-resolution test sees"
+        rate = (~fast).sum() / culled_truth
+        print(f"{shape} {texels}x{texels}: brute force culls {culled_truth} of {n}, the pyramid {(~fast).sum()} "
+              f"({rate:.1%})")
+    assert rate >= 0.9
+
+
+def test_stiff_boxes():
+    """Crossing the near plane, behind the camera, containing the camera, huge around everything, zero-size
+    in front of the occluders: visible. Zero-size behind them: culled. Entirely off screen: culled (no
+    pixel). Huge but wholly behind the wall: culled. NaN: visible, with a warning."""
+    h, w = 64, 96
+    depth = np.full((h, w), 10.0, np.float32)  # a wall 10 m ahead, everywhere
+    view, proj = _camera(w, h)
+    pyr = hzb.build_pyramid(depth)
+    boxes = np.array([
+        [[-1, -1, -0.5], [1, 1, 0.05]],      # crosses the near plane
+        [[-1, -1, 1], [1, 1, 3]],            # behind the camera
+        [[-5, -5, -5], [5, 5, 5]],           # contains the camera
+        [[-1e6, -1e6, -1e6], [1e6, 1e6, 1e6]],  # huge, around everything
+        [[0.2, 0.1, -5], [0.2, 0.1, -5]],    # zero-size, in front of the wall
+        [[0.2, 0.1, -15], [0.2, 0.1, -15]],  # zero-size, behind it
+        [[500, 0, -15], [501, 1, -14]],      # off screen
+        [[-1, -1, -30], [1, 1, -20]],        # behind the wall
+        [[-1e6, -1e6, -1e6], [1e6, 1e6, -20]],  # huge but wholly behind the wall: hidden
+    ], float)
+    vis = hzb.test_aabbs(pyr, view, proj, boxes, PROJ_NEAR)
+    np.testing.assert_array_equal(vis, [True, True, True, True, True, False, False, False, False])
+    np.testing.assert_array_equal(vis, hzb.brute_force_visible(depth, view, proj, boxes, PROJ_NEAR))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        nan = hzb.test_aabbs(pyr, view, proj, np.array([[[np.nan, 0, -30], [1, 1, -20]]]), PROJ_NEAR)
+    assert nan[0] and any(issubclass(c.category, hzb.HZBWarning) for c in caught)
+
+
+def test_render_gives_view_depth_and_ids_at_pixel_centres():
+    """A wall at z = -10 across the view: every pixel's view depth is 10 (not the slant distance)."""
+    from bake import rays
+    v = np.array([[-100, -100, -10], [100, -100, -10], [100, 100, -10], [-100, 100, -10]], float)
+    f = np.array([[0, 1, 2], [0, 2, 3]])
+    scene = rays.build_scene([(v, f, np.tile([0, 0, 1.0], (4, 1)))])
+    view, proj = _camera(32, 16)
+    depth, prim = hzb.render(scene, view, proj, 32, 16, PROJ_NEAR)
+    np.testing.assert_allclose(depth, 10.0, rtol=1e-5)
+    assert (prim >= 0).all()
