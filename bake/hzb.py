@@ -126,12 +126,14 @@ def project_boxes(view: np.ndarray, proj: np.ndarray, aabbs: np.ndarray, near: f
 
 
 def test_aabbs(pyramid: list[np.ndarray], view: np.ndarray, proj: np.ndarray, aabbs: np.ndarray,
-               near: float, texels: int = 4) -> np.ndarray:
+               near: float, texels: int = 4, margin: float = 0.0) -> np.ndarray:
     """Visible mask (N,) of world AABBs (N, 2, 3) against a farthest-depth pyramid (`build_pyramid`) of the
     occluders seen by the camera (view, proj, near plane distance `near`). See the module's conventions.
     The level read is the finest where the rectangle touches at most `texels` texels per axis (4, DESIGN's
     4 x 4; 2 reads at most 2 x 2 but culls less: 88% of the full-resolution culls on the test's 1023 x 511
     buffers, against 94.5% with 4), and every touched texel there is read.
+    margin: a box is culled only when its nearest depth is behind the occluders by more than this (the
+    occluders' conservative tolerance: they may stand that far in front of the surfaces they replace).
     NaN bounds are visible, with an HZBWarning naming how many."""
     if texels < 2:
         raise ValueError(f"texels must be >= 2, got {texels}")
@@ -155,7 +157,7 @@ def test_aabbs(pyramid: list[np.ndarray], view: np.ndarray, proj: np.ndarray, aa
             for dx in range(texels):
                 tx = np.minimum(tx0 + dx, np.minimum(sb.x1[sel] >> lv, tw - 1))
                 farthest[sel] = np.maximum(farthest[sel], tex[ty, tx])
-    culled = ~sb.forced & (sb.offscreen | (sb.near > farthest))
+    culled = ~sb.forced & (sb.offscreen | (sb.near > farthest + margin))
     return ~culled
 
 

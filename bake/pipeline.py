@@ -17,6 +17,7 @@ from .files import BakeError, atomic_write, canonical_json, file_stems
 from .characters import stage as character_ao
 from .fields import stage as ao_fields
 from .lightmaps import pages, stage as lightmap_ao
+from .occluders import stage as occluders
 from .scene import Level, SceneObject, load_level
 
 #: Why a stage left out by `--only` did not run (its cached results are kept).
@@ -25,7 +26,7 @@ NOT_SELECTED = "not selected (--only)"
 #: bake_tasks(tasks, jobs, progress), result_bytes(result) and load_result(task, data) for the cache, and
 #: report_row(result) with the keys of COUNTS summed per stage.
 STAGES = {vertex_ao.NAME: vertex_ao, lightmap_ao.NAME: lightmap_ao, ao_fields.NAME: ao_fields,
-          character_ao.NAME: character_ao}
+          character_ao.NAME: character_ao, occluders.NAME: occluders}
 #: Where lightmap pages, AO fields and character files are written, inside OUT.
 LIGHTMAPS = "lightmaps"
 FIELDS = "fields"
@@ -165,6 +166,10 @@ def run(plan: Plan, jobs: int = 1, progress: Callable[[str, int], Callable[[int]
                                           file_stems([t.name for t, _ in character_rows]), sp.settings)
         files.update(chars)
         extras[character_ao.NAME] = {**entry, "files": sorted(chars)}
+    for _, res in results.get(occluders.NAME, []):
+        occ = occluders.files(res)
+        files.update(occ)
+        extras[occluders.NAME] = {"files": sorted(occ)}
     rep = report.build(plan, results, walls, jobs, time.perf_counter() - start, extras)
     files["report.json"] = canonical_json(rep)
     files["report.html"] = report.html_bytes(rep).encode()
@@ -174,6 +179,7 @@ def run(plan: Plan, jobs: int = 1, progress: Callable[[str, int], Callable[[int]
     prune_outputs(plan, set(files), lightmap_ao.NAME, LIGHTMAPS, ("page_*.exr",))
     prune_outputs(plan, set(files), ao_fields.NAME, FIELDS, ("*.exr", "*.json"))
     prune_outputs(plan, set(files), character_ao.NAME, CHARACTERS, ("*.exr", "*.json"))
+    prune_outputs(plan, set(files), occluders.NAME, occluders.FOLDER, ("occluders.*",))
     output.write_manifest(plan, results, __version__, {name: st.CODE_VERSION for name, st in STAGES.items()},
                           extras)
     return rep

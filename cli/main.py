@@ -106,6 +106,32 @@ def plan(level: Path, config_path, out, sets, only) -> None:
 
 
 @main.command()
+@click.argument("out", type=click.Path(file_okay=False, path_type=Path))
+@click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path),
+              help="Write the report (messages with severity, and figures) to this file.")
+@click.option("--cameras", default=64, show_default=True, help="Validation cameras for the visibility check.")
+@click.option("--seed", default=0, show_default=True, help="Seed of the camera positions.")
+def validate(out: Path, json_path: Path | None, cameras: int, seed: int) -> None:
+    """Check a baked directory: files against the manifest, inputs unchanged, glTF valid, and no object
+    culled by the occluders while visible. Exit 0 clean, 1 on errors, 2 on bad usage."""
+    from bake import validate as validate_mod
+    from bake.files import atomic_write
+
+    try:
+        rep = validate_mod.validate(out, cameras, seed)
+    except BakeError as e:
+        _fail(str(e))
+    for m in rep.messages:
+        click.echo(f"{m['severity']}: {m['code']}: {m['message']}")
+    if rep.figures:
+        click.echo(", ".join(f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}" for k, v in rep.figures.items()))
+    if json_path:
+        atomic_write(json_path, canonical_json(rep.as_dict()))
+    click.echo(f"{out}: {rep.errors} error(s)")
+    sys.exit(1 if rep.errors else 0)
+
+
+@main.command()
 @click.argument("level", type=click.Path(path_type=Path))
 @click.argument("name")
 @click.option("--png", "png", required=True, type=click.Path(dir_okay=False, path_type=Path),

@@ -1,0 +1,165 @@
+"""occluders stage: the level's occluder mesh for HZB culling (Hill 2010: "artists tag structural meshes,
+then we weld them all up, possibly simplify and convert to fixed-size chunks"). Sources: objects tagged
+`structural` or `occluder`, less those tagged `no_occluder`, welded (`weld`), buried triangles dropped,
+parts simplified and proven conservative (`simplify`), cut into chunks of K triangles (`chunks`).
+Outputs OUT/occluders/occluders.glb (one mesh; chunk k is index range [3Kk, 3K(k+1))) and occluders.json.
+"""
+from __future__ import annotations
+
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from .. import estimator, files as files_mod, gltf, rays, sampling, tasks as tasks_mod
+from ..files import BakeError, canonical_json, code_version, npy_bundle, read_npy_bundle
+from ..scene import Level, SceneObject, add_mesh, vertex_normals
+from ..tasks import Task
+from . import chunks, simplify as simplify_mod, weld as weld_mod
+
+NAME = "occluders"
+CODE_VERSION = code_version([sys.modules[__name__], chunks, simplify_mod, weld_mod, estimator, sampling, rays,
+                             files_mod], ["embreex", "numpy", "scipy", "fast-simplification"])
+FOLDER = "occluders"
+
+
+@dataclass(frozen=True)
+class Settings:
+    """occluders parameters (pipeline.yaml `stages.occluders`)."""
+
+    #: Tags whose objects are occluder sources.
+    sources: tuple[str, ...] = ("structural", "occluder")
+    #: Tags that keep an object out, whatever else it carries.
+    exclude: tuple[str, ...] = ("no_occluder",)
+    #: Vertices closer than this (world units) are merged.
+    weld_tolerance: float = 1e-3
+    #: Share of each part's triangles simplification aims to keep (1: no simplification).
+    target_ratio: float = 0.5
+    #: Largest distance an occluder surface may stand in front of the visual surface (world units).
+    conservative_tolerance: float = 0.05
+    #: Triangles per chunk (K).
+    chunk_triangles: int = 128
+    #: Drop triangles buried inside closed geometry.
+    drop_buried: bool = True
+    seed: int = 0
+
+    def __post_init__(self):
+        if not 0 <= self.weld_tolerance < math.inf:
+            raise ValueError(f"'weld_tolerance' must be a finite number >= 0, got {self.weld_tolerance}")
+        if not 0 < self.target_ratio <= 1:
+            raise ValueError(f"'target_ratio' must be in (0, 1], got {self.target_ratio}")
+        if not 0 < self.conservative_tolerance < math.inf:
+            raise ValueError(f"'conservative_tolerance' must be a finite number > 0, got {self.conservative_tolerance}")
+        if not 1 <= self.chunk_triangles <= 65536:
+            raise ValueError(f"'chunk_triangles' must be in [1, 65536], got {self.chunk_triangles}")
+
+    @property
+    def receivers(self) -> tuple[str, ...]:
+        """The tags the plan names when there is nothing to do."""
+        return self.sources
+
+
+@dataclass
+class Result:
+    """The chunked occluder mesh (vertices, faces padded to whole chunks), per-chunk bounds, and stats."""
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    bounds: np.ndarray
+    stats: dict
+    rays: int = 0
+    seconds: float = 0.0
+    cached: bool = False
+    warnings: list[str] = field(default_factory=list)
+    se: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+    COUNTS = ()
+
+    @property
+    def receivers(self) -> int:
+        return int(self.stats["triangles_after"])
+
+    def report_fields(self) -> dict:
+        return dict(self.stats)
+
+
+def tasks(level: Level, settings_for: Callable[[SceneObject], Settings]) -> list[Task]:
+    """One task for the whole level: every source object, welded together (settings are the level's)."""
+    chosen = []
+    for obj in level.objects:
+        s = settings_for(obj)
+        if obj.tags & set(s.sources) and not obj.tags & set(s.exclude):
+            chosen.append(obj)
+    if not chosen:
+        return []
+    return [Task(NAME, CODE_VERSION, NAME, chosen, settings_for(chosen[0]), chosen, True)]
+
+
+def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = None,
+         scene: rays.RayScene | None = None) -> Result:
+    """Weld, drop buried triangles, simplify and check each part, chunk."""
+    start = time.perf_counter()
+    s = task.settings
+    objs = task.objects
+    offsets = np.cumsum([0] + [len(o.vertices) for o in objs[:-1]])
+    verts = np.concatenate([o.vertices for o in objs])
+    faces = np.concatenate([o.faces + off for o, off in zip(objs, offsets)])
+    visual = scene or tasks_mod.occluder_scene(objs)
+    v, f = weld_mod.weld(verts, faces, s.weld_tolerance)
+    welded = len(f)
+    cast = 0
+    if s.drop_buried and len(f):
+        hidden = weld_mod.buried(v, f, visual, s.seed)
+        cast += 2 * len(f) * estimator.INSIDE_RAYS
+        f = f[~hidden]
+    part = weld_mod.parts(f, len(v))
+    simp = simplify_mod.simplify(v, f, part, visual, s.target_ratio, s.conservative_tolerance)
+    if progress:
+        progress(cast)
+    padded, bounds, pad = chunks.chunk(simp.vertices, simp.faces, s.chunk_triangles)
+    stats = {"sources": [o.name for o in objs], "triangles_before": int(len(faces)),
+             "triangles_welded": int(welded), "buried_dropped": int(welded - len(f)), "parts": int(len(simp.before)),
+             "triangles_after": int(len(simp.faces)), "reduction": float(len(simp.faces) / max(len(faces), 1)),
+             "parts_kept_whole": int(np.count_nonzero(simp.tries == 0)),
+             "parts_resimplified": int(np.count_nonzero(simp.tries > 1)),
+             "worst_violation": float(simp.violation.max(initial=0.0)), "tolerance": s.conservative_tolerance,
+             "chunks": int(len(bounds)), "chunk_triangles": s.chunk_triangles, "padding_triangles": int(pad),
+             "chunk_fill": float(len(simp.faces) / max(len(padded), 1))}
+    return Result(simp.vertices, padded, bounds, stats, cast, time.perf_counter() - start)
+
+
+def estimate_rays(task: Task) -> int:
+    return 2 * sum(len(o.faces) for o in task.objects) * estimator.INSIDE_RAYS
+
+
+def bake_tasks(tasks: list[Task], jobs: int = 1, progress: Callable[[int], None] | None = None) -> list[Result]:
+    return [bake(t, jobs, progress) for t in tasks]
+
+
+def result_bytes(result: Result) -> bytes:
+    return npy_bundle({"stats": result.stats}, [result.vertices, result.faces, result.bounds])
+
+
+def load_result(task: Task, data: bytes) -> Result:
+    meta, (v, f, b) = read_npy_bundle(data, 3, f"{task.name}: cached occluders")
+    return Result(v, f, b, meta["stats"], cached=True)
+
+
+def files(result: Result) -> dict[str, bytes]:
+    """`occluders/occluders.glb` (one mesh, positions and the chunked indices) and `occluders/occluders.json`."""
+    w = gltf.Writer()
+    v, f = result.vertices, result.faces
+    add_mesh(w, "occluders", v, f, normals=vertex_normals(v, f) if len(f) else None)
+    st = result.stats
+    meta = {"chunk_triangles": st["chunk_triangles"], "chunks": st["chunks"],
+            "index_ranges": "chunk k is indices [3 K k, 3 K (k + 1)); padding triangles repeat one vertex",
+            "chunk_bounds": result.bounds.tolist(), "sources": st["sources"],
+            "triangles_before": st["triangles_before"], "triangles_after": st["triangles_after"],
+            "padding_triangles": st["padding_triangles"], "worst_violation": st["worst_violation"],
+            "conservative_tolerance": st["tolerance"]}
+    if not len(f):
+        raise BakeError("occluders: no occluder triangles left")
+    return {f"{FOLDER}/occluders.glb": w.glb(), f"{FOLDER}/occluders.json": canonical_json(meta)}

@@ -1,0 +1,66 @@
+"""Weld the occluder sources into one clean mesh: world-space vertices merged within a tolerance,
+degenerate and duplicate triangles dropped, and triangles buried inside closed geometry dropped (they add
+overdraw, not occlusion: no ray from outside reaches them)."""
+from __future__ import annotations
+
+import numpy as np
+from scipy import sparse
+from scipy.sparse import csgraph
+from scipy.spatial import cKDTree
+
+from .. import estimator, rays, sampling
+
+
+def weld(vertices: np.ndarray, faces: np.ndarray, tolerance: float) -> tuple[np.ndarray, np.ndarray]:
+    """Merge vertices closer than `tolerance` (world units; chains merge transitively) into the first of
+    their cluster, then drop triangles with a repeated corner and repeated triangles (any corner order or
+    winding). Returns (vertices (k, 3), faces (m', 3))."""
+    n = len(vertices)
+    pairs = cKDTree(vertices).query_pairs(tolerance, output_type="ndarray") if tolerance > 0 else np.zeros((0, 2), int)
+    graph = sparse.coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    _, cluster = csgraph.connected_components(graph, directed=False)
+    first = np.full(cluster.max() + 1, n)
+    np.minimum.at(first, cluster, np.arange(n))
+    used, remap = np.unique(first[cluster], return_inverse=True)
+    f = remap[faces]
+    ok = (f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])
+    f = f[ok]
+    _, keep = np.unique(np.sort(f, axis=1), axis=0, return_index=True)
+    f = f[np.sort(keep)]
+    v = vertices[used]
+    tri = v[f]
+    area = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    return v, f[area > 0]
+
+
+def buried(vertices: np.ndarray, faces: np.ndarray, scene: rays.RayScene, seed: int = 0,
+           threshold: float = 0.5) -> np.ndarray:
+    """Whether each triangle lies inside closed geometry of `scene` (the visual sources): from a point just
+    off its centroid on each side, more than `threshold` of 16 probe rays first hit closed back faces."""
+    tri = vertices[faces]
+    centroid = tri.mean(axis=1)
+    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-300)
+    net = sampling.sobol_net(estimator.INSIDE_RAYS, seed)
+    key = sampling.object_key(seed, "occluders")
+    inside = np.ones(len(faces), bool)
+    for side in (1.0, -1.0):
+        nrm = side * normal
+        org = rays.offset_origins(scene.to_local(centroid), nrm)
+        ids = np.arange(len(faces))
+
+        def probe(chunk, reps, org=org, nrm=nrm):
+            shifts = sampling.receiver_shifts(key, chunk, reps)
+            dirs = sampling.hemisphere_directions(nrm[chunk], net, shifts)
+            return np.repeat(org[chunk], len(reps) * len(net), axis=0), dirs
+
+        inside &= estimator.back_fraction(scene, probe, ids, 1, None) > threshold
+    return inside
+
+
+def parts(faces: np.ndarray, n: int) -> np.ndarray:
+    """Connected part (by shared vertices) of each triangle."""
+    i = np.repeat(np.arange(len(faces)), 3)
+    graph = sparse.coo_matrix((np.ones(len(i)), (i, len(faces) + faces.ravel())), shape=(len(faces) + n,) * 2)
+    _, label = csgraph.connected_components(graph, directed=False)
+    return np.unique(label[:len(faces)], return_inverse=True)[1]

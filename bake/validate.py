@@ -1,0 +1,176 @@
+"""`bake validate OUT`: CI's check of a baked directory. Messages have a severity like the Khronos
+validator's (error, warning, info); any error fails.
+
+1. Files: every file the manifest lists is present with its SHA-256 (else "missing" / "modified").
+2. Inputs: each input the manifest names still has its hash (else the bake is "stale").
+3. glTF: every .glb written passes the Khronos glTF-Validator with 0 errors.
+4. Visibility: from M seeded cameras at eye height over the level's ground (`cameras`), the occluder mesh's
+   depth and the visual scene's object-ID buffer are rendered with Embree (one ray per pixel centre,
+   `bake.hzb.render`); every object's world bounds are tested against the occluder depth pyramid
+   (`bake.hzb.test_aabbs`, margin = the occluders' conservative tolerance). An object culled while it has
+   a visible pixel is a false cull (error); the cull rate is culled / truly hidden.
+"""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from . import gltf, gltf_validator, hzb, rays, tasks
+from .files import BakeError, sha256_file
+from .scene import load_level, vertex_normals
+
+EYE_HEIGHT = 1.7
+FOV = math.radians(60.0)
+NEAR = 0.05
+SIZE = (256, 128)
+
+
+@dataclass
+class Report:
+    """Messages (severity, code, message) and figures."""
+
+    messages: list[dict] = field(default_factory=list)
+    figures: dict = field(default_factory=dict)
+
+    def add(self, severity: str, code: str, message: str) -> None:
+        self.messages.append({"severity": severity, "code": code, "message": message})
+
+    @property
+    def errors(self) -> int:
+        return sum(m["severity"] == "error" for m in self.messages)
+
+    def as_dict(self) -> dict:
+        return {"errors": self.errors, "warnings": sum(m["severity"] == "warning" for m in self.messages),
+                "messages": self.messages, "figures": self.figures}
+
+
+def check_files(out: Path, manifest: dict, rep: Report) -> None:
+    for rel, sha in sorted(manifest.get("files", {}).items()):
+        path = out / rel
+        if not path.is_file():
+            rep.add("error", "FILE_MISSING", f"{rel}: listed in the manifest but missing")
+        elif sha256_file(path) != sha:
+            rep.add("error", "FILE_MODIFIED", f"{rel}: its content differs from the manifest's hash (edited after the bake)")
+    for inp in manifest.get("inputs", []):
+        path = Path(inp["path"])
+        if not path.is_file():
+            rep.add("warning", "INPUT_MISSING", f"{inp['name']}: the input level is not at {path}; cannot tell if stale")
+        elif _level_hash(path) != inp["sha256"]:
+            rep.add("error", "STALE", f"{inp['name']}: the input changed since the bake; re-bake")
+
+
+def _level_hash(path: Path) -> str:
+    """The level's input hash as the bake computes it (file bytes plus external buffers)."""
+    try:
+        return load_level(path).input_hash
+    except BakeError:
+        return ""
+
+
+def check_gltf(out: Path, manifest: dict, rep: Report) -> None:
+    for rel in sorted(manifest.get("files", {})):
+        if rel.endswith((".glb", ".gltf")) and (out / rel).is_file():
+            issues = gltf_validator.validate(out / rel)["issues"]
+            if issues["numErrors"]:
+                first = next((m for m in issues["messages"] if m["severity"] == 0), {})
+                rep.add("error", "GLTF_INVALID", f"{rel}: {issues['numErrors']} glTF-Validator error(s), first: "
+                        f"{first.get('code', '?')} {first.get('message', '')}")
+            elif issues["numWarnings"]:
+                rep.add("info", "GLTF_WARNINGS", f"{rel}: {issues['numWarnings']} glTF-Validator warning(s)")
+
+
+def cameras(scene: rays.RayScene, lo: np.ndarray, hi: np.ndarray, count: int, seed: int) -> list[np.ndarray]:
+    """`count` view matrices at eye height over the level's ground: positions drawn (seeded) over the
+    middle 80% of the level's xz extent, dropped onto the first surface below (kept when it lies within
+    0.3 of the lowest such surface, the ground, and the eye is not inside geometry), random yaw, pitch
+    within +-10 degrees."""
+    rng = np.random.default_rng(seed)
+    out: list[np.ndarray] = []
+    margin = 0.1 * (hi - lo)
+    for _ in range(20):
+        n = max(4 * count, 64)
+        xz = rng.uniform([lo[0] + margin[0], lo[2] + margin[2]], [hi[0] - margin[0], hi[2] - margin[2]], (n, 2))
+        top = np.c_[xz[:, 0], np.full(n, hi[1] + 1.0), xz[:, 1]]
+        t = rays.first_hit(scene, scene.to_local(top), np.tile(np.float32([0, -1, 0]), (n, 1)), math.inf)
+        hit = t < rays.MISS
+        if not hit.any():
+            break
+        ground = top[:, 1] - t
+        ok = hit & (ground <= ground[hit].min() + 0.3)
+        eyes = np.c_[xz[:, 0], ground + EYE_HEIGHT, xz[:, 1]][ok]
+        inside = rays.back_hits(scene, np.repeat(scene.to_local(eyes), 6, axis=0),
+                                np.tile(np.float32([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1],
+                                                    [0, 0, -1]]), (len(eyes), 1)), math.inf)
+        eyes = eyes[inside.reshape(-1, 6).mean(axis=1) <= 0.5]
+        for eye in eyes:
+            yaw, pitch = rng.uniform(0, 2 * math.pi), math.radians(rng.uniform(-10, 10))
+            look = np.array([math.cos(pitch) * math.sin(yaw), math.sin(pitch), math.cos(pitch) * math.cos(yaw)])
+            out.append(hzb.look_at(eye, eye + look))
+            if len(out) == count:
+                return out
+    return out
+
+
+def check_visibility(out: Path, level_path: Path, rep: Report, count: int, seed: int) -> None:
+    meta_path = out / "occluders" / "occluders.json"
+    if not meta_path.is_file():
+        rep.add("info", "NO_OCCLUDERS", "no occluders were baked: visibility not checked")
+        return
+    meta = json.loads(meta_path.read_text())
+    doc = gltf.read(out / "occluders" / "occluders.glb")
+    prim = doc.json["meshes"][0]["primitives"][0]
+    ov = gltf.accessor(doc, prim["attributes"]["POSITION"]).astype(np.float64)
+    of = gltf.accessor(doc, prim["indices"]).astype(np.int64).reshape(-1, 3)
+    occ_scene = rays.build_scene([(ov, of, vertex_normals(ov, of))])
+    level = load_level(level_path)
+    objs = level.objects
+    visual = tasks.occluder_scene(objs)
+    face_start = np.cumsum([0] + [len(o.faces) for o in objs])
+    bounds = np.stack([[o.vertices.min(axis=0), o.vertices.max(axis=0)] for o in objs])
+    lo, hi = bounds[:, 0].min(axis=0), bounds[:, 1].max(axis=0)
+    views = cameras(visual, lo, hi, count, seed)
+    if len(views) < count:
+        rep.add("warning", "FEW_CAMERAS", f"only {len(views)} of {count} camera positions found over the ground")
+    w, h = SIZE
+    proj = hzb.perspective(FOV, w / h, NEAR)
+    false_culls, culled_total, hidden_total = 0, 0, 0
+    for k, view in enumerate(views):
+        depth, _ = hzb.render(occ_scene, view, proj, w, h, NEAR)
+        _, prim_ids = hzb.render(visual, view, proj, w, h, NEAR)
+        seen = np.zeros(len(objs), bool)
+        hit = prim_ids[prim_ids >= 0]
+        seen[np.unique(np.searchsorted(face_start, hit, side="right") - 1)] = True
+        visible = hzb.test_aabbs(hzb.build_pyramid(depth), view, proj, bounds, NEAR,
+                                 margin=float(meta["conservative_tolerance"]))
+        bad = np.flatnonzero(seen & ~visible)
+        for b in bad:
+            rep.add("error", "FALSE_CULL", f"{objs[b].name}: culled from camera {k} but it has a visible pixel")
+        false_culls += len(bad)
+        culled_total += int((~visible).sum())
+        hidden_total += int((~seen).sum())
+    rep.figures.update({"cameras": len(views), "objects": len(objs), "false_culls": false_culls,
+                        "culled": culled_total, "truly_hidden": hidden_total,
+                        "cull_rate": culled_total / hidden_total if hidden_total else 0.0,
+                        "occluder_triangles": meta["triangles_after"],
+                        "visual_triangles": int(sum(len(o.faces) for o in objs)),
+                        "chunks": meta["chunks"], "chunk_triangles": meta["chunk_triangles"]})
+
+
+def validate(out: Path, count: int = 64, seed: int = 0) -> Report:
+    """Check a baked directory (module docstring). Raises BakeError when it has no manifest."""
+    out = Path(out)
+    path = out / "manifest.json"
+    if not path.is_file():
+        raise BakeError(f"{out}: no manifest.json (not a baked directory)")
+    manifest = json.loads(path.read_text())
+    rep = Report()
+    check_files(out, manifest, rep)
+    check_gltf(out, manifest, rep)
+    inputs = [Path(i["path"]) for i in manifest.get("inputs", []) if Path(i["path"]).is_file()]
+    if inputs and not any(m["code"] == "STALE" for m in rep.messages):
+        check_visibility(out, inputs[0], rep, count, seed)
+    return rep
