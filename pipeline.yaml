@@ -78,3 +78,15 @@ stages:
     bones: []             # or name the primary joints
     check_samples: 256    # Embree rays per point of the error check around each character
     seed: 0
+
+  # Occluders for HZB culling (DESIGN.md stage 7): sources welded, buried triangles dropped, parts
+  # simplified and proven conservative, chunks of K triangles. OUT/occluders/occluders.glb + occluders.json.
+  occluders:
+    sources: [structural, occluder]
+    exclude: [no_occluder]
+    weld_tolerance: 0.001          # metres: vertices closer than this merge
+    target_ratio: 0.5              # share of each part's triangles to keep (1: no simplification)
+    conservative_tolerance: 0.05   # metres an occluder may stand in front of the visual surface
+    chunk_triangles: 128           # K
+    drop_buried: true
+    seed: 0

@@ -137,7 +137,7 @@ def check_visibility(out: Path, level_path: Path, rep: Report, count: int, seed:
         rep.add("warning", "FEW_CAMERAS", f"only {len(views)} of {count} camera positions found over the ground")
     w, h = SIZE
     proj = hzb.perspective(FOV, w / h, NEAR)
-    false_culls, culled_total, hidden_total = 0, 0, 0
+    false_culls, culled_total, hidden_total, ahead_culled, ahead_hidden = 0, 0, 0, 0, 0
     for k, view in enumerate(views):
         depth, _ = hzb.render(occ_scene, view, proj, w, h, NEAR)
         _, prim_ids = hzb.render(visual, view, proj, w, h, NEAR)
@@ -152,9 +152,17 @@ def check_visibility(out: Path, level_path: Path, rep: Report, count: int, seed:
         false_culls += len(bad)
         culled_total += int((~visible).sum())
         hidden_total += int((~seen).sum())
+        # Boxes wholly behind the camera count as visible (the HZB test never culls behind the near plane):
+        # the rate among the others says what the occluders do.
+        bits = ((np.arange(8)[:, None] >> np.arange(3)) & 1).astype(bool)
+        corners = np.where(bits[None], bounds[:, None, 1], bounds[:, None, 0])  # (N, 8, 3)
+        ahead = (-(corners @ view[2, :3] + view[2, 3])).max(axis=1) > NEAR
+        ahead_culled += int((~visible & ahead).sum())
+        ahead_hidden += int((~seen & ahead).sum())
     rep.figures.update({"cameras": len(views), "objects": len(objs), "false_culls": false_culls,
                         "culled": culled_total, "truly_hidden": hidden_total,
                         "cull_rate": culled_total / hidden_total if hidden_total else 0.0,
+                        "cull_rate_ahead": ahead_culled / ahead_hidden if ahead_hidden else 0.0,
                         "occluder_triangles": meta["triangles_after"],
                         "visual_triangles": int(sum(len(o.faces) for o in objs)),
                         "chunks": meta["chunks"], "chunk_triangles": meta["chunk_triangles"]})

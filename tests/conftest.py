@@ -27,6 +27,24 @@ def quad(p0, p1, p2, p3):
     return np.array([p0, p1, p2, p3], float), np.array([[0, 1, 2], [0, 2, 3]])
 
 
+def box(lo, hi):
+    """An axis-aligned box mesh (vertices, faces) between corners lo and hi."""
+    import trimesh
+
+    b = trimesh.creation.box(bounds=np.array([lo, hi], float))
+    return np.asarray(b.vertices), np.asarray(b.faces)
+
+
+def merge(*parts):
+    """(vertices, faces) pieces as one mesh."""
+    verts, faces, off = [], [], 0
+    for v, f in parts:
+        verts.append(v)
+        faces.append(f + off)
+        off += len(v)
+    return np.concatenate(verts), np.concatenate(faces)
+
+
 def write_level(path: Path, objects: list[dict]) -> Path:
     """Write a .glb whose nodes are `objects`: dicts with name, vertices, faces, and optional normals,
     tags, settings (extras.bake.<stage>), matrix (4x4), attributes (name -> float array per vertex)."""
@@ -67,7 +85,8 @@ def bake_objects(tmp: Path, objects: list[dict], jobs: int = 1, **settings) -> d
     tmp.mkdir(parents=True, exist_ok=True)
     level_path = write_level(tmp / "level.glb", objects)
     cfg = config.Config(stages={"vertex_ao": {"receivers": ["rigid", "structural"], **settings},
-                                "lightmap_ao": {"receivers": []}, "ao_fields": {"receivers": []}})
+                                "lightmap_ao": {"receivers": []}, "ao_fields": {"receivers": []},
+                                "character_ao": {"receivers": []}, "occluders": {"sources": []}})
     level = load_level(level_path, cfg.tags)
     plan = pipeline.make_plan(level, cfg, tmp / "out")
     pipeline.run(plan, jobs)
@@ -179,7 +198,8 @@ def bake_lightmaps(tmp: Path, objects: list[dict], jobs: int = 1, **settings):
     tmp.mkdir(parents=True, exist_ok=True)
     level_path = write_level(tmp / "level.glb", objects)
     cfg = config.Config(stages={"vertex_ao": {"receivers": []}, "lightmap_ao": settings,
-                                "ao_fields": {"receivers": []}})
+                                "ao_fields": {"receivers": []},
+                                "character_ao": {"receivers": []}, "occluders": {"sources": []}})
     level = load_level(level_path, cfg.tags)
     plan = pipeline.make_plan(level, cfg, tmp / "out")
     return plan, pipeline.run(plan, jobs)

@@ -14,7 +14,7 @@ from bake import analytic, config, fields, gltf, pipeline, sampling, tasks as ta
 from bake.fields import grid as grid_mod, stage as ao_fields
 from bake.images import read_exr
 from bake.scene import add_mesh, load_level
-from conftest import FAMILY_ALPHA, assert_within_error, write_level
+from conftest import FAMILY_ALPHA, assert_within_error, box, merge, write_level
 
 #: Half-float storage error of a read AO: each of a and rgb is rounded to 11 significant bits (relative
 #: error <= 2^-11), a <= 1 and |v| <= 1/4 (a hemisphere of visibility), so |a| + (2/sqrt(3)) |rgb| <= 1.5.
@@ -55,20 +55,6 @@ def two_band_sphere(d, theta, r=1.0):
 
 def unit(v):
     return v / np.linalg.norm(v, axis=-1, keepdims=True)
-
-
-def box(lo, hi):
-    b = trimesh.creation.box(bounds=np.array([lo, hi], float))
-    return np.asarray(b.vertices), np.asarray(b.faces)
-
-
-def merge(*parts):
-    verts, faces, off = [], [], 0
-    for v, f in parts:
-        verts.append(v)
-        faces.append(f + off)
-        off += len(v)
-    return np.concatenate(verts), np.concatenate(faces)
 
 
 def table():

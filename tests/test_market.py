@@ -53,3 +53,9 @@ def test_market_bakes_and_validates(tmp_path):
     assert {"table", "crate", "barrel", "stall", "cart"} <= {n.split("_")[0] for n in names}
     assert all((tmp_path / "fields" / f"{n}.json").is_file() for n in names)
     assert len(fields["objects"]) < len(names)  # instanced crates and barrels share one field each
+    occ = report["stages"]["occluders"]["objects"][0]
+    assert occ["worst_violation"] <= occ["tolerance"] and occ["triangles_after"] < occ["triangles_before"]
+    from bake import validate as validate_mod
+    rep = validate_mod.validate(tmp_path, 64, 0)
+    print(f"market validation: {rep.figures}")
+    assert rep.errors == 0 and rep.figures["false_culls"] == 0 and rep.figures["cameras"] == 64

@@ -108,7 +108,12 @@ def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = Non
     verts = np.concatenate([o.vertices for o in objs])
     faces = np.concatenate([o.faces + off for o, off in zip(objs, offsets)])
     visual = scene or tasks_mod.occluder_scene(objs)
-    v, f = weld_mod.weld(verts, faces, s.weld_tolerance)
+    extent = float(np.ptp(verts, axis=0).max())
+    tolerance = min(s.weld_tolerance, 1e-3 * extent)
+    warnings = [] if tolerance == s.weld_tolerance else [
+        f"occluders: weld_tolerance {s.weld_tolerance:g} is large for a level {extent:.3g} units across; "
+        f"welded within {tolerance:.3g} instead"]
+    v, f = weld_mod.weld(verts, faces, tolerance)
     welded = len(f)
     cast = 0
     if s.drop_buried and len(f):
@@ -128,7 +133,7 @@ def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = Non
              "worst_violation": float(simp.violation.max(initial=0.0)), "tolerance": s.conservative_tolerance,
              "chunks": int(len(bounds)), "chunk_triangles": s.chunk_triangles, "padding_triangles": int(pad),
              "chunk_fill": float(len(simp.faces) / max(len(padded), 1))}
-    return Result(simp.vertices, padded, bounds, stats, cast, time.perf_counter() - start)
+    return Result(simp.vertices, padded, bounds, stats, cast, time.perf_counter() - start, warnings=warnings)
 
 
 def estimate_rays(task: Task) -> int:
@@ -140,12 +145,13 @@ def bake_tasks(tasks: list[Task], jobs: int = 1, progress: Callable[[int], None]
 
 
 def result_bytes(result: Result) -> bytes:
-    return npy_bundle({"stats": result.stats}, [result.vertices, result.faces, result.bounds])
+    return npy_bundle({"stats": result.stats, "warnings": result.warnings},
+                      [result.vertices, result.faces, result.bounds])
 
 
 def load_result(task: Task, data: bytes) -> Result:
     meta, (v, f, b) = read_npy_bundle(data, 3, f"{task.name}: cached occluders")
-    return Result(v, f, b, meta["stats"], cached=True)
+    return Result(v, f, b, meta["stats"], cached=True, warnings=meta["warnings"])
 
 
 def files(result: Result) -> dict[str, bytes]:

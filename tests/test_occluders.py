@@ -1,0 +1,134 @@
+"""occluders: welding and cleaning, the conservativeness check and its fix on a wall with a door, chunks,
+the output files."""
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import trimesh
+
+from bake import config, gltf, hzb, pipeline, rays, tasks
+from bake.gltf_validator import validate
+from bake.occluders import chunks, simplify, weld
+from bake.scene import load_level, vertex_normals
+from conftest import box, merge, write_level
+
+
+def door_wall():
+    """A 0.4 m thick wall, 8 x 3 m, with a 1 x 2.2 m door: three boxes in one mesh."""
+    return merge(box((-4, 0, -0.2), (-0.5, 3, 0.2)), box((-0.5, 2.2, -0.2), (0.5, 3, 0.2)),
+                 box((0.5, 0, -0.2), (4, 3, 0.2)))
+
+
+def test_weld_merges_within_tolerance_and_drops_degenerate_duplicate_and_buried_faces():
+    """Copies 1e-4 apart merge (1e-3 tolerance), 1e-2 apart do not; a triangle collapsed by the weld and a
+    repeated triangle (other winding) go; a box buried inside another box goes, the outer box stays."""
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1e-4, 0, 0], [0.01, 0, 0]], float)
+    f = np.array([[0, 1, 2], [3, 1, 2], [0, 2, 1], [0, 3, 2], [4, 1, 2]])
+    wv, wf = weld.weld(v, f, 1e-3)
+    assert len(wv) == 4 and len(wf) == 2  # [0,1,2] once, [4,1,2] kept; [0,3,2] collapsed
+    outer, inner = box((-1, -1, -1), (1, 1, 1)), box((-0.3, -0.3, -0.3), (0.3, 0.3, 0.3))
+    mv, mf = merge(outer, inner)
+    scene = rays.build_scene([(mv, mf, vertex_normals(mv, mf))])
+    hidden = weld.buried(mv, mf, scene)
+    assert not hidden[:12].any() and hidden[12:].all()
+
+
+def test_conservativeness_check_finds_the_doorway_and_the_fix_removes_it(tmp_path):
+    """Plain simplification of the door wall (to a tenth) pokes into the doorway: its surface stands about
+    0.3 m in front of the visual surface. The stage measures it, re-simplifies, keeps the part whole when
+    it must, and ends within the tolerance. Through the door, from three cameras, a crate behind the wall
+    that the visual render shows is never culled by the stage's occluders."""
+    v, f = door_wall()
+    scene = rays.build_scene([(v, f, vertex_normals(v, f))])
+    wv, wf = weld.weld(v, f, 1e-3)  # as the stage does: the three boxes become one part
+    plain = simplify.simplify(wv, wf, weld.parts(wf, len(wv)), scene, 0.1, 1e9)
+    worst = simplify.front_distance(scene, simplify._samples(plain.vertices, plain.faces), 1.0).max()
+    assert worst > 0.15
+    cv, cf = box((-0.3, 0.0, -3.3), (0.3, 0.6, -2.7))
+    gv, gf = box((-10, -0.1, -10), (10, 0.0, 10))
+    objs = [{"name": "wall", "vertices": v, "faces": f, "tags": ["structural"]},
+            {"name": "ground", "vertices": gv, "faces": gf, "tags": ["structural"]},
+            {"name": "crate", "vertices": cv, "faces": cf}]
+    level = write_level(tmp_path / "door.glb", objs)
+    off = {"receivers": []}
+    cfg = config.Config(stages={"vertex_ao": off, "lightmap_ao": off, "ao_fields": off, "character_ao": off,
+                                "occluders": {"target_ratio": 0.1, "conservative_tolerance": 0.05}})
+    rep = pipeline.run(pipeline.make_plan(load_level(level, cfg.tags), cfg, tmp_path / "out"))
+    st = rep["stages"]["occluders"]["objects"][0]
+    assert st["worst_violation"] <= 0.05 and st["parts_kept_whole"] + st["parts_resimplified"] >= 1
+    print(f"door wall: plain simplification stands {worst:.3f} m in front; the stage's worst "
+          f"{st['worst_violation']:.4f} m (tolerance 0.05), {st['triangles_after']} of {st['triangles_before']} triangles")
+    doc = gltf.read(tmp_path / "out" / "occluders" / "occluders.glb")
+    prim = doc.json["meshes"][0]["primitives"][0]
+    ov = gltf.accessor(doc, prim["attributes"]["POSITION"]).astype(np.float64)
+    of = gltf.accessor(doc, prim["indices"]).astype(np.int64).reshape(-1, 3)
+    crate_box = np.array([[cv.min(axis=0), cv.max(axis=0)]])
+    w, h = 128, 64
+    proj = hzb.perspective(math.radians(60), w / h, 0.05)
+    visual = tasks.occluder_scene(load_level(level).objects)
+    for x in (-0.3, 0.0, 0.3):
+        view = hzb.look_at([x, 1.0, 4.0], [0.0, 0.3, -3.0])
+        _, ids = hzb.render(visual, view, proj, w, h, 0.05)
+        crate_faces = np.arange(len(f) + len(gf), len(f) + len(gf) + len(cf))
+        assert np.isin(ids, crate_faces).any(), "the crate is visible through the door"
+        occ = rays.build_scene([(ov, of, vertex_normals(ov, of))])
+        depth, _ = hzb.render(occ, view, proj, w, h, 0.05)
+        assert hzb.test_aabbs(hzb.build_pyramid(depth), view, proj, crate_box, 0.05, margin=0.05)[0]
+
+
+def test_chunks_are_k_triangles_compact_and_padded():
+    """Chunk k is triangles [Kk, K(k+1)); the last is padded with degenerate triangles; bounds hold their
+    triangles; Morton order makes the chunks far more compact than the input order (under a tenth of
+    the bounds volume on a sphere shell)."""
+    m = trimesh.creation.icosphere(subdivisions=4)
+    v, f = np.asarray(m.vertices), np.asarray(m.faces)
+    rng = np.random.default_rng(0)
+    f = f[rng.permutation(len(f))[:5000]]
+    padded, bounds, pad = chunks.chunk(v, f, 128)
+    assert len(padded) % 128 == 0 and pad == len(padded) - len(f) == (-5000) % 128
+    assert (padded[-pad:, 0] == padded[-pad:, 1]).all() and (padded[-pad:, 1] == padded[-pad:, 2]).all()
+    assert sorted(map(tuple, np.sort(padded[:len(f)], axis=1))) == sorted(map(tuple, np.sort(f, axis=1)))
+    for c, b in enumerate(bounds):
+        pts = v[padded[c * 128:(c + 1) * 128].ravel()]
+        assert (pts >= b[0] - 1e-12).all() and (pts <= b[1] + 1e-12).all()
+    vol = np.prod(bounds[:, 1] - bounds[:, 0], axis=1).sum()
+    naive = sum(np.prod(np.ptp(v[f[i:i + 128].ravel()], axis=0)) for i in range(0, len(f), 128))
+    assert vol < 0.1 * naive  # measured 0.07
+
+
+def test_occluder_files(tmp_path):
+    """occluders.glb passes the Khronos validator; occluders.json has K, the chunk count and bounds, the
+    sources, the triangle counts and the measured worst violation with its tolerance; no_occluder keeps an
+    object out and occluder brings one in."""
+    v, f = door_wall()
+    bv, bf = box((5, 0, 0), (6, 1, 1))
+    pv, pf = box((-6, 0, 0), (-5, 1, 1))
+    level = write_level(tmp_path / "l.glb", [
+        {"name": "wall", "vertices": v, "faces": f, "tags": ["structural"]},
+        {"name": "hidden_wall", "vertices": bv, "faces": bf, "tags": ["structural", "no_occluder"]},
+        {"name": "statue", "vertices": pv, "faces": pf, "tags": ["occluder"]}])
+    off = {"receivers": []}
+    cfg = config.Config(stages={"vertex_ao": off, "lightmap_ao": off, "ao_fields": off, "character_ao": off,
+                                "occluders": {"chunk_triangles": 16}})
+    pipeline.run(pipeline.make_plan(load_level(level, cfg.tags), cfg, tmp_path / "out"))
+    meta = json.loads((tmp_path / "out" / "occluders" / "occluders.json").read_text())
+    assert meta["sources"] == ["wall", "statue"] and meta["chunk_triangles"] == 16
+    assert meta["chunks"] == len(meta["chunk_bounds"]) and meta["worst_violation"] <= meta["conservative_tolerance"]
+    assert validate(tmp_path / "out" / "occluders" / "occluders.glb")["issues"]["numErrors"] == 0
+    manifest = json.loads((tmp_path / "out" / "manifest.json").read_text())
+    assert "occluders/occluders.glb" in manifest["files"]
+
+
+def test_weld_tolerance_too_large_for_a_tiny_level_is_clamped_with_a_warning(tmp_path):
+    """A door wall a thousandth of the size (8 mm across) with the default 1 mm weld tolerance: welded
+    within 1e-3 of its extent instead, with a warning, and still baked."""
+    v, f = door_wall()
+    level = write_level(tmp_path / "t.glb", [{"name": "wall", "vertices": v * 1e-3, "faces": f,
+                                              "tags": ["structural"]}])
+    off = {"receivers": []}
+    cfg = config.Config(stages={"vertex_ao": off, "lightmap_ao": off, "ao_fields": off, "character_ao": off})
+    rep = pipeline.run(pipeline.make_plan(load_level(level, cfg.tags), cfg, tmp_path / "out"))
+    assert any("weld_tolerance 0.001 is large" in w for w in rep["warnings"])
+    assert rep["stages"]["occluders"]["objects"][0]["triangles_after"] > 0
