@@ -26,6 +26,11 @@ import numpy as np
 from . import rays
 
 
+#: Pixels a screen rectangle is widened by on each side: the float32 rounding of its corners' projection
+#: (about 1e-4 px on a 16k buffer) must never drop a pixel the box touches.
+PIXEL_SLACK = 1e-2
+
+
 class HZBWarning(UserWarning):
     """Bounds the test could not judge (NaN): reported visible."""
 
@@ -97,14 +102,16 @@ def project_boxes(view: np.ndarray, proj: np.ndarray, aabbs: np.ndarray, near: f
     # Columns as contiguous arrays: the sums below are plain elementwise numpy (tiny matmuls are slow).
     c = [np.ascontiguousarray(boxes[:, 0, i] + boxes[:, 1, i]) * 0.5 for i in range(3)]
     h = [np.ascontiguousarray(boxes[:, 1, i] - boxes[:, 0, i]) * 0.5 for i in range(3)]
-    signs = [(((np.arange(8) >> i) & 1) * 2.0 - 1.0)[:, None] for i in range(3)]  # the corners' offsets
+    signs = [(((np.arange(8) >> i) & 1) * 2.0 - 1.0)[:, None].astype(np.float32) for i in range(3)]
 
     def corners(row: np.ndarray) -> np.ndarray:
         """A view- or clip-space coordinate (the affine row of a 4x4 applied to world points) of the 8
-        corners, (8, N): the centre's value plus signed half-extent terms. Corner-major, so reductions
-        over the corners run along the long axis."""
-        base = c[0] * row[0] + c[1] * row[1] + c[2] * row[2] + row[3]
-        return base + signs[0] * (h[0] * row[0]) + signs[1] * (h[1] * row[1]) + signs[2] * (h[2] * row[2])
+        corners, (8, N) float32: the centre's value (in float64, then rounded) plus signed half-extent
+        terms. Corner-major, so reductions over the corners run along the long axis. Only the screen
+        rectangle comes from these (widened by PIXEL_SLACK); the depth test uses `nearest`, in float64."""
+        base = (c[0] * row[0] + c[1] * row[1] + c[2] * row[2] + row[3]).astype(np.float32)
+        terms = [(h[i] * row[i]).astype(np.float32) for i in range(3)]
+        return base + signs[0] * terms[0] + signs[1] * terms[1] + signs[2] * terms[2]
 
     m = proj @ view
     # The nearest depth in closed form: the centre's depth less the half-extents' reach along the view axis.
@@ -112,11 +119,13 @@ def project_boxes(view: np.ndarray, proj: np.ndarray, aabbs: np.ndarray, near: f
     nearest = -(c[0] * z[0] + c[1] * z[1] + c[2] * z[2] + z[3]) - \
         (np.abs(h[0] * z[0]) + np.abs(h[1] * z[1]) + np.abs(h[2] * z[2]))
     forced = nan | (nearest <= near)
-    safe = 1.0 / np.where(forced, 1.0, -corners(view[2]))
+    safe = np.float32(1.0) / np.where(forced, np.float32(1.0), -corners(view[2]))
     x = corners(m[0]) * safe
     y = corners(m[1]) * safe
-    u0, u1 = (x.min(axis=0) + 1.0) / 2.0 * width, (x.max(axis=0) + 1.0) / 2.0 * width
-    v0, v1 = (1.0 - y.max(axis=0)) / 2.0 * height, (1.0 - y.min(axis=0)) / 2.0 * height
+    u0 = (x.min(axis=0) + 1.0) / 2.0 * width - PIXEL_SLACK
+    u1 = (x.max(axis=0) + 1.0) / 2.0 * width + PIXEL_SLACK
+    v0 = (1.0 - y.max(axis=0)) / 2.0 * height - PIXEL_SLACK
+    v1 = (1.0 - y.min(axis=0)) / 2.0 * height + PIXEL_SLACK
     offscreen = ~forced & ((u1 < 0) | (u0 > width) | (v1 < 0) | (v0 > height))
     x0 = np.clip(np.floor(u0), 0, width - 1).astype(np.int64)
     x1 = np.clip(np.floor(u1), 0, width - 1).astype(np.int64)
@@ -141,22 +150,28 @@ def test_aabbs(pyramid: list[np.ndarray], view: np.ndarray, proj: np.ndarray, aa
     sb = project_boxes(view, proj, aabbs, near, width, height)
     if sb.nan.any():
         warnings.warn(f"{int(sb.nan.sum())} box(es) with NaN bounds: treated as visible", HZBWarning, stacklevel=2)
-    level = np.zeros(len(sb.near), np.int64)
-    for lv in range(1, len(pyramid)):
-        wide = ((sb.x1 >> (lv - 1)) - (sb.x0 >> (lv - 1)) >= texels) | \
-            ((sb.y1 >> (lv - 1)) - (sb.y0 >> (lv - 1)) >= texels)
-        level += wide
+    # The finest level where the rectangle touches at most `texels` texels per axis: start from the level
+    # its span alone allows, then step up where the rectangle straddles one texel more.
+    span = np.maximum(sb.x1 - sb.x0, sb.y1 - sb.y0)
+    level = np.zeros(len(span), np.int64)
+    wide = span >= texels
+    level[wide] = np.floor(np.log2(span[wide] / (texels - 1))).astype(np.int64)
+    for _ in range(3):
+        over = (((sb.x1 >> level) - (sb.x0 >> level)) >= texels) | (((sb.y1 >> level) - (sb.y0 >> level)) >= texels)
+        level += over
+    level = np.minimum(level, len(pyramid) - 1)
+    # All levels in one flat array: one gather per texel of the footprint, for every box at once.
+    flat = np.concatenate([p.ravel() for p in pyramid])
+    offset = np.cumsum([0] + [p.size for p in pyramid])[level]
+    shapes = np.array([p.shape for p in pyramid])
+    th, tw = shapes[level, 0], shapes[level, 1]
+    tx0, ty0 = sb.x0 >> level, sb.y0 >> level
+    tx1, ty1 = np.minimum(sb.x1 >> level, tw - 1), np.minimum(sb.y1 >> level, th - 1)
     farthest = np.full(len(level), -np.inf, np.float32)
-    for lv in np.unique(level):
-        sel = np.flatnonzero(level == lv)
-        tex = pyramid[lv]
-        th, tw = tex.shape
-        tx0, ty0 = sb.x0[sel] >> lv, sb.y0[sel] >> lv
-        for dy in range(texels):
-            ty = np.minimum(ty0 + dy, np.minimum(sb.y1[sel] >> lv, th - 1))
-            for dx in range(texels):
-                tx = np.minimum(tx0 + dx, np.minimum(sb.x1[sel] >> lv, tw - 1))
-                farthest[sel] = np.maximum(farthest[sel], tex[ty, tx])
+    for dy in range(texels):
+        row = offset + np.minimum(ty0 + dy, ty1) * tw
+        for dx in range(texels):
+            np.maximum(farthest, flat[row + np.minimum(tx0 + dx, tx1)], out=farthest)
     culled = ~sb.forced & (sb.offscreen | (sb.near > farthest + margin))
     return ~culled
 
