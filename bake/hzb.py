@@ -26,9 +26,8 @@ import numpy as np
 from . import rays
 
 
-#: Pixels a screen rectangle is widened by on each side: the float32 rounding of its corners' projection
-#: (about 1e-4 px on a 16k buffer) must never drop a pixel the box touches.
-PIXEL_SLACK = 1e-2
+#: Pixels a screen rectangle is widened by on each side, so rounding never drops a pixel the box touches.
+PIXEL_SLACK = 1e-3
 
 
 class HZBWarning(UserWarning):
@@ -102,16 +101,15 @@ def project_boxes(view: np.ndarray, proj: np.ndarray, aabbs: np.ndarray, near: f
     # Columns as contiguous arrays: the sums below are plain elementwise numpy (tiny matmuls are slow).
     c = [np.ascontiguousarray(boxes[:, 0, i] + boxes[:, 1, i]) * 0.5 for i in range(3)]
     h = [np.ascontiguousarray(boxes[:, 1, i] - boxes[:, 0, i]) * 0.5 for i in range(3)]
-    signs = [(((np.arange(8) >> i) & 1) * 2.0 - 1.0)[:, None].astype(np.float32) for i in range(3)]
+    signs = [(((np.arange(8) >> i) & 1) * 2.0 - 1.0)[:, None] for i in range(3)]
 
     def corners(row: np.ndarray) -> np.ndarray:
         """A view- or clip-space coordinate (the affine row of a 4x4 applied to world points) of the 8
-        corners, (8, N) float32: the centre's value (in float64, then rounded) plus signed half-extent
-        terms. Corner-major, so reductions over the corners run along the long axis. Only the screen
-        rectangle comes from these (widened by PIXEL_SLACK); the depth test uses `nearest`, in float64."""
-        base = (c[0] * row[0] + c[1] * row[1] + c[2] * row[2] + row[3]).astype(np.float32)
-        terms = [(h[i] * row[i]).astype(np.float32) for i in range(3)]
-        return base + signs[0] * terms[0] + signs[1] * terms[1] + signs[2] * terms[2]
+        corners, (8, N) float64: the centre's value plus signed half-extent terms. Corner-major, so
+        reductions over the corners run along the long axis. (float32 here was 20% faster but a box
+        1e5 long starting 0.2 in front of the camera lost 15 columns of its rectangle.)"""
+        base = c[0] * row[0] + c[1] * row[1] + c[2] * row[2] + row[3]
+        return base + signs[0] * (h[0] * row[0]) + signs[1] * (h[1] * row[1]) + signs[2] * (h[2] * row[2])
 
     m = proj @ view
     # The nearest depth in closed form: the centre's depth less the half-extents' reach along the view axis.
@@ -119,7 +117,7 @@ def project_boxes(view: np.ndarray, proj: np.ndarray, aabbs: np.ndarray, near: f
     nearest = -(c[0] * z[0] + c[1] * z[1] + c[2] * z[2] + z[3]) - \
         (np.abs(h[0] * z[0]) + np.abs(h[1] * z[1]) + np.abs(h[2] * z[2]))
     forced = nan | (nearest <= near)
-    safe = np.float32(1.0) / np.where(forced, np.float32(1.0), -corners(view[2]))
+    safe = 1.0 / np.where(forced, 1.0, -corners(view[2]))
     x = corners(m[0]) * safe
     y = corners(m[1]) * safe
     u0 = (x.min(axis=0) + 1.0) / 2.0 * width - PIXEL_SLACK

@@ -117,3 +117,16 @@ def sphere_directions(net: np.ndarray, shifts: np.ndarray) -> np.ndarray:
     """World directions, float32 (n * R * m, 3), uniform over the whole sphere, for n receivers with
     shifts (n, R, >= 2) (`_local_directions`). Same ordering as `hemisphere_directions`."""
     return _local_directions(net, shifts, sphere=True).reshape(-1, 3)
+
+
+def triangle_grid(k: int) -> np.ndarray:
+    """Barycentric coordinates (k^2, 3) of the centroids of a triangle's k x k subdivision: k^2 points, each
+    standing for an equal share of its area."""
+    out = []
+    for i in range(k):
+        for j in range(k - i):
+            out.append([(i + 1 / 3) / k, (j + 1 / 3) / k])
+            if i + j < k - 1:
+                out.append([(i + 2 / 3) / k, (j + 2 / 3) / k])
+    uv = np.array(out)
+    return np.c_[1.0 - uv.sum(axis=1), uv]

@@ -103,3 +103,45 @@ def test_render_gives_view_depth_and_ids_at_pixel_centres():
     depth, prim = hzb.render(scene, view, proj, 32, 16, PROJ_NEAR)
     np.testing.assert_allclose(depth, 10.0, rtol=1e-5)
     assert (prim >= 0).all()
+
+
+def _pixel_truth(depth, view, proj, boxes):
+    """An independent reference with no screen rectangle: float64 ray/box slab tests through every pixel
+    centre; a box is visible when some pixel's ray enters it no deeper than the occluder depth there (or
+    starts inside it)."""
+    h, w = depth.shape
+    origins, dirs, cos = hzb.pixel_rays(view, proj, w, h)
+    occ = depth.ravel().astype(np.float64)
+    visible = np.zeros(len(boxes), bool)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / dirs
+        for k, (lo, hi) in enumerate(boxes):
+            t0, t1 = (lo - origins) * inv, (hi - origins) * inv
+            enter = np.nanmax(np.minimum(t0, t1), axis=1)
+            leave = np.nanmin(np.maximum(t0, t1), axis=1)
+            hit = (leave >= np.maximum(enter, 0.0))
+            visible[k] = np.any(hit & (np.maximum(enter, 0.0) * cos <= occ))
+    return visible
+
+
+def test_never_culls_a_box_some_pixel_ray_sees_big_boxes_near_the_camera_included():
+    """Against the slab-test reference (independent of `project_boxes`): random cameras, odd buffers, boxes
+    from 1e-3 to 1e5 long starting from 0.2 in front of the camera, straddling the screen edges. No box any
+    pixel-centre ray sees in front of the occluders is culled."""
+    rng = np.random.default_rng(7)
+    for trial in range(12):
+        h, w = int(rng.integers(1, 40)), int(rng.integers(1, 60))
+        depth = _random_depth(rng, h, w)
+        view = hzb.look_at(rng.normal(size=3) * 10, rng.normal(size=3) * 10 + [0, 0, -30])
+        proj = hzb.perspective(math.radians(rng.uniform(30, 100)), w / h, PROJ_NEAR)
+        cam = np.linalg.inv(view)
+        n = 150
+        ahead = cam[:3, 3] - cam[:3, 2] * rng.uniform(0.2, 60, (n, 1))  # points in front of the camera
+        start = ahead + rng.normal(size=(n, 3)) * rng.uniform(0, 20, (n, 1))
+        size = np.exp(rng.uniform(np.log(1e-3), np.log(1e5), (n, 3)))
+        lo = np.minimum(start, start + size * rng.choice([-1, 1], (n, 3)))
+        boxes = np.stack([lo, lo + size], axis=1)
+        truth = _pixel_truth(depth, view, proj, boxes)
+        for texels in (2, 4):
+            fast = hzb.test_aabbs(hzb.build_pyramid(depth), view, proj, boxes, PROJ_NEAR, texels)
+            assert not np.any(truth & ~fast), (trial, texels, np.flatnonzero(truth & ~fast))

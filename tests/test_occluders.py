@@ -44,7 +44,7 @@ def test_conservativeness_check_finds_the_doorway_and_the_fix_removes_it(tmp_pat
     scene = rays.build_scene([(v, f, vertex_normals(v, f))])
     wv, wf = weld.weld(v, f, 1e-3)  # as the stage does: the three boxes become one part
     plain = simplify.simplify(wv, wf, weld.parts(wf, len(wv)), scene, 0.1, 1e9)
-    worst = simplify.front_distance(scene, simplify._samples(plain.vertices, plain.faces), 1.0).max()
+    worst = simplify.front_distance(scene, *simplify._samples(plain.vertices, plain.faces), 1.0).max()
     assert worst > 0.15
     cv, cf = box((-0.3, 0.0, -3.3), (0.3, 0.6, -2.7))
     gv, gf = box((-10, -0.1, -10), (10, 0.0, 10))

@@ -23,6 +23,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import spatial
 
+from .. import sampling
+
 #: Smallest radius, relative to the ellipsoid's largest: keeps flat parts invertible.
 MIN_RADIUS = 1e-6
 
@@ -60,22 +62,10 @@ def surface_samples(vertices: np.ndarray, faces: np.ndarray, bary: np.ndarray | 
     return np.einsum("kc,mcd->mkd", bary, tri).reshape(-1, 3), np.repeat(area / len(bary), len(bary))
 
 
-def _subdivision_centroids(k: int) -> np.ndarray:
-    """Barycentric centroids (k^2, 3) of the k x k subdivision of a triangle (equal areas)."""
-    out = []
-    for i in range(k):
-        for j in range(k - i):
-            out.append([(i + 1 / 3) / k, (j + 1 / 3) / k])
-            if i + j < k - 1:
-                out.append([(i + 2 / 3) / k, (j + 2 / 3) / k])
-    uv = np.array(out)
-    return np.c_[1.0 - uv.sum(axis=1), uv]
-
-
-_BARY = _subdivision_centroids(4)
+_BARY = sampling.triangle_grid(4)
 SAMPLES_PER_FACE = len(_BARY)
 #: Finer samples for the reported coverage (a 16 x 16 subdivision: a box's 12 triangles are big).
-_COVERAGE_BARY = _subdivision_centroids(16)
+_COVERAGE_BARY = sampling.triangle_grid(16)
 
 
 def fit(vertices: np.ndarray, faces: np.ndarray, coverage: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

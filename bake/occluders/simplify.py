@@ -2,13 +2,16 @@
 prove it conservative: no occluder surface may stand in front of the visual surface it replaces by more
 than the tolerance, or the HZB would cull what is visible.
 
-The check samples each simplified triangle (corners, edge midpoints, centroid) and looks for the visual
-surface around each sample: the nearest hit over 64 directions (a Sobol sphere net, so the true distance is
-overestimated by at most about 4% on a flat surface, which only makes the check stricter). A sample is
-behind the visual surface, and safe, when that nearest hit is a back face (inside a solid, or under a
-one-sided surface); otherwise its distance is how far it stands in front. A part that violates the
-tolerance is re-simplified keeping more triangles (twice the share, three times), and failing that keeps
-its welded triangles, which are the visual surface itself.
+The check samples each simplified triangle (its corners and the centroids of its 3 x 3 subdivision) and
+measures, per sample, how far it stands from the visual surface:
+- inside: when most of 32 directions (a Sobol sphere net) first meet closed back faces, the sample is
+  inside a solid, behind the surface: safe;
+- otherwise the larger of the nearest front-face hit over those directions (a bulge in front of a wall;
+  overestimated by some percent on a flat surface, which only makes the check stricter) and the
+  nearest hit along the triangle's own normal, either way (a triangle bridging a doorway or a window
+  is near the opening's edges but finds nothing along its normal: the gap is measured, not hidden).
+A part that violates the tolerance is re-simplified keeping more triangles (twice the share, three
+times), and failing that keeps its welded triangles, which are the visual surface itself.
 """
 from __future__ import annotations
 
@@ -20,7 +23,7 @@ import numpy as np
 from .. import rays, sampling
 
 #: Directions searched around each sample for the visual surface.
-SEARCH_DIRECTIONS = 64
+SEARCH_DIRECTIONS = 32
 #: Parts with fewer triangles are kept as they are.
 MIN_PART = 16
 
@@ -39,26 +42,39 @@ class Simplified:
     tries: np.ndarray
 
 
-def _samples(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+_GRID = sampling.triangle_grid(3)
+
+
+def _samples(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Sample points of triangles (corners, and the centroids of a 3 x 3 subdivision) and the unit normal
+    of the triangle each lies on."""
     tri = vertices[faces]
-    mids = (tri + np.roll(tri, -1, axis=1)) / 2.0
-    return np.concatenate([vertices[np.unique(faces)], mids.reshape(-1, 3), tri.mean(axis=1)])
+    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-300)
+    grid = np.concatenate([np.eye(3), _GRID])
+    pts = np.einsum("kc,mcd->mkd", grid, tri).reshape(-1, 3)
+    return pts, np.repeat(normal, len(grid), axis=0)
 
 
-def front_distance(scene: rays.RayScene, points: np.ndarray, limit: float, seed: int = 0) -> np.ndarray:
-    """How far each point (n, 3) stands in front of the visual surface of `scene` (0 when behind it, or on
-    it); `limit` (world) when no visual surface is within it."""
+def front_distance(scene: rays.RayScene, points: np.ndarray, normals: np.ndarray, limit: float,
+                   seed: int = 0) -> np.ndarray:
+    """How far each point (n, 3), on a surface with unit normals (n, 3), stands in front of the visual
+    surface of `scene` (module docstring); `limit` (world) when no visual surface is within it."""
     if not len(points):
         return np.zeros(0)
     net = sampling.sobol_net(SEARCH_DIRECTIONS, seed)
     dirs = sampling.sphere_directions(net, np.zeros((1, 1, 2)))
     k = len(dirs)
-    org = np.repeat(scene.to_local(points), k, axis=0)
-    t, back = rays.hits(scene, org, np.tile(dirs, (len(points), 1)), limit)
+    local = scene.to_local(points)
+    t, back = rays.hits(scene, np.repeat(local, k, axis=0), np.tile(dirs, (len(points), 1)), limit)
     t, back = t.reshape(-1, k).astype(np.float64), back.reshape(-1, k)
-    nearest = np.argmin(t, axis=1)
-    rows = np.arange(len(points))
-    return np.where(back[rows, nearest], 0.0, np.minimum(t[rows, nearest], limit))
+    inside = back.mean(axis=1) > 0.5
+    near = np.where(back, limit, np.minimum(t, limit)).min(axis=1)
+    along = np.full(len(points), float(limit))
+    for side in (1.0, -1.0):
+        ts, _ = rays.hits(scene, local, (side * normals).astype(np.float32), limit)
+        along = np.minimum(along, ts.astype(np.float64))
+    return np.where(inside, 0.0, np.minimum(np.maximum(near, along), limit))
 
 
 def simplify(vertices: np.ndarray, faces: np.ndarray, part: np.ndarray, scene: rays.RayScene, keep: float,
@@ -80,7 +96,7 @@ def simplify(vertices: np.ndarray, faces: np.ndarray, part: np.ndarray, scene: r
             share = keep
             for attempt in range(1, 4):
                 sv, sf = fast_simplification.simplify(pv, pf, target_reduction=1.0 - share)
-                worst = float(front_distance(scene, _samples(sv, sf), 4.0 * tolerance + 1e-9).max(initial=0.0))
+                worst = float(front_distance(scene, *_samples(sv, sf), 4.0 * tolerance + 1e-9).max(initial=0.0))
                 violation[p] = worst
                 if len(sf) and worst <= tolerance:
                     best, tries[p] = (np.asarray(sv, np.float64), np.asarray(sf, np.int64)), attempt
