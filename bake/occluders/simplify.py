@@ -24,6 +24,8 @@ from .. import rays, sampling
 
 #: Directions searched around each sample for the visual surface.
 SEARCH_DIRECTIONS = 32
+#: Points per block of the check (times SEARCH_DIRECTIONS rays).
+BLOCK = 1 << 14
 #: Parts with fewer triangles are kept as they are.
 MIN_PART = 16
 
@@ -60,6 +62,9 @@ def front_distance(scene: rays.RayScene, points: np.ndarray, normals: np.ndarray
                    seed: int = 0) -> np.ndarray:
     """How far each point (n, 3), on a surface with unit normals (n, 3), stands in front of the visual
     surface of `scene` (module docstring); `limit` (world) when no visual surface is within it."""
+    if len(points) > BLOCK:  # in blocks: 32 rays per point would otherwise hold gigabytes at once
+        return np.concatenate([front_distance(scene, points[i:i + BLOCK], normals[i:i + BLOCK], limit, seed)
+                               for i in range(0, len(points), BLOCK)])
     if not len(points):
         return np.zeros(0)
     net = sampling.sobol_net(SEARCH_DIRECTIONS, seed)
