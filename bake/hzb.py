@@ -26,8 +26,10 @@ import numpy as np
 from . import rays
 
 
-#: Pixels a screen rectangle is widened by on each side, so rounding never drops a pixel the box touches.
+#: Pixels a screen rectangle is widened by on each side, beyond its corners' rounding bound.
 PIXEL_SLACK = 1e-3
+#: A bound on the relative rounding of a float32 sum of four terms and its reciprocal (8 float32 epsilons).
+ROUNDING = 8.0 * float(np.finfo(np.float32).eps)
 
 
 class HZBWarning(UserWarning):
@@ -101,29 +103,46 @@ def project_boxes(view: np.ndarray, proj: np.ndarray, aabbs: np.ndarray, near: f
     # Columns as contiguous arrays: the sums below are plain elementwise numpy (tiny matmuls are slow).
     c = [np.ascontiguousarray(boxes[:, 0, i] + boxes[:, 1, i]) * 0.5 for i in range(3)]
     h = [np.ascontiguousarray(boxes[:, 1, i] - boxes[:, 0, i]) * 0.5 for i in range(3)]
-    signs = [(((np.arange(8) >> i) & 1) * 2.0 - 1.0)[:, None] for i in range(3)]
+    signs = [(((np.arange(8) >> i) & 1) * 2.0 - 1.0)[:, None].astype(np.float32) for i in range(3)]
 
-    def corners(row: np.ndarray) -> np.ndarray:
+    def corners(row: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """A view- or clip-space coordinate (the affine row of a 4x4 applied to world points) of the 8
-        corners, (8, N) float64: the centre's value plus signed half-extent terms. Corner-major, so
-        reductions over the corners run along the long axis. (float32 here was 20% faster but a box
-        1e5 long starting 0.2 in front of the camera lost 15 columns of its rectangle.)"""
+        corners, (8, N) float32: the centre's value plus signed half-extent terms, summed in float32
+        (corner-major, so reductions over the corners run along the long axis); and a bound (N,) on each
+        value's rounding error: ROUNDING * (|centre value| + sum |terms|), all in float64."""
         base = c[0] * row[0] + c[1] * row[1] + c[2] * row[2] + row[3]
-        return base + signs[0] * (h[0] * row[0]) + signs[1] * (h[1] * row[1]) + signs[2] * (h[2] * row[2])
+        terms = [h[i] * row[i] for i in range(3)]
+        err = ROUNDING * (np.abs(base) + np.abs(terms[0]) + np.abs(terms[1]) + np.abs(terms[2]))
+        t32 = [t.astype(np.float32) for t in terms]
+        return base.astype(np.float32) + signs[0] * t32[0] + signs[1] * t32[1] + signs[2] * t32[2], err
 
     m = proj @ view
-    # The nearest depth in closed form: the centre's depth less the half-extents' reach along the view axis.
+    # The nearest depth in closed form and float64: the centre's depth less the half-extents' reach.
     z = view[2]
     nearest = -(c[0] * z[0] + c[1] * z[1] + c[2] * z[2] + z[3]) - \
         (np.abs(h[0] * z[0]) + np.abs(h[1] * z[1]) + np.abs(h[2] * z[2]))
-    forced = nan | (nearest <= near)
-    safe = 1.0 / np.where(forced, 1.0, -corners(view[2]))
-    x = corners(m[0]) * safe
-    y = corners(m[1]) * safe
-    u0 = (x.min(axis=0) + 1.0) / 2.0 * width - PIXEL_SLACK
-    u1 = (x.max(axis=0) + 1.0) / 2.0 * width + PIXEL_SLACK
-    v0 = (1.0 - y.max(axis=0)) / 2.0 * height - PIXEL_SLACK
-    v1 = (1.0 - y.min(axis=0)) / 2.0 * height + PIXEL_SLACK
+    d, d_err = corners(view[2])
+    x, x_err = corners(m[0])
+    y, y_err = corners(m[1])
+    # The rectangle comes from float32 corners (twice as fast as float64); it is widened by the bound of
+    # their rounding, |d(x/d)| <= (dx + |x/d| dd) / d_min + a few ulps of |x/d|, so it never loses a pixel
+    # (float32 without the bound dropped 15 columns of a box 1e5 long starting 0.2 in front of the camera).
+    forced = nan | (nearest <= near) | (nearest - d_err <= 0.0)
+    inv = np.float32(1.0) / np.where(forced, np.float32(1.0), -d)
+    x *= inv
+    y *= inv
+    d_min = np.where(forced, 1.0, nearest - d_err)  # below every corner's float32 depth
+    spans = []
+    for vals, err in ((x, x_err), (y, y_err)):
+        lo_v, hi_v = vals.min(axis=0).astype(np.float64), vals.max(axis=0).astype(np.float64)
+        reach = np.maximum(np.abs(lo_v), np.abs(hi_v)) * (1.0 + 1e-5)
+        bound = (err + reach * d_err) / d_min + 4.0 * ROUNDING * reach
+        spans.append((lo_v - bound, hi_v + bound))
+    (xl, xh), (yl, yh) = spans
+    u0 = (xl + 1.0) / 2.0 * width - PIXEL_SLACK
+    u1 = (xh + 1.0) / 2.0 * width + PIXEL_SLACK
+    v0 = (1.0 - yh) / 2.0 * height - PIXEL_SLACK
+    v1 = (1.0 - yl) / 2.0 * height + PIXEL_SLACK
     offscreen = ~forced & ((u1 < 0) | (u0 > width) | (v1 < 0) | (v0 > height))
     x0 = np.clip(np.floor(u0), 0, width - 1).astype(np.int64)
     x1 = np.clip(np.floor(u1), 0, width - 1).astype(np.int64)

@@ -141,6 +141,13 @@ def test_never_culls_a_box_some_pixel_ray_sees_big_boxes_near_the_camera_include
         size = np.exp(rng.uniform(np.log(1e-3), np.log(1e5), (n, 3)))
         lo = np.minimum(start, start + size * rng.choice([-1, 1], (n, 3)))
         boxes = np.stack([lo, lo + size], axis=1)
+        # Boxes 1e5 long whose nearest point is 0.19-0.5 in front of the camera, sideways: the case that
+        # broke float32 rectangles without their rounding bound.
+        fwd, right = -cam[:3, 2], cam[:3, 0]
+        for k, near_d in enumerate((0.19, 0.25, 0.5)):
+            p0 = cam[:3, 3] + fwd * near_d + right * (0.1 * k)
+            p1 = p0 + fwd * 1e5 + right * 3e4
+            boxes = np.concatenate([boxes, [[np.minimum(p0, p1) - 0.05, np.maximum(p0, p1) + 0.05]]])
         truth = _pixel_truth(depth, view, proj, boxes)
         for texels in (2, 4):
             fast = hzb.test_aabbs(hzb.build_pyramid(depth), view, proj, boxes, PROJ_NEAR, texels)
