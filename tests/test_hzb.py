@@ -152,3 +152,31 @@ def test_never_culls_a_box_some_pixel_ray_sees_big_boxes_near_the_camera_include
         for texels in (2, 4):
             fast = hzb.test_aabbs(hzb.build_pyramid(depth), view, proj, boxes, PROJ_NEAR, texels)
             assert not np.any(truth & ~fast), (trial, texels, np.flatnonzero(truth & ~fast))
+
+
+def test_float32_rectangles_contain_the_exact_float64_rectangle():
+    """The rounding bound of `project_boxes`: over random cameras up to 1e3 from the origin and 100,000
+    boxes from 1e-4 to 1e5 long starting 0.06 in front, the rectangle never loses a pixel of the one
+    computed exactly in float64."""
+    rng = np.random.default_rng(3)
+    bits = ((np.arange(8)[:, None] >> np.arange(3)) & 1).astype(bool)
+    for _ in range(50):
+        w, h = int(rng.integers(1, 2000)), int(rng.integers(1, 1200))
+        view = hzb.look_at(rng.normal(size=3) * 1e3, rng.normal(size=3) * 1e3 + [0, 0, -30])
+        proj = hzb.perspective(math.radians(rng.uniform(20, 120)), w / h, 0.05)
+        cam = np.linalg.inv(view)
+        n = 2000
+        start = cam[:3, 3] - cam[:3, 2] * rng.uniform(0.06, 50, (n, 1)) + rng.normal(size=(n, 3)) * rng.uniform(0, 5, (n, 1))
+        size = np.exp(rng.uniform(np.log(1e-4), np.log(1e5), (n, 3)))
+        lo = np.minimum(start, start + size * rng.choice([-1, 1], (n, 3)))
+        boxes = np.stack([lo, lo + size], axis=1)
+        sb = hzb.project_boxes(view, proj, boxes, 0.05, w, h)
+        v = np.where(bits[None], boxes[:, None, 1], boxes[:, None, 0]) @ view[:3, :3].T + view[:3, 3]
+        clip = v @ proj[:3, :3].T + proj[:3, 3]
+        x, y = clip[..., 0] / -v[..., 2], clip[..., 1] / -v[..., 2]
+        u0 = np.clip(np.floor((x.min(1) + 1) / 2 * w), 0, w - 1)
+        u1 = np.clip(np.floor((x.max(1) + 1) / 2 * w), 0, w - 1)
+        v0 = np.clip(np.floor((1 - y.max(1)) / 2 * h), 0, h - 1)
+        v1 = np.clip(np.floor((1 - y.min(1)) / 2 * h), 0, h - 1)
+        judged = ~sb.forced & ~sb.offscreen
+        assert not np.any(judged & ((sb.x0 > u0) | (sb.x1 < u1) | (sb.y0 > v0) | (sb.y1 < v1)))
