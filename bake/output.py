@@ -157,17 +157,19 @@ def write_manifest(plan, results: dict[str, list[tuple]], version: str, stage_ve
     files = {}
     for path in sorted(p for p in out.rglob("*") if p.is_file()):
         rel = path.relative_to(out).as_posix()
-        if rel != "manifest.json" and rel not in MEASUREMENT_FILES and not path.name.startswith("."):
+        # The cache is the bake's own working state (deleting it only costs a re-bake), not an output.
+        if rel != "manifest.json" and rel not in MEASUREMENT_FILES and not path.name.startswith(".") \
+                and not rel.startswith("cache/"):
             files[rel] = sha256_file(path)
     manifest = {
         "code_version": version,
         "inputs": [{"name": plan.level.path.name, "path": str(plan.level.path.resolve()),
                     "sha256": plan.level.input_hash}],
         "settings": {"tags": plan.config.tags,
-                     "stages": {sp.name: as_dict(sp.settings) for sp in plan.stages if not sp.skipped}},
-        "stages": {sp.name: ({"skipped": sp.skipped} if sp.skipped else
-                             {"code_version": stage_versions[sp.name], **_stage_stats(results[sp.name]),
-                              **extras.get(sp.name, {})})
+                     "stages": {sp.name: as_dict(sp.settings) for sp in plan.stages if sp.name in results}},
+        # A stage left out by --only whose cached results were complete is recorded as the full bake did.
+        "stages": {sp.name: ({"code_version": stage_versions[sp.name], **_stage_stats(results[sp.name]),
+                              **extras.get(sp.name, {})} if sp.name in results else {"skipped": sp.skipped})
                    for sp in plan.stages},
         "files": files,
     }

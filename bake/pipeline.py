@@ -80,13 +80,14 @@ def make_plan(level: Level, cfg: config_mod.Config, out: Path, only: tuple[str, 
     for name, stage in STAGES.items():
         base, settings_for = stage_settings(stage, cfg)
         sp = StagePlan(name, base)
-        if only and name not in only:
+        # A stage --only leaves out still gets its tasks: its cached results, when complete, keep their
+        # part of the outputs (level.glb's AO, the manifest's entries) exactly as the full bake wrote them.
+        sp.tasks = stage.tasks(level, settings_for)
+        sp.cached = {t.name: cache_path(out, name, t.key).is_file() for t in sp.tasks}
+        if not sp.tasks:  # whatever --only says: a stage without inputs has nothing to keep either
+            sp.skipped = f"no objects tagged {', '.join(base.receivers)}"
+        elif only and name not in only:
             sp.skipped = NOT_SELECTED
-        else:
-            sp.tasks = stage.tasks(level, settings_for)
-            if not sp.tasks:
-                sp.skipped = f"no objects tagged {', '.join(base.receivers)}"
-            sp.cached = {t.name: cache_path(out, name, t.key).is_file() for t in sp.tasks}
         stages.append(sp)
     return Plan(level, cfg, Path(out), stages)
 
@@ -130,6 +131,10 @@ def run(plan: Plan, jobs: int = 1, progress: Callable[[str, int], Callable[[int]
     results: dict[str, list[tuple]] = {}
     walls: dict[str, float] = {}
     for sp in plan.stages:
+        if sp.skipped == NOT_SELECTED and sp.tasks and all(sp.cached.values()):
+            stage = STAGES[sp.name]
+            results[sp.name] = [(t, stage.load_result(t, cache_path(out, sp.name, t.key).read_bytes()))
+                                for t in sp.tasks]
         if sp.skipped:
             continue
         stage_start = time.perf_counter()

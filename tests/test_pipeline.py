@@ -116,13 +116,15 @@ def test_output_glb_passes_khronos_validator_and_keeps_nodes(tmp_path):
 
 
 def test_manifest_lists_inputs_settings_and_every_baked_file(tmp_path):
+    """Every file the bake wrote (the cache is its working state, not an output) with its hash."""
     level = write_level(tmp_path / "level.glb", _scene())
     _bake(level, tmp_path / "out", samples=64)
     out = tmp_path / "out"
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["inputs"][0]["sha256"] == load_level(level).input_hash
     assert manifest["settings"]["stages"]["vertex_ao"]["samples"] == 64
-    assert manifest["files"] == {k: v for k, v in _hashes(out).items() if k != "manifest.json"}
+    assert manifest["files"] == {k: v for k, v in _hashes(out).items()
+                                 if k != "manifest.json" and not k.startswith("cache/")}
     report = json.loads((out / "report.json").read_text())
     for obj in report["stages"]["vertex_ao"]["objects"]:
         assert {"receivers", "samples", "rays", "seconds", "mean_se", "p95_se"} <= set(obj)
@@ -202,3 +204,21 @@ def test_distinct_vertices_far_from_the_origin_stay_distinct(tmp_path):
                                                        "matrix": m}])).objects[0]
     first, inverse = tasks.unique_vertices(obj)
     assert len(first) == 3 and list(inverse) == [0, 1, 2]
+
+
+def test_only_one_stage_keeps_the_others_outputs_and_manifest_as_baked(tmp_path):
+    """After a full bake, `--only occluders` rewrites nothing else: level.glb (with its _AO and lightmap
+    material), the fields, and the manifest (settings and stats of the stages it left out, from their
+    cached results) are byte for byte as the full bake wrote them. The cache is not in the manifest."""
+    from bake import config as config_mod
+
+    level = write_level(tmp_path / "level.glb", _scene())
+    cfg = config_mod.Config(stages={"vertex_ao": {"samples": 16}, "lightmap_ao": {"samples": 16},
+                                    "ao_fields": {"samples": 16}})
+    out = tmp_path / "out"
+    pipeline.run(pipeline.make_plan(load_level(level, cfg.tags), cfg, out))
+    before = _hashes(out)
+    pipeline.run(pipeline.make_plan(load_level(level, cfg.tags), cfg, out, only=("occluders",)))
+    assert _hashes(out) == before
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert "lightmap_ao" in manifest["settings"]["stages"] and not any(k.startswith("cache/") for k in manifest["files"])
