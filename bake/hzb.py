@@ -93,6 +93,16 @@ class ScreenBoxes:
     nan: np.ndarray
 
 
+def depth_range(view: np.ndarray, aabbs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(nearest, farthest) view depth of world AABBs (N, 2, 3), in closed form and float64: the centre's
+    depth less, and plus, the half-extents' reach along the view axis."""
+    aabbs = np.asarray(aabbs, np.float64).reshape(-1, 2, 3)
+    z = view[2]
+    centre = -((aabbs[:, 0] + aabbs[:, 1]) * 0.5 @ z[:3] + z[3])
+    reach = np.abs((aabbs[:, 1] - aabbs[:, 0]) * 0.5) @ np.abs(z[:3])
+    return centre - reach, centre + reach
+
+
 def project_boxes(view: np.ndarray, proj: np.ndarray, aabbs: np.ndarray, near: float, width: int,
                   height: int) -> ScreenBoxes:
     """Screen rectangles of world AABBs (N, 2, 3) (min and max corners) for a width x height buffer. The
@@ -117,10 +127,7 @@ def project_boxes(view: np.ndarray, proj: np.ndarray, aabbs: np.ndarray, near: f
         return base.astype(np.float32) + signs[0] * t32[0] + signs[1] * t32[1] + signs[2] * t32[2], err
 
     m = proj @ view
-    # The nearest depth in closed form and float64: the centre's depth less the half-extents' reach.
-    z = view[2]
-    nearest = -(c[0] * z[0] + c[1] * z[1] + c[2] * z[2] + z[3]) - \
-        (np.abs(h[0] * z[0]) + np.abs(h[1] * z[1]) + np.abs(h[2] * z[2]))
+    nearest, _ = depth_range(view, boxes)
     d, d_err = corners(view[2])
     x, x_err = corners(m[0])
     y, y_err = corners(m[1])

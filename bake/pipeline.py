@@ -131,28 +131,17 @@ def run(plan: Plan, jobs: int = 1, progress: Callable[[str, int], Callable[[int]
     results: dict[str, list[tuple]] = {}
     walls: dict[str, float] = {}
     for sp in plan.stages:
+        stage = STAGES[sp.name]
         if sp.skipped == NOT_SELECTED and sp.tasks and all(sp.cached.values()):
-            stage = STAGES[sp.name]
-            results[sp.name] = [(t, stage.load_result(t, cache_path(out, sp.name, t.key).read_bytes()))
-                                for t in sp.tasks]
+            results[sp.name] = _rows(out, sp, stage, {})
         if sp.skipped:
             continue
         stage_start = time.perf_counter()
-        stage = STAGES[sp.name]
         fresh = [t for t in sp.tasks if not sp.cached[t.name]]
         total = sum(stage.estimate_rays(t) for t in fresh) if progress else 0
         tick = _thread_safe(progress(sp.name, total)) if progress and fresh else None
         baked = dict(zip((t.name for t in fresh), stage.bake_tasks(fresh, jobs, tick)))
-        rows = []
-        for t in sp.tasks:
-            path = cache_path(out, sp.name, t.key)
-            if sp.cached[t.name]:
-                res = stage.load_result(t, path.read_bytes())
-            else:
-                res = baked[t.name]
-                atomic_write(path, stage.result_bytes(res))
-            rows.append((t, res))
-        results[sp.name] = rows
+        results[sp.name] = _rows(out, sp, stage, baked)
         walls[sp.name] = time.perf_counter() - stage_start
     lm_rows = results.get(lightmap_ao.NAME, [])
     atlas = _atlas(plan, lm_rows) if lm_rows else None
@@ -188,6 +177,21 @@ def run(plan: Plan, jobs: int = 1, progress: Callable[[str, int], Callable[[int]
     output.write_manifest(plan, results, __version__, {name: st.CODE_VERSION for name, st in STAGES.items()},
                           extras)
     return rep
+
+
+def _rows(out: Path, sp: StagePlan, stage, baked: dict) -> list[tuple]:
+    """(task, result) of every task of a stage: cached ones loaded, `baked` ones (task name -> result)
+    written to the cache."""
+    rows = []
+    for t in sp.tasks:
+        path = cache_path(out, sp.name, t.key)
+        if sp.cached[t.name]:
+            res = stage.load_result(t, path.read_bytes())
+        else:
+            res = baked[t.name]
+            atomic_write(path, stage.result_bytes(res))
+        rows.append((t, res))
+    return rows
 
 
 def _exr_attributes(plan: Plan, stage, settings) -> dict[str, str]:

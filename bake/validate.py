@@ -154,9 +154,7 @@ def check_visibility(out: Path, level_path: Path, rep: Report, count: int, seed:
         hidden_total += int((~seen).sum())
         # Boxes wholly behind the camera count as visible (the HZB test never culls behind the near plane):
         # the rate among the others says what the occluders do.
-        bits = ((np.arange(8)[:, None] >> np.arange(3)) & 1).astype(bool)
-        corners = np.where(bits[None], bounds[:, None, 1], bounds[:, None, 0])  # (N, 8, 3)
-        ahead = (-(corners @ view[2, :3] + view[2, 3])).max(axis=1) > NEAR
+        ahead = hzb.depth_range(view, bounds)[1] > NEAR
         ahead_culled += int((~visible & ahead).sum())
         ahead_hidden += int((~seen & ahead).sum())
     rep.figures.update({"cameras": len(views), "objects": len(objs), "false_culls": false_culls,

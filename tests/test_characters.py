@@ -2,6 +2,7 @@
 ratios 1 to 100, the tangent-cone solid angle, stiff cases, the rig of a market character, the files."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -248,7 +249,8 @@ def market_bake(tmp_path_factory):
 
 
 def test_market_characters_get_10_to_16_ellipsoids_that_cover_their_parts(market_bake):
-    """Each skinned humanoid: 10-16 ellipsoids; each one's reported coverage is the share of its part's
+    """Each skinned humanoid: 10-16 ellipsoids, whose AO around it is closer to Embree's than that of
+    ellipsoids covering the parts (fit "cover"); each one's reported coverage is the share of its part's
     surface inside it, recomputed here from a denser sampling (the market's parts are boxes, capsules and a
     sphere: their inertia ellipsoids hold at least half of them); the JSON's bone-local ellipsoid, mapped by
     its joint's world matrix, is the world one; at the bind pose (the market's rest pose) the same."""
@@ -279,8 +281,11 @@ def test_market_characters_get_10_to_16_ellipsoids_that_cover_their_parts(market
             wlin = np.array(world["rotation"]) * world["radii"]
             np.testing.assert_allclose(lin @ lin.T, wlin @ wlin.T, atol=1e-9)
             np.testing.assert_allclose(entry["world_bind"]["centre"], world["centre"], atol=1e-5)
+    # The README's claim for the default fit: its AO is closer to Embree's than the covering fit's.
+    task = sp.tasks[0]
+    cover = character_ao.bake(dataclasses.replace(task, settings=dataclasses.replace(task.settings, fit="cover")))
     row = rows[0]
-    assert row["check_error"]["points"] > 100 and row["check_error"]["mean"] < 0.1
+    assert row["check_error"]["points"] > 100 and row["check_error"]["mean"] < cover.check["mean"]
 
 
 def test_table_file_and_report(market_bake):

@@ -14,7 +14,7 @@ from typing import Callable
 
 import numpy as np
 
-from .. import estimator, files as files_mod, gltf, rays, sampling, tasks as tasks_mod
+from .. import estimator, files as files_mod, gltf, rays, sampling, tasks as tasks_mod, vertex_ao
 from ..files import BakeError, canonical_json, code_version, npy_bundle, read_npy_bundle
 from ..scene import Level, SceneObject, add_mesh, vertex_normals
 from ..tasks import Task
@@ -22,7 +22,7 @@ from . import chunks, simplify as simplify_mod, weld as weld_mod
 
 NAME = "occluders"
 CODE_VERSION = code_version([sys.modules[__name__], chunks, simplify_mod, weld_mod, estimator, sampling, rays,
-                             files_mod], ["embreex", "numpy", "scipy", "fast-simplification"])
+                             vertex_ao, files_mod], ["embreex", "numpy", "scipy", "fast-simplification"])
 FOLDER = "occluders"
 
 

@@ -8,7 +8,7 @@ from scipy import sparse
 from scipy.sparse import csgraph
 from scipy.spatial import cKDTree
 
-from .. import estimator, rays, sampling
+from .. import estimator, rays, sampling, vertex_ao
 
 
 def weld(vertices: np.ndarray, faces: np.ndarray, tolerance: float) -> tuple[np.ndarray, np.ndarray]:
@@ -47,14 +47,11 @@ def buried(vertices: np.ndarray, faces: np.ndarray, scene: rays.RayScene, seed: 
     for side in (1.0, -1.0):
         nrm = side * normal
         org = rays.offset_origins(scene.to_local(centroid), nrm)
-        ids = np.arange(len(faces))
 
         def probe(chunk, reps, org=org, nrm=nrm):
-            shifts = sampling.receiver_shifts(key, chunk, reps)
-            dirs = sampling.hemisphere_directions(nrm[chunk], net, shifts)
-            return np.repeat(org[chunk], len(reps) * len(net), axis=0), dirs
+            return vertex_ao.block_rays(org, nrm, net, key, chunk, reps)
 
-        inside &= estimator.back_fraction(scene, probe, ids, 1, None) > threshold
+        inside &= estimator.back_fraction(scene, probe, np.arange(len(faces)), 1, None) > threshold
     return inside
 
 
