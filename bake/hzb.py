@@ -98,8 +98,11 @@ def depth_range(view: np.ndarray, aabbs: np.ndarray) -> tuple[np.ndarray, np.nda
     depth less, and plus, the half-extents' reach along the view axis."""
     aabbs = np.asarray(aabbs, np.float64).reshape(-1, 2, 3)
     z = view[2]
-    centre = -((aabbs[:, 0] + aabbs[:, 1]) * 0.5 @ z[:3] + z[3])
-    reach = np.abs((aabbs[:, 1] - aabbs[:, 0]) * 0.5) @ np.abs(z[:3])
+    centre, reach = -z[3], 0.0
+    for i in range(3):  # column by column: (N, 3) @ (3,) matmuls are slow in numpy
+        lo, hi = aabbs[:, 0, i], aabbs[:, 1, i]
+        centre = centre - (lo + hi) * (0.5 * z[i])
+        reach = reach + (hi - lo) * (0.5 * abs(z[i]))
     return centre - reach, centre + reach
 
 
