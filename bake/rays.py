@@ -166,7 +166,7 @@ def occluded(scene: RayScene, origins: np.ndarray, dirs: np.ndarray, limit: floa
     return scene.engine.occluded(origins, dirs, limit)
 
 
-def _back(scene: RayScene, dirs: np.ndarray, prim: np.ndarray) -> np.ndarray:
+def back_faces(scene: RayScene, dirs: np.ndarray, prim: np.ndarray) -> np.ndarray:
     """Whether each hit (triangle `prim`, -1 for none, along `dirs` of the same shape + (3,)) is the back
     (dir . front > 0) of a closed triangle."""
     hit = prim >= 0
@@ -184,13 +184,13 @@ def hits(scene: RayScene, origins: np.ndarray, dirs: np.ndarray, limit: float) -
     seen from outside (under a one-sided table top), so it is no evidence of inside.
     """
     t, prim = scene.engine.intersect(origins, dirs, limit)
-    return t, _back(scene, dirs, prim)
+    return t, back_faces(scene, dirs, prim)
 
 
 def hits_along(scene: RayScene, points: np.ndarray, dirs: np.ndarray, limit: float) -> tuple[np.ndarray, np.ndarray]:
     """`hits` of each point (n, 3) (scene frame) along each shared direction (k, 3): (t, back), each (n, k)."""
     t, prim = scene.engine.intersect_along(points, dirs, limit)
-    return t, _back(scene, np.broadcast_to(np.asarray(dirs, np.float32), prim.shape + (3,)), prim)
+    return t, back_faces(scene, np.broadcast_to(np.asarray(dirs, np.float32), prim.shape + (3,)), prim)
 
 
 def back_hits(scene: RayScene, origins: np.ndarray, dirs: np.ndarray, limit: float) -> np.ndarray:

@@ -11,7 +11,7 @@ import trimesh
 
 from bake import config, gltf, hzb, pipeline, rays, tasks
 from bake.gltf_validator import validate
-from bake.occluders import chunks, simplify, weld
+from bake.occluders import chunks, select, simplify, weld
 from bake.scene import load_level, vertex_normals
 from conftest import box, grid, merge, write_level
 
@@ -105,7 +105,7 @@ def test_chunks_are_k_triangles_compact_and_padded():
 def test_occluder_files(tmp_path):
     """occluders.glb passes the Khronos validator; occluders.json has K, the chunk count and bounds, the
     sources, the triangle counts and the measured worst violation with its tolerance; no_occluder keeps an
-    object out and occluder brings one in."""
+    object out and occluder brings one in (every piece kept, `select: false`: the files are the subject)."""
     v, f = door_wall()
     bv, bf = box((5, 0, 0), (6, 1, 1))
     pv, pf = box((-6, 0, 0), (-5, 1, 1))
@@ -115,7 +115,7 @@ def test_occluder_files(tmp_path):
         {"name": "statue", "vertices": pv, "faces": pf, "tags": ["occluder"]}])
     off = {"receivers": []}
     cfg = config.Config(stages={"vertex_ao": off, "lightmap_ao": off, "ao_fields": off, "character_ao": off,
-                                "occluders": {"chunk_triangles": 16}})
+                                "occluders": {"chunk_triangles": 16, "select": False}})
     pipeline.run(pipeline.make_plan(load_level(level, cfg.tags), cfg, tmp_path / "out"))
     meta = json.loads((tmp_path / "out" / "occluders" / "occluders.json").read_text())
     assert meta["sources"] == ["wall", "statue"] and meta["chunk_triangles"] == 16
@@ -167,6 +167,48 @@ def test_a_level_with_nothing_worth_occluding_gets_an_empty_set(tmp_path):
     assert any("occluder set is empty" in w for w in rep["warnings"])
     report = validate_mod.validate(tmp_path / "out", 8, 0)
     assert report.errors == 0 and any(m["code"] == "NO_OCCLUDERS" for m in report.messages)
+
+
+def _pieces(*meshes):
+    """Vertices, faces and the piece of each face of meshes merged (a piece per mesh), and their ray scene."""
+    v, f = merge(*meshes)
+    piece = np.repeat(np.arange(len(meshes)), [len(m[1]) for m in meshes])
+    return v, f, piece, rays.build_scene([(v, f, vertex_normals(v, f))])
+
+
+def test_critical_pixels_value_what_lets_the_hzb_see_farther():
+    """From 12 m in front (one view, 16-pixel tiles): a wall before a far building is critical (without it
+    the tiles it fills see the building, farther); a 0.3 m ornament on the wall's face is not (behind it
+    is the wall, no farther than its tile's farthest depth); the building, the last surface, is not."""
+    wall, ornament = box((-6, 0, -0.1), (6, 4, 0.1)), box((-0.15, 1.85, 0.1), (0.15, 2.15, 0.4))
+    building = box((-15, 0, -30), (15, 12, -20))
+    v, f, piece, scene = _pieces(wall, ornament, building)
+    view = hzb.look_at((0.0, 2.0, 12.0), (0.0, 2.0, 0.0))
+    critical, seen = select.critical_pixels(scene, piece, [view], 16)
+    assert critical[0] > 100 and critical[1] == 0 and critical[2] == 0
+    assert (seen.first[0] == 1).sum() >= 4  # the ornament is seen, just not critical
+
+
+def test_filling_adds_what_opens_a_hole_onto_a_surface():
+    """Nothing kept: the fill adds the wall (its pixels would see the building behind it, a surface between
+    the tile's depth and the sky) and not the building (nothing lies behind it); kept, nothing is added."""
+    wall, building = box((-6, 0, -0.1), (6, 4, 0.1)), box((-15, 0, -30), (15, 12, -20))
+    v, f, piece, scene = _pieces(wall, building)
+    views = [hzb.look_at((x, 2.0, 12.0), (0.0, 2.0, 0.0)) for x in (-3.0, 0.0, 3.0)]
+    _, seen = select.critical_pixels(scene, piece, views, 16)
+    cost = np.bincount(piece)
+    none = np.zeros(2, bool)
+    assert select.fill_holes(scene, v, f, piece, none, cost, 1.0, views, seen).tolist() == [True, False]
+    wall_only = np.array([True, False])
+    assert select.fill_holes(scene, v, f, piece, wall_only, cost, 1.0, views, seen).tolist() == [True, False]
+
+
+def test_the_best_per_triangle_come_first():
+    """A piece hiding 100 pixels with 2 triangles ranks above one hiding 1,000 with 200; the share counts
+    pixels; a piece hiding nothing is never kept."""
+    critical, triangles = np.array([1000, 100, 0, 20]), np.array([200, 2, 2, 2])
+    assert select.best_per_triangle(critical, triangles, 1.0).tolist() == [True, True, False, True]
+    assert select.best_per_triangle(critical, triangles, 0.1).tolist() == [False, True, False, True]
 
 
 def test_choosing_keeps_what_hides_and_drops_the_rest(tmp_path):

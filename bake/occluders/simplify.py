@@ -68,6 +68,16 @@ def _decimate(vertices: np.ndarray, faces: np.ndarray, error: float) -> np.ndarr
     return out[:n].reshape(-1, 3).astype(np.int64)
 
 
+def piece_triangles(vertices: np.ndarray, faces: np.ndarray, piece: np.ndarray) -> np.ndarray:
+    """Per piece (connected by index, `piece` per face): its triangles after the "exact" merge, what it
+    costs as an occluder (a wall of 200 coplanar triangles costs 2)."""
+    extent = float(np.ptp(vertices[faces.ravel()], axis=0).max()) if len(faces) else 0.0
+    merged = _decimate(vertices, faces, EXACT_SHARE * extent)
+    vertex_piece = np.zeros(len(vertices), np.int64)
+    vertex_piece[faces.ravel()] = np.repeat(piece, 3)
+    return np.bincount(vertex_piece[merged[:, 0]], minlength=int(piece.max(initial=-1)) + 1)
+
+
 _GRID = sampling.triangle_grid(3)
 
 

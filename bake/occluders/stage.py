@@ -35,12 +35,16 @@ class Settings:
     exclude: tuple[str, ...] = ("no_occluder",)
     #: Vertices closer than this (world units) are merged.
     weld_tolerance: float = 1e-3
-    #: Keep only the pieces that hide something in sample views (`select`); false: keep every piece.
+    #: Keep only the pieces whose absence would let the HZB see farther in sample views (`select`); false:
+    #: keep every piece.
     select: bool = True
     #: Sample views the pieces are ranked from (eye height over the ground; not validation's cameras).
     select_views: int = 96
-    #: The pieces kept hide this share of all the pixels hidden in those views, the most hiding first.
+    #: The pieces kept hold this share of the critical pixels in those views, the most per triangle first.
     select_share: float = 0.99
+    #: HZB tile (sample-view pixels, a power of 2) whose farthest depth a piece's absence must increase for
+    #: its pixel to be critical: larger tiles value only what completes the cover of bigger screen areas.
+    select_tile: int = 16
     #: Simplification of the kept triangles (meshoptimizer, proven per part, `simplify.MODES`): "exact"
     #: merges coplanar regions only; "bounded" also moves surfaces within half the tolerance; "none".
     simplify: str = "exact"
@@ -59,6 +63,8 @@ class Settings:
             raise ValueError(f"'simplify' must be one of {list(simplify_mod.MODES)}, got {self.simplify!r}")
         if not 0 < self.select_share <= 1:
             raise ValueError(f"'select_share' must be in (0, 1], got {self.select_share}")
+        if self.select_tile not in [1 << k for k in range(8)]:
+            raise ValueError(f"'select_tile' must be a power of 2 in [1, 128], got {self.select_tile}")
         if not 1 <= self.select_views <= 4096:
             raise ValueError(f"'select_views' must be in [1, 4096], got {self.select_views}")
         if not 0 < self.conservative_tolerance < math.inf:
@@ -106,17 +112,15 @@ def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = Non
     visual = scene or tasks_mod.occluder_scene(objs)
     piece = weld_mod.parts(faces, len(verts))
     warnings = []
-    hides = np.ones(int(piece.max(initial=-1)) + 1, np.int64)
-    views_found = 0
+    keep = np.ones(int(piece.max(initial=-1)) + 1, bool)
     sample_views = views_mod.cameras(visual, verts.min(axis=0), verts.max(axis=0), s.select_views, s.seed + 1)
     views_found = len(sample_views)
-    if s.select:
-        ranked = select_mod.hidden_pixels(visual, piece, sample_views)
-        if views_found:
-            hides = np.where(select_mod.most_hiding(ranked, s.select_share), ranked, 0)
-        else:  # nothing to rank by: every piece stays (leaving them in is what the stage did without choosing)
-            warnings.append("occluders: no sample view found over the level's ground: every piece kept")
-        faces = faces[hides[piece] > 0]
+    if s.select and views_found:
+        keep = select_mod.choose(visual, verts, faces, piece, sample_views, s.select_tile, s.select_share,
+                                   jobs)
+        faces = faces[keep[piece]]
+    elif s.select:  # nothing to rank by: every piece stays (leaving them in is what the stage did without choosing)
+        warnings.append("occluders: no sample view found over the level's ground: every piece kept")
     selected = len(faces)
     extent = float(np.ptp(verts, axis=0).max())
     tolerance = min(s.weld_tolerance, 1e-3 * extent)
@@ -144,7 +148,7 @@ def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = Non
         warnings.append(f"occluders: {empty}: the occluder set is empty")
     stats = {"sources": [o.name for o in objs], "triangles_before": int(len(piece)),
              "pieces": int(piece.max(initial=-1) + 1), "views": views_found,
-             "pieces_selected": int(np.count_nonzero(hides > 0)),
+             "pieces_selected": int(np.count_nonzero(keep)),
              "triangles_selected": int(selected), "triangles_welded": int(welded),
              "buried_dropped": int(welded - len(f)), "parts": int(len(simp.before)),
              "triangles_after": int(len(out_f)), "reduction": float(len(out_f) / max(len(piece), 1)),
