@@ -88,15 +88,17 @@ stages:
     check_samples: 256    # Embree rays per point of the error check around each character
     seed: 0
 
-  # Occluders for HZB culling (README, "occluders"): the source pieces that hide something in sample views,
+  # Occluders for HZB culling (README, "occluders"): the source pieces the HZB would see past without,
   # welded, buried triangles dropped, simplified and proven conservative, chunks of K triangles ordered for
   # low overdraw. OUT/occluders/occluders.glb + occluders.json.
   occluders:
     sources: [structural, occluder]
     exclude: [no_occluder]
     weld_tolerance: 0.001          # metres: vertices closer than this merge
-    select: true                   # keep only the pieces that hide something in sample views
+    select: true                   # keep only the pieces whose absence lets the HZB see farther
     select_views: 96               # sample views at eye height (their own seed: seed + 1)
+    select_tile: 16                # sample-view pixels per HZB tile whose cover a piece must complete
+    select_share: 0.99             # of the critical pixels, the most per triangle first
     simplify: exact                # exact: coplanar merges only; bounded: within half the tolerance; none
     conservative_tolerance: 0.05   # metres an occluder may stand in front of the visual surface
     chunk_triangles: 128           # K

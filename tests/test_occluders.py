@@ -248,7 +248,7 @@ def test_a_level_nobody_here_modelled_gets_safe_occluders(tmp_path):
     cfg = config.Config(cfg.tags, {"vertex_ao": off, "lightmap_ao": off, "ao_fields": off, "character_ao": off})
     rep = pipeline.run(pipeline.make_plan(load_level(MONASTERY, cfg.tags), cfg, tmp_path), 2)
     row = rep["stages"]["occluders"]["objects"][0]
-    assert row["triangles_before"] > 120_000 and row["triangles_after"] * 3 < row["triangles_before"]
+    assert row["triangles_before"] > 120_000 and row["triangles_after"] * 10 < row["triangles_before"]
     assert row["worst_violation"] <= row["tolerance"] and row["pieces_selected"] < row["pieces"]
     report = validate_mod.validate(tmp_path, 16, 0)
     print(f"monastery: {row['triangles_before']} -> {row['triangles_after']} triangles in {row['seconds']:.1f} s; "

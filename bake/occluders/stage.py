@@ -101,8 +101,8 @@ def tasks(level: Level, settings_for: Callable[[SceneObject], Settings]) -> list
 
 def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = None,
          scene: rays.RayScene | None = None) -> Result:
-    """Choose the pieces that hide something, weld them, drop buried triangles, simplify and prove each
-    part, chunk (module docstring)."""
+    """Choose the pieces the HZB would see past without (`select`), weld them, drop buried triangles,
+    simplify and prove each part, chunk (module docstring)."""
     start = time.perf_counter()
     s = task.settings
     objs = task.objects
