@@ -98,7 +98,7 @@ stages:
     select: true                   # keep only the pieces whose absence lets the HZB see farther
     select_views: 96               # sample views at eye height (their own seed: seed + 1)
     select_tile: 16                # sample-view pixels per HZB tile whose cover a piece must complete
-    select_share: 0.99             # of the critical pixels, the most per triangle first
+    select_share: 0.9              # of the critical pixels, the most per triangle first
     simplify: exact                # exact: coplanar merges only; bounded: within half the tolerance; none
     conservative_tolerance: 0.05   # metres an occluder may stand in front of the visual surface
     chunk_triangles: 128           # K

@@ -5,6 +5,10 @@ can cull); power = objects the occluders cull / objects the occluder sources (th
 visual mesh) cull as their own occluder; a false cull is a culled object with a pixel in the visual ID
 buffer of the whole level.
 
+Power is given over all objects and over those at least 1 m across (bounds diagonal): with `--parts`
+every quad of a mesh stored face by face is an object, and the culls of those tiny ones by tiny
+occluders (a quad behind a baluster) weigh as much as a building's.
+
 Rows: a baked OUT's occluders.glb (`--out`, repeatable), the structural parts whose bounds diagonal is at
 least 8 m untouched, and those parts simplified to a quarter by plain QEM (fast-simplification), all of
 the level LEVEL's structural objects.
@@ -101,9 +105,10 @@ def culled(depth, cam, boxes, w, h, margin=0.0):
     return out
 
 
-def evaluate(occ_v, occ_f, visual: Scene, face_owner, boxes, cams, w, h, visual_culls, margin):
+def evaluate(occ_v, occ_f, visual: Scene, face_owner, boxes, cams, w, h, visual_culls, margin, big):
+    """(culls, culls of the `big` boxes, false culls) of an occluder mesh over the cameras."""
     occ = Scene(occ_v, occ_f) if len(occ_f) else None
-    n_culled, false = 0, 0
+    n_culled, n_big, false = 0, 0, 0
     for cam, own in zip(cams, visual_culls):
         _, prim = view_depth(visual, cam, w, h)
         seen = np.zeros(len(boxes), bool)
@@ -113,8 +118,9 @@ def evaluate(occ_v, occ_f, visual: Scene, face_owner, boxes, cams, w, h, visual_
         depth, _ = view_depth(occ, cam, w, h)
         c = culled(depth, cam, boxes, w, h, margin)
         n_culled += int(c.sum())
+        n_big += int((c & big).sum())
         false += int((c & seen).sum())
-    return n_culled, false
+    return n_culled, n_big, false
 
 
 def parts(v, f):
@@ -158,11 +164,14 @@ def main() -> None:
     sf = np.concatenate([o.faces + off for o, off in zip(structural, s_off)])
     # The reference: the occluder sources (the structural objects) as their own occluder.
     sources = Scene(sv, sf)
-    visual_culls, vc, everything = [], 0, 0
+    # Objects at least a metre across: what a level's objects are, where the parts of one OBJ are not.
+    big_box = np.linalg.norm(boxes[:, 1] - boxes[:, 0], axis=1) >= 1.0
+    visual_culls, vc, vc_big, everything = [], 0, 0, 0
     for cam in cams:
         c = culled(view_depth(sources, cam, w, h)[0], cam, boxes, w, h)
         visual_culls.append(c)
         vc += int(c.sum())
+        vc_big += int((c & big_box).sum())
         everything += int(culled(view_depth(visual, cam, w, h)[0], cam, boxes, w, h).sum())
     rows = []
     for out in args.out:
@@ -184,10 +193,11 @@ def main() -> None:
     print(f"{args.level}: {len(objs)} objects, {len(sf):,} structural triangles, {len(cams)} cameras {w}x{h}; "
           f"{vc} culls with the structural objects as their own occluder (power 1), {everything} with the whole "
           f"visual mesh (props too)")
-    print(f"{'occluder mesh':<58} {'triangles':>10} {'fewer':>7} {'power':>6} {'false culls':>11}")
+    print(f"{'occluder mesh':<58} {'triangles':>10} {'fewer':>7} {'power':>6} {'>= 1 m':>6} {'false culls':>11}")
     for name, ov, of in rows:
-        n, false = evaluate(ov, of, visual, face_owner, boxes, cams, w, h, visual_culls, args.margin)
-        print(f"{name:<58} {len(of):>10,} {len(sf) / max(len(of), 1):>6.1f}x {n / max(vc, 1):>6.2f} {false:>11}")
+        n, n_big, false = evaluate(ov, of, visual, face_owner, boxes, cams, w, h, visual_culls, args.margin, big_box)
+        print(f"{name:<58} {len(of):>10,} {len(sf) / max(len(of), 1):>6.1f}x {n / max(vc, 1):>6.2f} "
+              f"{n_big / max(vc_big, 1):>6.2f} {false:>11}")
 
 
 if __name__ == "__main__":

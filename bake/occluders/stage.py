@@ -41,7 +41,7 @@ class Settings:
     #: Sample views the pieces are ranked from (eye height over the ground; not validation's cameras).
     select_views: int = 96
     #: The pieces kept hold this share of the critical pixels in those views, the most per triangle first.
-    select_share: float = 0.99
+    select_share: float = 0.9
     #: HZB tile (sample-view pixels, a power of 2) whose farthest depth a piece's absence must increase for
     #: its pixel to be critical: larger tiles value only what completes the cover of bigger screen areas.
     select_tile: int = 16
