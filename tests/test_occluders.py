@@ -238,17 +238,19 @@ MONASTERY = Path(__file__).resolve().parents[1] / "assets" / "monastery" / "mona
 
 def test_a_level_nobody_here_modelled_gets_safe_occluders(tmp_path):
     """The samurai monastery from pybullet_data (assets/monastery/build.py: one 125k-triangle OBJ without
-    normals, T-junctions, interpenetrating parts, open shells) with three third-party props: the occluders
-    stage keeps a fraction of the triangles, proven within the tolerance, and `bake validate` finds no
-    false cull and the power of the sources themselves (16 cameras here; 64 in the note)."""
+    normals, T-junctions, interpenetrating parts, open shells) with three third-party props: with
+    `select_share: 0.8` the occluders stage keeps under a twentieth of the triangles, proven within the
+    tolerance, and `bake validate` finds no false cull and at least 0.9 of the culls of the sources
+    themselves (16 cameras here; 64 and the independent benchmark in the README)."""
     from bake import validate as validate_mod
 
     off = {"receivers": []}
     cfg = config.load(Path(__file__).resolve().parents[1] / "pipeline.yaml", set(pipeline.STAGES))
-    cfg = config.Config(cfg.tags, {"vertex_ao": off, "lightmap_ao": off, "ao_fields": off, "character_ao": off})
+    cfg = config.Config(cfg.tags, {"vertex_ao": off, "lightmap_ao": off, "ao_fields": off, "character_ao": off,
+                                   "occluders": {"select_share": 0.8}})
     rep = pipeline.run(pipeline.make_plan(load_level(MONASTERY, cfg.tags), cfg, tmp_path), 2)
     row = rep["stages"]["occluders"]["objects"][0]
-    assert row["triangles_before"] > 120_000 and row["triangles_after"] * 10 < row["triangles_before"]
+    assert row["triangles_before"] > 120_000 and row["triangles_after"] * 20 < row["triangles_before"]
     assert row["worst_violation"] <= row["tolerance"] and row["pieces_selected"] < row["pieces"]
     report = validate_mod.validate(tmp_path, 16, 0)
     print(f"monastery: {row['triangles_before']} -> {row['triangles_after']} triangles in {row['seconds']:.1f} s; "
