@@ -53,13 +53,15 @@ def level_glb(level: Level, parts: list[GlbPart]) -> bytes:
             rewrite = [rw for p, rw in rewriters if first.node in p.edits]
             if len(rewrite) > 1:
                 raise BakeError(f"{first.name}: two stages rebuild its primitives")
+            prims = [[p] for p in js["meshes"][target]["primitives"]]
             for prim in first.primitives:
-                out = js["meshes"][target]["primitives"][prim.primitive]
+                out = prims[prim.primitive][0]
                 extra = {name: a[prim.start:prim.start + prim.count] for name, a in attributes.items()}
                 if rewrite:
-                    rewrite[0](level.document, out, first, prim, extra)
+                    prims[prim.primitive] = rewrite[0](level.document, out, first, prim, extra)
                 else:
                     out["attributes"].update({name: writer.add_accessor(a) for name, a in extra.items()})
+            js["meshes"][target]["primitives"] = [p for ps in prims for p in ps]
             for o in members:
                 js["nodes"][o.node]["mesh"] = target
     if rewriters:

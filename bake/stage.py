@@ -91,9 +91,10 @@ class MeshEdit:
     attributes: dict[str, np.ndarray] = field(default_factory=dict)
 
 
-#: rewrite(document, primitive json, object, primitive, its slice of every stage's attributes) replaces a
-#: primitive wholesale (new vertices, UVs, material: the lightmaps).
-Rewrite = Callable[[gltf.Document, dict, SceneObject, Primitive, dict[str, np.ndarray]], None]
+#: rewrite(document, primitive json, object, primitive, its slice of every stage's attributes) -> the
+#: primitives (json) that replace it wholesale (new vertices, UVs, material: the lightmaps; several when
+#: its triangles lie on several lightmap pages).
+Rewrite = Callable[[gltf.Document, dict, SceneObject, Primitive, dict[str, np.ndarray]], list[dict]]
 
 
 @dataclass

@@ -9,8 +9,9 @@ import zlib
 import numpy as np
 import pytest
 import trimesh
+from scipy.spatial import cKDTree
 
-from bake import analytic, images, pipeline
+from bake import analytic, gltf, images, pipeline
 from bake.gltf_validator import validate
 from bake.lightmaps import stage as lightmap_ao
 from conftest import assert_within_error, bake_lightmaps, footprint_means, grid, quad, read_lightmapped
@@ -327,6 +328,57 @@ def test_thousands_of_tiny_triangles(tmp_path):
     print(f"{row['charts']} charts, {row['texels']} texels, {row['width']}x{row['height']}")
     assert row["charts"] > 1000 and np.all(np.isfinite(lm.page))
     assert validate(tmp_path / "out" / "level.glb")["issues"]["numErrors"] == 0
+
+
+def test_charts_that_fit_no_rectangle_are_split_over_pieces_and_pages(tmp_path):
+    """3000 disjoint tiny triangles at 200 texels per unit cannot fit one 128-texel rectangle at any density
+    (each chart keeps its padding): the object is split over pieces of 128 x 128, a warning gives the
+    density and the pieces, the pieces land on several pages, level.glb has a primitive per page on that
+    page's material and passes the validator, and every triangle reads through its glTF UVs, on its page,
+    the texel its own rectangle baked (placement exact to half-float rounding)."""
+    from bake.images import read_exr
+    rng = np.random.default_rng(3)
+    centres = rng.uniform(-1, 1, (3000, 3))
+    tri = centres[:, None, :] + rng.normal(0, 0.01, (3000, 3, 3))
+    plan, rep = bake_lightmaps(tmp_path, [{"name": "soup", "vertices": tri.reshape(-1, 3),
+                                           "faces": np.arange(9000).reshape(-1, 3), "tags": ["structural"]}],
+                               samples=16, texels_per_unit=200, max_resolution=128, page_size=128)
+    row = rep["stages"]["lightmap_ao"]["objects"][0]
+    warning = next(w for w in rep["warnings"] if "do not fit one rectangle" in w)
+    pieces = row["height"] // 128
+    assert row["width"] <= 128 and pieces >= 2 and f"split over {pieces} rectangles" in warning
+    assert f"at {row['texels_per_unit']:.4g} texels/unit" in warning
+    out = tmp_path / "out"
+    pages = sorted(out.glob("lightmaps/page_*.exr"), key=lambda p: int(p.stem[5:]))
+    assert len(pages) >= 2
+    images_ = [read_exr(p)[0]["Y"].astype(np.float64) for p in pages]
+    assert all(max(im.shape) <= 128 for im in images_)
+    task = next(t for sp in plan.stages if sp.name == lightmap_ao.NAME for t in sp.tasks)
+    res = lightmap_ao.load_result(task, pipeline.cache_path(out, lightmap_ao.NAME, task.key).read_bytes())
+    lay = res.layout
+    assert lay.pieces == pieces
+    doc = gltf.read(out / "level.glb")
+    node = next(n for n in doc.json["nodes"] if n.get("name") == "soup")
+    prims = doc.json["meshes"][node["mesh"]]["primitives"]
+    assert len(prims) >= 2 and validate(out / "level.glb")["issues"]["numErrors"] == 0
+    read, own = [], []
+    for prim in prims:
+        tex = doc.json["materials"][prim["material"]]["occlusionTexture"]
+        page = int(doc.json["images"][doc.json["textures"][tex["index"]]["source"]]["name"].rsplit("_", 1)[1])
+        image = images_[page]
+        uv = gltf.accessor(doc, prim["attributes"][f"TEXCOORD_{tex['texCoord']}"]).astype(np.float64)
+        idx = gltf.accessor(doc, prim["indices"]).astype(np.int64).reshape(-1, 3)
+        c = uv[idx].mean(axis=1) * image.shape[::-1]
+        read.append(image[c[:, 1].astype(int), c[:, 0].astype(int)])
+        pos = gltf.accessor(doc, prim["attributes"]["POSITION"]).astype(np.float64)[idx].mean(axis=1)
+        own.append(pos)
+    # The same triangles in the object's own rectangle, matched by their centroids.
+    lc = lay.uv[lay.faces].mean(axis=1)
+    world = tri.reshape(-1, 3)[lay.vmap[lay.faces]].mean(axis=1)
+    gap, match = cKDTree(world).query(np.concatenate(own))
+    assert gap.max() < 1e-6  # float32 positions
+    expect = res.image[lc[match, 1].astype(int), lc[match, 0].astype(int)]
+    np.testing.assert_allclose(np.concatenate(read), expect, atol=HALF)
 
 
 def test_zero_area_uv_triangles_are_counted_and_harmless(tmp_path):

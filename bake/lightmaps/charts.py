@@ -2,7 +2,9 @@
 
 Each object gets its own rectangle (its charts packed by xatlas at the object's texel density, plus a
 margin of `padding` texels on every side); `bake.lightmaps.pages` then packs the rectangles of all receiver
-objects into shared pages. A rectangle depends only on its object's geometry and settings, so an unchanged
+objects into shared pages. An object whose charts do not fit `max_resolution` even at a lower density
+(tens of thousands of small charts, each with its padding) is packed by xatlas into several atlases of
+that size, stacked into one tall rectangle of `pieces` equal pieces that go onto pages one by one. A rectangle depends only on its object's geometry and settings, so an unchanged
 object keeps its baked texels when other objects change (the cache stays valid), and moving a rectangle by
 whole texels on a page leaves every texel value exact.
 """
@@ -17,7 +19,7 @@ import xatlas
 from ..geometry import face_areas
 from ..scene import SceneObject
 
-#: Tries at shrinking an object's density until its rectangle fits `max_resolution`.
+#: Tries at shrinking an object's density until its rectangle fits `max_resolution` (then: pieces).
 _FIT_TRIES = 8
 
 
@@ -40,11 +42,19 @@ class Layout:
     height: int
     density: float
     from_input_uvs: bool = False
+    pieces: int = 1
+
+    @property
+    def piece_height(self) -> int:
+        """Rows of one piece of the rectangle."""
+        return self.height // self.pieces
 
 
-def _xatlas(obj: SceneObject, density: float, padding: int, uvs: np.ndarray | None) -> xatlas.Atlas:
-    """Charts of `obj` packed at `density` texels per world unit into one xatlas atlas; with `uvs` (n, 2),
-    the charts are their islands (xatlas `use_input_mesh_uvs`), scaled to the density and repacked."""
+def _xatlas(obj: SceneObject, density: float, padding: int, uvs: np.ndarray | None, resolution: int = 0
+            ) -> xatlas.Atlas:
+    """Charts of `obj` packed at `density` texels per world unit into one xatlas atlas (`resolution` > 0:
+    into as many atlases of that side as they need); with `uvs` (n, 2), the charts are their islands
+    (xatlas `use_input_mesh_uvs`), scaled to the density and repacked."""
     centre = (obj.vertices.min(axis=0) + obj.vertices.max(axis=0)) / 2
     # Positions in texel units, relative to the object's centre: float32 keeps its precision far from the
     # origin, and xatlas packs at 1 texel per unit.
@@ -55,7 +65,7 @@ def _xatlas(obj: SceneObject, density: float, padding: int, uvs: np.ndarray | No
     options.use_input_mesh_uvs = uvs is not None
     pack = xatlas.PackOptions()
     pack.texels_per_unit = 1.0
-    pack.resolution = 0
+    pack.resolution = resolution
     pack.padding = padding
     pack.bilinear = True  # a texel of space around every chart, for bilinear taps and dilation
     pack.rotate_charts = True
@@ -71,7 +81,9 @@ def surface_area(obj: SceneObject) -> float:
 def layout(obj: SceneObject, texels_per_unit: float, max_resolution: int, padding: int,
            use_existing_uvs: bool = False) -> tuple[Layout, list[str]]:
     """Chart and pack `obj` at `texels_per_unit`; a rectangle wider or taller than `max_resolution` texels
-    (margins included) is refitted at a lower density, with a warning naming the object. With
+    (margins included) is refitted at a lower density, with a warning naming the object; when that stops
+    helping, the charts are split over pieces of `max_resolution` (module docstring), with a warning
+    giving the density and the pieces. With
     `use_existing_uvs`, the input's TEXCOORD_1 islands are the charts when it has a usable set (every
     primitive, finite); else xatlas cuts charts, with a warning. Returns the layout and the warnings."""
     warnings = []
@@ -85,21 +97,31 @@ def layout(obj: SceneObject, texels_per_unit: float, max_resolution: int, paddin
     area = surface_area(obj)
     if math.sqrt(area) * density > 4 * max_resolution:
         density = 2 * max_resolution / math.sqrt(area)
+    pieces, before = 1, math.inf
     for _ in range(_FIT_TRIES):
         atlas = _xatlas(obj, density, padding, uvs)
+        side = max(atlas.width, atlas.height)
         w, h = atlas.width + 2 * padding, atlas.height + 2 * padding
-        if max(w, h) <= max_resolution:
-            break
-        density *= 0.97 * (max_resolution - 2 * padding) / max(atlas.width, atlas.height)
-    else:
-        raise ValueError(f"{obj.name}: charts do not fit max_resolution {max_resolution} texels")
-    if density < texels_per_unit:
+        if max(w, h) <= max_resolution or side > 0.9 * before:
+            break  # fits, or a lower density no longer shrinks it: the padding of many small charts does not
+        before = side
+        density *= 0.97 * (max_resolution - 2 * padding) / side
+    if max(w, h) > max_resolution:
+        atlas = _xatlas(obj, density, padding, uvs, max_resolution - 2 * padding)
+        pieces = atlas.atlas_count
+        w, h = atlas.width + 2 * padding, pieces * (atlas.height + 2 * padding)
+        warnings.append(f"{obj.name}: {len(np.unique(atlas.get_mesh_vertex_assignment(0)[1]))} charts do not "
+                        f"fit one rectangle of max_resolution {max_resolution}: split over {pieces} rectangles "
+                        f"of {w}x{h // pieces} at {density:.4g} texels/unit")
+    elif density < texels_per_unit:
         warnings.append(f"{obj.name}: lightmap at {texels_per_unit:g} texels/unit would exceed max_resolution "
                         f"{max_resolution}: density clamped to {density:.4g} texels/unit ({w}x{h} texels)")
     vmap, faces, uv = atlas.get_mesh(0)
-    _, charts = atlas.get_mesh_vertex_assignment(0)
+    piece, charts = atlas.get_mesh_vertex_assignment(0)
     uv = uv.astype(np.float64) * [atlas.width, atlas.height] + padding
+    if pieces > 1:  # each atlas below the one before, with its own margin
+        uv[:, 1] += np.where(piece == np.iinfo(np.uint32).max, 0, piece) * (h // pieces)
     chart = charts.astype(np.int64)[faces[:, 0]]
     chart[chart == np.iinfo(np.uint32).max] = -1  # xatlas's "no chart"
     return Layout(vmap.astype(np.int64), faces.astype(np.int64), uv, chart, int(w), int(h), density,
-                  uvs is not None), warnings
+                  uvs is not None, pieces), warnings

@@ -93,25 +93,41 @@ def assemble(rects: list[tuple[str, np.ndarray, np.ndarray]], placements: list[P
 
 @dataclass
 class Atlas:
-    """The written form of a level's lightmaps: each object's placement, the pages with their sizes, the
-    EXR files (name -> bytes, under OUT/lightmaps/) and a 16-bit PNG per page for the glTF."""
+    """The written form of a level's lightmaps: per object the placement of each piece of its rectangle
+    (`charts.Layout.pieces`, most often one), the pages with their sizes, the EXR files (name -> bytes,
+    under OUT/lightmaps/) and a 16-bit PNG per page for the glTF."""
 
-    placements: list[Placement]
+    placements: list[list[Placement]]
     pages: list[tuple[Page, int, int]]
     exr: dict[str, bytes]
     png: list[bytes]
 
 
-def build(rects: list[tuple[str, np.ndarray, np.ndarray]], page_size: int, attributes: dict[str, str]) -> Atlas:
-    """Pack, assemble and encode the pages of rectangles (name, image, flags); `attributes` go into every
-    EXR header, with the page's index and its objects' placements."""
-    placements = pack([(img.shape[1], img.shape[0]) for _, img, _ in rects], page_size)
-    pages = assemble(rects, placements, page_size)
+def piece_names(name: str, pieces: int) -> list[str]:
+    """The names of an object's rectangle pieces on the pages: its own name when it has one piece, else
+    `name#k` for piece k (rows [k h, (k + 1) h) of its rectangle)."""
+    return [name] if pieces == 1 else [f"{name}#{k}" for k in range(pieces)]
+
+
+def build(rects: list[tuple[str, np.ndarray, np.ndarray, int]], page_size: int, attributes: dict[str, str]) -> Atlas:
+    """Pack, assemble and encode the pages of rectangles (name, image, flags, pieces: the rectangle is that
+    many equal pieces stacked, each placed on its own); `attributes` go into every EXR header, with the
+    page's index and its pieces' placements (`piece_names` -> [x, y, w, h])."""
+    split = []  # (object index, piece name, image, flags)
+    for i, (name, img, flags, pieces) in enumerate(rects):
+        step = img.shape[0] // pieces
+        split += [(i, piece, img[k * step:(k + 1) * step], flags[k * step:(k + 1) * step])
+                  for k, piece in enumerate(piece_names(name, pieces))]
+    flat = pack([(img.shape[1], img.shape[0]) for _, _, img, _ in split], page_size)
+    pages = assemble([(name, img, flags) for _, name, img, flags in split], flat, page_size)
     exr, png = {}, []
     for k, (page, _, _) in enumerate(pages):
         where = {name: [p.x, p.y, img.shape[1], img.shape[0]]
-                 for (name, img, _), p in zip(rects, placements) if p.page == k}
+                 for (_, name, img, _), p in zip(split, flat) if p.page == k}
         attrs = {**attributes, "bake_page": str(k), "bake_rectangles": json.dumps(where, sort_keys=True)}
         exr[f"page_{k}.exr"] = images.exr_bytes({"Y": page.image}, attrs)
         png.append(images.png16_bytes(page.image))
+    placements: list[list[Placement]] = [[] for _ in rects]
+    for (i, _, _, _), p in zip(split, flat):
+        placements[i].append(p)
     return Atlas(placements, pages, exr, png)

@@ -278,7 +278,8 @@ def result_bytes(result: Result) -> bytes:
     lay = result.layout
     return npy_bundle({"stats": result.stats, "warnings": result.warnings, "representation": result.representation,
                        "width": lay.width,
-                       "height": lay.height, "density": lay.density, "from_input_uvs": lay.from_input_uvs},
+                       "height": lay.height, "density": lay.density, "from_input_uvs": lay.from_input_uvs,
+                       "pieces": lay.pieces},
                       [lay.vmap, lay.faces, lay.uv, lay.chart, result.image, result.flags, result.texels,
                        result.se, result.samples])
 
@@ -290,7 +291,7 @@ def load_result(task: Task, data: bytes) -> Result:
     if len(faces) != len(task.objects[0].faces) or vmap.max(initial=0) >= len(task.objects[0].vertices):
         raise BakeError(f"{task.name}: cached lightmap does not match the object; delete OUT/cache and re-bake")
     lay = charts.Layout(vmap, faces, uv, chart, meta["width"], meta["height"], meta["density"],
-                        meta["from_input_uvs"])
+                        meta["from_input_uvs"], meta["pieces"])
     return Result(lay, image, flags, texels, se, samples, meta["stats"], representation=meta["representation"],
                   warnings=meta["warnings"], cached=True)
 
@@ -298,8 +299,8 @@ def load_result(task: Task, data: bytes) -> Result:
 def outputs(rows: list[tuple[Task, Result]], context: Context) -> Outputs:
     """The rectangles on shared pages (`pages.build`): `lightmaps/page_<k>.exr` (half, header: stage,
     settings, input hash), the pages' statistics, and level.glb's lightmapped primitives (`glb`)."""
-    atlas = pages.build([(t.name, r.image, r.flags) for t, r in rows], context.settings.page_size,
-                        context.exr_attributes())
+    atlas = pages.build([(t.name, r.image, r.flags, r.layout.pieces) for t, r in rows],
+                        context.settings.page_size, context.exr_attributes())
     placed = {o.node: (r, p) for (t, r), p in zip(rows, atlas.placements) for o in t.objects}
     stats = [{"file": f"{FOLDER}/{name}", "width": w, "height": h, "covered_texels": page.covered,
               "filled_texels": page.filled, "objects": page.objects}
