@@ -166,22 +166,26 @@ class Passes:
 
 
 def run_passes(scene: rays.RayScene, n: int, rays_for: RaysFor, active: np.ndarray, settings: RaySettings,
-               jobs: int = 1, progress: Callable[[int], None] | None = None, outside_only: bool = False,
-               moments: Moments = WEIGHT, keep_replicates: bool = False) -> Passes:
+               jobs: int = 1, progress: Callable[[int], None] | None = None,
+               outside_only: bool | np.ndarray = False, moments: Moments = WEIGHT,
+               keep_replicates: bool = False) -> Passes:
     """RQMC passes over receivers `active` of n: one pass, or adaptive passes while their standard error
     (`moments.error`) is above `target_error` and another pass fits `max_samples`. Blocks of receivers run
     on `jobs` threads; a receiver's rays depend only on its identity, so results do not depend on the
     blocking. Each replicate keeps the mean of `moments.values` over its rays.
 
-    outside_only: rays starting inside geometry (`weights_outside`) are left out, each replicate's mean
-    taken over the rest (a ratio estimator), and a replicate with none left does not count. For receivers
-    whose own points straddle geometry: a lightmap texel half under a wall reads the AO of its other half.
+    outside_only (True, or per receiver of n): rays starting inside geometry (`weights_outside`) are left
+    out, each replicate's mean taken over the rest (a ratio estimator), and a replicate with none left does
+    not count. For receivers whose own points straddle geometry: a lightmap texel half under a wall reads
+    the AO of its other half. Their rays need unbounded intersect queries (the back face of a solid wider
+    than D is farther than D); the others' take bounded occlusion queries, two to three times faster.
     keep_replicates: also keep each replicate slot's means (`Passes.by_replicate`; not with outside_only,
     whose replicates may not count).
     """
     m = settings.net_size
     per_pass = sampling.REPLICATES * m
     c = moments.channels
+    outside = np.broadcast_to(np.asarray(outside_only, bool), (n,))
     acc = Passes(np.zeros((n, c)), np.zeros((n, c)), np.zeros(n, np.int64), np.zeros(n, np.int64),
                  np.zeros(n, np.int64), by_replicate=np.zeros((n, sampling.REPLICATES, c)) if keep_replicates else None)
     while len(active):
@@ -190,8 +194,13 @@ def run_passes(scene: rays.RayScene, n: int, rays_for: RaysFor, active: np.ndarr
 
         def run(chunk: np.ndarray) -> np.ndarray:
             org, dirs = rays_for(chunk, replicate_ids)
-            if outside_only:
+            straddle = np.repeat(outside[chunk], per_pass)
+            if straddle.all():
                 w, ok = weights_outside(scene, org, dirs, settings)
+            elif straddle.any():
+                w, ok = np.zeros(len(org)), np.ones(len(org), bool)
+                w[~straddle] = weights(scene, org[~straddle], dirs[~straddle], settings)
+                w[straddle], ok[straddle] = weights_outside(scene, org[straddle], dirs[straddle], settings)
             else:
                 w, ok = weights(scene, org, dirs, settings), None
             if progress:

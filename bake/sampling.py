@@ -13,7 +13,8 @@ from __future__ import annotations
 import hashlib
 
 import numpy as np
-from scipy.stats import qmc
+
+from .compiled import compiled
 
 #: Replicates per pass. 16 gives the standard error estimate 15 degrees of freedom (about 18% spread).
 REPLICATES = 16
@@ -51,6 +52,8 @@ def receiver_shifts(key: np.uint64, receivers: np.ndarray, replicates: np.ndarra
 
 def sobol_net(m: int, seed: int, dims: int = 2) -> np.ndarray:
     """The first m points (m rounded up to a power of two) of an Owen-scrambled Sobol sequence, (m, dims)."""
+    from scipy.stats import qmc  # scipy.stats costs 0.4 s to import: only a bake that samples pays it
+
     m2 = 1 << max(0, int(np.ceil(np.log2(max(m, 1)))))
     return qmc.Sobol(d=dims, scramble=True, seed=np.random.default_rng(seed)).random(m2)
 
@@ -104,10 +107,9 @@ def hemisphere_directions(normals: np.ndarray, net: np.ndarray, shifts: np.ndarr
     n, reps, m = len(normals), shifts.shape[1], len(net)
     local = _local_directions(net, shifts, sphere=False)
     if normals.ndim == 3:
-        flat = normals.reshape(-1, 3).astype(np.float32)
-        t, b = tangent_frames(flat)
-        loc = local.reshape(-1, 3)
-        return loc[:, 0:1] * t + loc[:, 1:2] * b + loc[:, 2:3] * flat
+        out = np.empty((n * reps * m, 3), np.float32)
+        _about_normals(local.reshape(-1, 3), np.ascontiguousarray(normals.reshape(-1, 3), np.float32), out)
+        return out
     t, b = tangent_frames(normals)
     frame = np.stack([t, b, normals], axis=1).astype(np.float32)
     return np.matmul(local.reshape(n, reps * m, 3), frame).reshape(-1, 3)
@@ -130,3 +132,19 @@ def triangle_grid(k: int) -> np.ndarray:
                 out.append([(i + 2 / 3) / k, (j + 2 / 3) / k])
     uv = np.array(out)
     return np.c_[1.0 - uv.sum(axis=1), uv]
+
+
+@compiled
+def _about_normals(local, normals, out):  # pragma: no cover
+    """out[i] = local[i] in the frame (t, b, n) of normals[i] (`tangent_frames`, per ray)."""
+    for i in range(len(local)):
+        x, y, z = normals[i, 0], normals[i, 1], normals[i, 2]
+        sign = np.float32(1.0) if z >= 0 else np.float32(-1.0)
+        a = np.float32(-1.0) / (sign + z)
+        b = x * y * a
+        t0, t1, t2 = np.float32(1.0) + sign * x * x * a, sign * b, -sign * x
+        b0, b1, b2 = b, sign + y * y * a, -y
+        lx, ly, lz = local[i, 0], local[i, 1], local[i, 2]
+        out[i, 0] = lx * t0 + ly * b0 + lz * x
+        out[i, 1] = lx * t1 + ly * b1 + lz * y
+        out[i, 2] = lx * t2 + ly * b2 + lz * z

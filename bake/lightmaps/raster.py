@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .. import rays
+from ..compiled import compiled
 from ..scene import SceneObject
 from .charts import Layout
 
@@ -202,21 +203,46 @@ def patches(fp: Footprint, obj: SceneObject, lay: Layout, centre: np.ndarray) ->
 def sample(fp: Footprint, pt: Patches, receivers: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Ray origins (k, 3) just off the surface and unit interpolated normals (k, 3), float32 in the patches'
     frame, of samples u (k, 2) in [0, 1)^2 over the footprints of receivers (k,) (indices into fp.texels):
-    u1 picks the sub-triangle by area and, rescaled, with u2 a uniform point in it."""
-    s = np.searchsorted(fp.search, receivers + u[:, 0], side="right")
-    s = np.clip(s, fp.first[receivers], fp.first[receivers + 1] - 1)
-    lo = np.where(s > fp.first[receivers], fp.cdf[s - 1], 0.0)
-    share = fp.cdf[s] - lo
-    r = np.sqrt(np.clip((u[:, 0] - lo) / np.where(share > 0, share, 1.0), 0.0, 1.0)).astype(np.float32)[:, None]
-    u2 = u[:, 1:2].astype(np.float32)
-    a, b = r * (1 - u2), r * u2
-    c = pt.corners[s]
-    origins = c[:, 0] + a * c[:, 1] + b * c[:, 2]
-    normals = pt.normal[s]
-    curved = np.flatnonzero(~pt.flat[s])
-    if len(curved):
-        nc = pt.normals[s[curved]]
-        ac, bc = a[curved], b[curved]
-        n = nc[:, 0] + ac * (nc[:, 1] - nc[:, 0]) + bc * (nc[:, 2] - nc[:, 0])
-        normals[curved] = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), np.float32(1e-30))
+    u1 picks the sub-triangle by area and, rescaled, with u2 a uniform point in it (compiled: `_sample`)."""
+    origins = np.empty((len(receivers), 3), np.float32)
+    normals = np.empty((len(receivers), 3), np.float32)
+    _sample(fp.search, fp.first, fp.cdf, pt.corners, pt.normals, pt.normal, pt.flat,
+            np.ascontiguousarray(receivers, np.int64), np.ascontiguousarray(u, np.float64), origins, normals)
     return origins, normals
+
+
+@compiled
+def _sample(search, first, cdf, corners, normals_at, normal, flat, receivers, u, origins, normals):  # pragma: no cover
+    for i in range(len(receivers)):
+        r = receivers[i]
+        lo_s, hi_s = first[r], first[r + 1] - 1
+        # The first sub-triangle whose cumulative share passes u1 (search = texel + cdf, ascending).
+        key = r + u[i, 0]
+        a_, b_ = lo_s, hi_s
+        while a_ < b_:
+            mid = (a_ + b_) // 2
+            if search[mid] <= key:
+                a_ = mid + 1
+            else:
+                b_ = mid
+        s = a_
+        lo = cdf[s - 1] if s > lo_s else 0.0
+        share = cdf[s] - lo
+        t = (u[i, 0] - lo) / share if share > 0 else 0.0
+        rr = np.float32(np.sqrt(min(max(t, 0.0), 1.0)))
+        u2 = np.float32(u[i, 1])
+        a, b = rr * (np.float32(1.0) - u2), rr * u2
+        for d in range(3):
+            origins[i, d] = corners[s, 0, d] + a * corners[s, 1, d] + b * corners[s, 2, d]
+        if flat[s]:
+            for d in range(3):
+                normals[i, d] = normal[s, d]
+        else:
+            n0 = normals_at[s, 0, 0] + a * (normals_at[s, 1, 0] - normals_at[s, 0, 0]) + \
+                b * (normals_at[s, 2, 0] - normals_at[s, 0, 0])
+            n1 = normals_at[s, 0, 1] + a * (normals_at[s, 1, 1] - normals_at[s, 0, 1]) + \
+                b * (normals_at[s, 2, 1] - normals_at[s, 0, 1])
+            n2 = normals_at[s, 0, 2] + a * (normals_at[s, 1, 2] - normals_at[s, 0, 2]) + \
+                b * (normals_at[s, 2, 2] - normals_at[s, 0, 2])
+            length = max(np.float32(np.sqrt(n0 * n0 + n1 * n1 + n2 * n2)), np.float32(1e-30))
+            normals[i, 0], normals[i, 1], normals[i, 2] = n0 / length, n1 / length, n2 / length

@@ -6,7 +6,8 @@ ray's origin spread over its texel's footprint on the surface, the normal there,
 4D Owen-scrambled Sobol net per replicate (dimensions 0-1 direction, 2-3 position), shifted per texel and
 replicate. A texel value is thus the AO averaged over its footprint. Texels whose probe rays mostly hit
 closed back faces are inside geometry: they cast no AO rays and are filled from their chart (`fill`); in
-the others, rays that start inside are left out. Then
+the others some of whose probe rays started inside (a texel under a wall's base), AO rays that start
+inside are left out; the rest (nearly all) take bounded occlusion queries. Then
 dilation into the padding, and least-squares seam reduction (`seams`). Rectangles go onto shared pages
 at write time (`pages`).
 """
@@ -186,17 +187,19 @@ def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = Non
     clock.lap("raster")
     key = sampling.object_key(s.seed, task.name)
     n = len(fp.texels)
-    invalid = np.zeros(n, bool)
+    back = np.zeros(n)
     probe_rays = 0
     if n and s.distance > 0 and s.inside_threshold is not None:
         probe = _rays_for(fp, pt, sampling.sobol_net(estimator.INSIDE_RAYS, s.seed + 1, 4),
                           key ^ estimator.INSIDE_SALT)
-        invalid = estimator.back_fraction(scene, probe, np.arange(n), jobs, progress) > s.inside_threshold
+        back = estimator.back_fraction(scene, probe, np.arange(n), jobs, progress)
         probe_rays = n * estimator.INSIDE_RAYS
+    invalid = back > s.inside_threshold if s.inside_threshold is not None else np.zeros(n, bool)
     clock.lap("probe")
     if s.distance > 0:
+        # Texels none of whose probe rays started inside: their AO rays are taken as starting outside.
         acc = estimator.run_passes(scene, n, ao_rays(fp, pt, s, key), np.flatnonzero(~invalid), s, jobs, progress,
-                                   s.inside_threshold is not None)
+                                   back > 0)
         raw, se, samples = acc.finish()
         cast = acc.rays
         # A texel with under two replicates outside geometry has no error estimate: it is inside, too.
