@@ -17,7 +17,9 @@ stages:
   # Per-vertex AO (README, "vertex_ao"): AO = 1 - mean w(t), w(t) = (1 - t/D)^p within D.
   vertex_ao:
     receivers: [rigid, structural]  # tags whose objects are baked
-    samples: 256        # rays per receiver per pass: 16 replicates x a power of two (64 fast, 256 medium, 1024 high)
+    samples: 256        # rays per receiver per pass: replicates x a power of two (64 fast, 256 medium, 1024 high)
+    replicates: 8       # independent replicates per pass, whose spread is the standard error (more: steadier
+                        # errors per receiver; fewer: less noise for the same rays)
     distance: 4.0       # cutoff D, world units (metres in the sample level); a number or inf
     falloff: 1.0        # exponent p of (1 - t/D)^p; 0 = binary occlusion within D
     target_error: null  # adaptive: keep adding passes to receivers whose standard error exceeds this

@@ -2,7 +2,7 @@
 probes, and hemisphere AO at points (`estimate`: vertices, field checks, character checks).
 
 AO(x) = 1 - (1/pi) * integral over the hemisphere of w(t(x, w)) (n.w) dw, with w(t) = (1 - t/D)^p for
-t < D, else 0 (p = 0: binary within D) (docs/ARCHITECTURE.md, "The AO quantity"). Each pass casts 16 replicates of an
+t < D, else 0 (p = 0: binary within D) (docs/ARCHITECTURE.md, "The AO quantity"). Each pass casts `replicates` (8) replicates of an
 m-point scrambled Sobol net per receiver (`bake.sampling`); a receiver's estimate is 1 - the mean of its
 replicate means, and its standard error the spread of those means. A stage supplies the rays of a block of
 receivers for given replicates (`RaysFor`): fixed origins for vertices, points spread over a texel's
@@ -49,7 +49,7 @@ WEIGHT = Moments(1, lambda w, dirs: w[:, None], lambda se: se[:, 0])
 class RaySettings:
     """Parameters every ray-baked AO stage has (pipeline.yaml `stages.<stage>`, or per object in extras)."""
 
-    #: Rays per receiver per pass; rounded up to 16 replicates x a power of two (>= 16).
+    #: Rays per receiver per pass; rounded up to `replicates` x a power of two.
     samples: int = 256
     #: Cutoff distance D in world units (> 0, or inf): hits farther than D do not occlude.
     distance: float = math.inf
@@ -61,6 +61,9 @@ class RaySettings:
     max_samples: int = 1024
     #: Seed of the Sobol scramble and of every per-receiver rotation.
     seed: int = 0
+    #: Independent replicates per pass (their spread is the standard error): more give a steadier error
+    #: estimate per receiver, fewer a lower noise for the same rays (larger Sobol nets).
+    replicates: int = sampling.REPLICATES
     #: A receiver whose 16 probe rays (unbounded, whatever D) hit back faces more often than this fraction
     #: is inside geometry; what a stage then does is its own (None: no test).
     inside_threshold: float | None = 0.5
@@ -74,13 +77,15 @@ class RaySettings:
             raise ValueError(f"'falloff' must be a finite number >= 0, got {self.falloff}")
         if self.inside_threshold is not None and not 0 < self.inside_threshold <= 1:
             raise ValueError(f"'inside_threshold' must be in (0, 1] or null, got {self.inside_threshold}")
+        if not 2 <= self.replicates <= 64:
+            raise ValueError(f"'replicates' must be in [2, 64], got {self.replicates}")
         if self.target_error is not None and not self.target_error > 0:
             raise ValueError(f"'target_error' must be > 0 or null, got {self.target_error}")
 
     @property
     def net_size(self) -> int:
-        """Points per replicate: samples / 16, rounded up to a power of two."""
-        return 1 << max(0, math.ceil(math.log2(max(1, math.ceil(self.samples / sampling.REPLICATES)))))
+        """Points per replicate: samples / replicates, rounded up to a power of two."""
+        return 1 << max(0, math.ceil(math.log2(max(1, math.ceil(self.samples / self.replicates)))))
 
 
 def _falloff(t: np.ndarray, settings: RaySettings) -> np.ndarray:
@@ -144,7 +149,7 @@ class Passes:
     used: np.ndarray
     rays: int = 0
     #: With `run_passes(keep_replicates=True)`: per receiver and replicate slot r, the sum over its passes
-    #: of replicate r's means (n, REPLICATES, channels); divided by the passes, 16 independent estimates
+    #: of replicate r's means (n, replicates, channels); divided by the passes, independent estimates
     #: of the receiver's mean (for errors of quantities linear in the receivers' means).
     by_replicate: np.ndarray | None = None
 
@@ -183,14 +188,15 @@ def run_passes(scene: rays.RayScene, n: int, rays_for: RaysFor, active: np.ndarr
     whose replicates may not count).
     """
     m = settings.net_size
-    per_pass = sampling.REPLICATES * m
+    reps = settings.replicates
+    per_pass = reps * m
     c = moments.channels
     outside = np.broadcast_to(np.asarray(outside_only, bool), (n,))
     acc = Passes(np.zeros((n, c)), np.zeros((n, c)), np.zeros(n, np.int64), np.zeros(n, np.int64),
-                 np.zeros(n, np.int64), by_replicate=np.zeros((n, sampling.REPLICATES, c)) if keep_replicates else None)
+                 np.zeros(n, np.int64), by_replicate=np.zeros((n, reps, c)) if keep_replicates else None)
     while len(active):
-        first = acc.passes[active[0]] * sampling.REPLICATES
-        replicate_ids = np.arange(first, first + sampling.REPLICATES)
+        first = acc.passes[active[0]] * reps
+        replicate_ids = np.arange(first, first + reps)
 
         def run(chunk: np.ndarray) -> np.ndarray:
             org, dirs = rays_for(chunk, replicate_ids)
@@ -205,9 +211,9 @@ def run_passes(scene: rays.RayScene, n: int, rays_for: RaysFor, active: np.ndarr
                 w, ok = weights(scene, org, dirs, settings), None
             if progress:
                 progress(len(w))
-            vals = moments.values(w, dirs).reshape(len(chunk), sampling.REPLICATES, m, c)
+            vals = moments.values(w, dirs).reshape(len(chunk), reps, m, c)
             if ok is None:
-                return np.concatenate([vals.mean(axis=2), np.full((len(chunk), sampling.REPLICATES, 1), m)], axis=2)
+                return np.concatenate([vals.mean(axis=2), np.full((len(chunk), reps, 1), m)], axis=2)
             ok = ok.reshape(vals.shape[:3])
             count = ok.sum(axis=2)
             sums = np.where(ok[..., None], vals, 0).sum(axis=2)
@@ -244,7 +250,7 @@ class Estimate:
     rays: int
     inside: np.ndarray
     moved: np.ndarray
-    #: With `estimate(replicates=True)`: AO per receiver from each of the 16 replicate slots (n, 16), their
+    #: With `estimate(replicates=True)`: AO per receiver from each replicate slot (n, replicates), their
     #: mean is `ao` before clamping (0 for a receiver inside geometry, which casts no rays; 1 when D = 0).
     replicates: np.ndarray | None = None
 
@@ -279,7 +285,7 @@ def estimate(scene: rays.RayScene, points: np.ndarray, normals: np.ndarray, key:
     inside, moved = np.zeros(n, bool), np.zeros(n, bool)
     if n == 0 or settings.distance == 0:
         return Estimate(np.ones(n), np.zeros(n), np.zeros(n, np.int64), 0, inside, moved,
-                        np.ones((n, sampling.REPLICATES)) if replicates else None)
+                        np.ones((n, settings.replicates)) if replicates else None)
     origins = rays.offset_origins(scene.to_local(points), normals)
     normals = np.array(normals, np.float64)
     probe_net = sampling.sobol_net(INSIDE_RAYS, settings.seed + 1)

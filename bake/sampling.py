@@ -16,8 +16,11 @@ import numpy as np
 
 from .compiled import compiled
 
-#: Replicates per pass. 16 gives the standard error estimate 15 degrees of freedom (about 18% spread).
-REPLICATES = 16
+#: Replicates per pass by default (`estimator.RaySettings.replicates`): 8 gives the standard error estimate
+#: 7 degrees of freedom (about 27% spread) and nets of samples / 8 points, whose QMC gain 16 replicates of
+#: samples / 16 points give up (1.5x the rays for the same noise at 64 samples, 1.2x at 256: measured on
+#: the market's lightmaps, `benchmarks/replicates_noise.py`).
+REPLICATES = 8
 
 _M1 = np.uint64(0xBF58476D1CE4E5B9)
 _M2 = np.uint64(0x94D049BB133111EB)

@@ -197,7 +197,7 @@ def _judged(task: Task, result: Result) -> Result:
 def _least_squares(task: Task, scene: rays.RayScene, points: np.ndarray, corners: np.ndarray, normals: np.ndarray,
                    jobs: int, progress) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, dict]:
     """(AO, SE, rays behind each value, rays cast, counts) per receiver by least squares (`bake.vertex_fit`).
-    The fit is linear in the points' values, so the fit of their mean is the mean of 16 independent fits,
+    The fit is linear in the points' values, so the fit of their mean is the mean of independent fits,
     one per replicate slot, and the SE is those fits' spread: fitted as their deviations from the mean
     (an exactly constant signal then has SE exactly 0). The slots share the points' positions, so the SE
     is the rays' noise, not where the points fell (that is in the representation error). A vertex's
@@ -262,8 +262,8 @@ def estimate_rays(task: Task) -> int:
     """Rays the first pass of `task` will cast (for progress bars; adaptive passes add to it)."""
     s = task.settings
     probe = estimator.INSIDE_RAYS if s.inside_threshold is not None else 0
-    per_point = sampling.REPLICATES * s.point_settings.net_size + probe
-    fitted = len(task.receivers[0]) * (sampling.REPLICATES * s.net_size + probe) if s.method == "point" else \
+    per_point = s.replicates * s.point_settings.net_size + probe
+    fitted = len(task.receivers[0]) * (s.replicates * s.net_size + probe) if s.method == "point" else \
         _fit_count(task) * per_point
     return fitted + _check_count(task) * per_point
 

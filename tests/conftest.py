@@ -109,13 +109,14 @@ def assert_within_error(ao, se, samples, lo, hi, what: str):
     """Receivers' AO against the exact value, known to lie in [lo, hi] (lo = hi unless the scene has a
     representation error, such as tessellation, whose interval the test derives).
 
-    The reported SE comes from 16 replicate means, so (value - exact) / SE follows Student's t with 15
-    degrees of freedom, whose tails are heavier than the normal's. With n receivers and FAMILY_ALPHA:
-    1. every receiver with SE > 0 lies within q SE, q = t15 quantile at 1 - alpha / (2 n) (Bonferroni);
+    The reported SE comes from R replicate means (`sampling.REPLICATES`, the default), so (value - exact) / SE
+    follows Student's t with R - 1 degrees of freedom, whose tails are heavier than the normal's. With n
+    receivers and FAMILY_ALPHA:
+    1. every receiver with SE > 0 lies within q SE, q = t quantile at 1 - alpha / (2 n) (Bonferroni);
        one with SE 0 (all replicates equal, typically no hit) within ln(n / alpha) / N: an occluded
        fraction p escapes all N rays with probability about exp(-N p);
-    2. "4 SE": no more receivers lie beyond 4 SE than the binomial (1 - alpha) quantile of the t15 tail
-       2 P(t15 > 4) = 1.2e-3 allows;
+    2. "4 SE": no more receivers lie beyond 4 SE than the binomial (1 - alpha) quantile of the t tail
+       2 P(t > 4) allows;
     3. no bias: the pooled error sum(value - target) / sqrt(sum SE^2) lies within the normal quantile.
     """
     n = len(ao)

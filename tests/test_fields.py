@@ -440,7 +440,7 @@ def test_reach_huge_is_clamped_to_max_resolution_and_stays_right_far_away(tmp_pa
 def test_flat_plate_field_matches_the_two_band_value_under_it(tmp_path, thickness):
     """A 1 x 1 plate at y = 0.5, zero thickness (an open quad) or one voxel thick (a closed box): floor
     receivers at y = 0.2 on the node lattice read the 2-band value there within Monte Carlo, and the hemisphere
-    truth within the 2-band bound 1 - Vbar; under the plate it is dark."""
+    truth within the 2-band bound 1 - Vbar; under the plate it is dark (half the truth's contrast at least)."""
     if thickness:
         v, f = box((-0.5, 0.5 - thickness / 2, -0.5), (0.5, 0.5 + thickness / 2, 0.5))
     else:
@@ -465,7 +465,9 @@ def test_flat_plate_field_matches_the_two_band_value_under_it(tmp_path, thicknes
     q = __import__("scipy").stats.t.ppf(1 - FAMILY_ALPHA / (2 * len(pts)), sampling.REPLICATES - 1)
     assert np.all(np.abs(two - truth) <= 1.0 - vbar + q * np.hypot(two_se, truth_se))
     assert np.all(np.abs(got - truth) <= 1.0 - vbar + q * (got_se + two_se + truth_se) + HALF)
-    assert got[np.argmin(np.linalg.norm(pts[:, [0, 2]], axis=1))] < 0.5
+    # Dark under the plate: the field keeps at least half the truth's contrast between the middle and a corner.
+    mid, corner = np.argmin(np.linalg.norm(pts[:, [0, 2]], axis=1)), np.argmax(np.linalg.norm(pts[:, [0, 2]], axis=1))
+    assert got[corner] - got[mid] > 0.5 * (truth[corner] - truth[mid])
 
 
 def test_huge_object_is_clamped_to_max_resolution_with_a_warning(tmp_path):

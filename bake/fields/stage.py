@@ -250,7 +250,7 @@ def estimate_rays(task: Task) -> int:
     s = task.settings
     nx, ny, nz = object_grid(task.objects[0], s)[0].dims
     probe = estimator.INSIDE_RAYS if s.inside_threshold is not None else 0
-    return (nx - 2) * (ny - 2) * (nz - 2) * (sampling.REPLICATES * s.net_size + probe)
+    return (nx - 2) * (ny - 2) * (nz - 2) * (s.replicates * s.net_size + probe)
 
 
 def bake_tasks(tasks: list[Task], jobs: int = 1, progress: Callable[[int], None] | None = None) -> list[Result]:

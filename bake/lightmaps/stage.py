@@ -268,7 +268,7 @@ def estimate_rays(task: Task) -> int:
     s = task.settings
     texels = charts.surface_area(task.objects[0]) * s.texels_per_unit ** 2
     probe = estimator.INSIDE_RAYS if s.inside_threshold is not None else 0
-    return int(min(texels, s.max_resolution ** 2) * (sampling.REPLICATES * s.net_size + probe))
+    return int(min(texels, s.max_resolution ** 2) * (s.replicates * s.net_size + probe))
 
 
 def bake_tasks(tasks: list[Task], jobs: int = 1, progress: Callable[[int], None] | None = None) -> list[Result]:
