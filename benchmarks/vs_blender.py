@@ -40,6 +40,8 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
+import resource
 import shutil
 import subprocess
 import sys
@@ -65,6 +67,10 @@ OUTLIER = 0.25
 OFF = {"vertex_ao": "vertex_ao.receivers=[]", "lightmap_ao": "lightmap_ao.receivers=[]",
        "ao_fields": "ao_fields.receivers=[]", "character_ao": "character_ao.receivers=[]",
        "occluders": "occluders.sources=[]"}
+#: Share of the CPUs other processes may use while a bake is timed; above it the bake waits or reruns.
+CONTENDED = 0.1
+#: Longest wait for idle CPUs before a timed run, seconds.
+MAX_WAIT = 300.0
 #: Position (metres) and normal tolerance when matching Blender's vertices to our receivers.
 MATCH_TOLERANCE = 1e-3
 NORMAL_WEIGHT = 0.01
@@ -73,7 +79,7 @@ NORMAL_WEIGHT = 0.01
 @dataclass
 class Run:
     """One bake: which side, its sample count and seed, its times, the values it produced (a page per
-    index for lightmaps, one array of vertex values), and ours: per-phase seconds."""
+    index for lightmaps, one array of vertex values), ours: per-phase seconds."""
 
     side: str
     samples: int
@@ -82,6 +88,8 @@ class Run:
     wall: float
     values: dict[int, np.ndarray]
     phases: dict[str, float] = field(default_factory=dict)
+    #: The other processes' share of the CPUs during the run (the machine may be shared).
+    others: float = 0.0
 
 
 # --- the levels ------------------------------------------------------------------------------------
@@ -133,22 +141,68 @@ def stage_overrides(kind: str, method: str | None, samples: int, seed: int, dist
     return sets
 
 
+# --- the machine ----------------------------------------------------------------------------------
+
+
+def busy_seconds() -> float:
+    """CPU seconds all processes have spent busy since boot (/proc/stat)."""
+    user, nice, system, _idle, _iowait, irq, softirq, steal = map(int, Path("/proc/stat").read_text().split()[1:9])
+    return (user + nice + system + irq + softirq + steal) / os.sysconf("SC_CLK_TCK")
+
+
+def children_seconds() -> float:
+    """CPU seconds this process's finished children have used."""
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+def wait_idle(limit: float = MAX_WAIT) -> None:
+    """Wait (at most `limit` s) until the others use under CONTENDED of the CPUs over a second: the
+    machine may be shared, and a bake's time is only worth comparing on idle cores."""
+    t_end = time.monotonic() + limit
+    while True:
+        b0 = busy_seconds()
+        time.sleep(1.0)
+        share = (busy_seconds() - b0) / os.cpu_count()
+        if share < CONTENDED or time.monotonic() > t_end:
+            if share >= CONTENDED:
+                print(f"  (machine still {100 * share:.0f}% busy after {limit:.0f} s: measuring anyway)", flush=True)
+            return
+        time.sleep(4.0)
+
+
+def measured(cmd: list[str], cwd: Path | None, prepare) -> tuple[subprocess.CompletedProcess, float, float]:
+    """Run `cmd` on idle cores: (its result, wall seconds, the others' share of the CPUs meanwhile: the
+    machine's busy time less the child's). A run the others disturbed by more than CONTENDED is run
+    again once, after waiting for idle; `prepare` runs before each try."""
+    for attempt in range(2):
+        wait_idle()
+        prepare()
+        b0, c0, t0 = busy_seconds(), children_seconds(), time.perf_counter()
+        done = subprocess.run(cmd, capture_output=True, text=True, cwd=cwd)
+        wall = time.perf_counter() - t0
+        others = max(0.0, (busy_seconds() - b0) - (children_seconds() - c0)) / (wall * os.cpu_count())
+        if others < CONTENDED or done.returncode:
+            break
+        print(f"  (others used {100 * others:.0f}% of the CPUs during the run: {'again' if attempt == 0 else 'kept'})",
+              flush=True)
+    return done, wall, others
+
+
 # --- our side --------------------------------------------------------------------------------------
 
 
-def bake_ours(level: Path, out: Path, cfg_path: Path, sets: list[str], jobs: int) -> tuple[dict, float]:
-    """`bake level` in a fresh folder (a cached object would report 0 s); (report, process wall seconds)."""
-    shutil.rmtree(out, ignore_errors=True)
+def bake_ours(level: Path, out: Path, cfg_path: Path, sets: list[str], jobs: int) -> tuple[dict, float, float]:
+    """`bake level` in a fresh folder (a cached object would report 0 s); (report, process wall seconds,
+    the other processes' share of the CPUs meanwhile)."""
     cmd = [sys.executable, "-m", "cli.main", "level", str(level), "-c", str(cfg_path), "-o", str(out),
            "--jobs", str(jobs), "--json"] + [a for s in sets for a in ("--set", s)]
-    t0 = time.perf_counter()
     # Run from the work folder: `-m` puts the current folder first on sys.path, and this process's `bake`
     # (PYTHONPATH or the installed one) must be the one that bakes, not a checkout's in the cwd.
-    done = subprocess.run(cmd, capture_output=True, text=True, cwd=out.parent)
-    wall = time.perf_counter() - t0
+    done, wall, others = measured(cmd, out.parent, lambda: shutil.rmtree(out, ignore_errors=True))
     if done.returncode:
         raise SystemExit(f"bake failed ({done.returncode}): {done.stderr.strip()}")
-    return json.loads(done.stdout), wall
+    return json.loads(done.stdout), wall, others
 
 
 def read_pages(out: Path) -> dict[int, tuple[np.ndarray, dict]]:
@@ -214,7 +268,7 @@ def our_runs(kind: str, method: str | None, level: Path, work: Path, args) -> tu
             tag = f"{kind}_{method}" if method else kind
             out = work / f"ours_{tag}_s{samples}_seed{seed}"
             sets = stage_overrides(kind, method, samples, seed, args.distance)
-            report, wall = bake_ours(level, out, args.config, sets, args.jobs)
+            report, wall, others = bake_ours(level, out, args.config, sets, args.jobs)
             stage = report["stages"]["lightmap_ao" if kind == "lightmap" else "vertex_ao"]
             phases: dict[str, float] = {}
             for obj in stage["objects"]:
@@ -231,7 +285,7 @@ def our_runs(kind: str, method: str | None, level: Path, work: Path, args) -> tu
                 if first_out is None:
                     domain = {0: keys}
             first_out = first_out or out
-            runs.append(Run("ours", samples, seed, stage["totals"]["seconds"], wall, values, phases))
+            runs.append(Run("ours", samples, seed, stage["totals"]["seconds"], wall, values, phases, others))
             print(f"  ours {tag} samples={samples} seed={seed}: stage {runs[-1].seconds:.2f} s, "
                   f"process {wall:.2f} s", flush=True)
     return runs, first_out / "level.glb", domain
@@ -244,14 +298,11 @@ def blender_runs(kind: str, level_glb: Path, work: Path, args, pages: dict[int, 
         list[Run], dict]:
     """Cycles bakes of our level.glb at every (samples, seed), in one Blender process; (runs, summary)."""
     out = work / f"blender_{kind}"
-    shutil.rmtree(out, ignore_errors=True)
     cmd = [str(args.blender_python), str(CYCLES_SCRIPT), kind, str(level_glb), str(out),
            "--samples", *map(str, args.blender_samples), "--seeds", *map(str, args.seeds),
            "--distance", str(args.distance), "--threads", str(args.jobs),
            "--pages", json.dumps({str(k): list(v) for k, v in pages.items()})]
-    t0 = time.perf_counter()
-    done = subprocess.run(cmd, capture_output=True, text=True)
-    wall = time.perf_counter() - t0
+    done, wall, others = measured(cmd, None, lambda: shutil.rmtree(out, ignore_errors=True))
     if done.returncode:
         raise SystemExit(f"Blender failed ({done.returncode}): {done.stderr.strip()[-2000:]}")
     summary = json.loads((out / "blender.json").read_text())
@@ -264,7 +315,7 @@ def blender_runs(kind: str, level_glb: Path, work: Path, args, pages: dict[int, 
             values = {0: np.load(out / f"vertex_{name}.npy")}
         # The process wall is shared by all bakes of the process: its share in proportion to bake time.
         share = r["seconds"] / sum(x["seconds"] for x in summary["runs"])
-        runs.append(Run("blender", r["samples"], r["seed"], r["seconds"], wall * share, values))
+        runs.append(Run("blender", r["samples"], r["seed"], r["seconds"], wall * share, values, others=others))
         print(f"  blender {kind} samples={r['samples']} seed={r['seed']}: bake {r['seconds']:.2f} s", flush=True)
     summary["process_wall"] = wall
     return runs, summary
@@ -296,10 +347,13 @@ def by_samples(runs: list[Run], values: dict[int, np.ndarray]) -> dict[int, list
     return dict(sorted(groups.items()))
 
 
-def noise(pair: list[tuple[Run, np.ndarray]], keep: np.ndarray) -> float:
-    """RMS of (seed a - seed b) / sqrt(2) over the kept values: one estimate's standard deviation."""
+def noise(pair: list[tuple[Run, np.ndarray]], keep: np.ndarray) -> tuple[float, float]:
+    """One estimate's standard deviation from two seeds over the kept values: RMS of (a - b) / sqrt(2), and
+    its robust form 1.4826 median |a - b| / sqrt(2) (the same for Gaussian noise; lower where a few values
+    carry most of the RMS)."""
     (_, a), (_, b) = pair[:2]
-    return float(np.sqrt(np.mean((a[keep] - b[keep]) ** 2) / 2))
+    d = (a[keep] - b[keep]) / math.sqrt(2)
+    return float(np.sqrt(np.mean(d ** 2))), float(1.4826 * np.median(np.abs(d)))
 
 
 @dataclass
@@ -308,8 +362,10 @@ class Side:
 
     samples: np.ndarray
     noise: np.ndarray
+    robust: np.ndarray
     seconds: np.ndarray
     wall: np.ndarray
+    others: np.ndarray
 
     def samples_at(self, target: float) -> float:
         """Samples for noise `target` by the power law through the measured noise (log-log fit)."""
@@ -331,10 +387,12 @@ class Side:
 
 
 def side(groups: dict[int, list[tuple[Run, np.ndarray]]], keep: np.ndarray) -> Side:
-    """A side's noise and seed-averaged times per sample count."""
-    return Side(np.array(list(groups), float), np.array([noise(g, keep) for g in groups.values()]),
+    """A side's noise, seed-averaged times and the others' largest CPU share per sample count."""
+    noises = np.array([noise(g, keep) for g in groups.values()])
+    return Side(np.array(list(groups), float), noises[:, 0], noises[:, 1],
                 np.array([np.mean([r.seconds for r, _ in g]) for g in groups.values()]),
-                np.array([np.mean([r.wall for r, _ in g]) for g in groups.values()]))
+                np.array([np.mean([r.wall for r, _ in g]) for g in groups.values()]),
+                np.array([max(r.others for r, _ in g) for g in groups.values()]))
 
 
 def agreement(ours: np.ndarray, blender: np.ndarray, noise_ours: float, noise_blender: float) -> dict:
@@ -361,11 +419,13 @@ def compare(label: str, ours_runs: list[Run], blender_runs: list[Run], ours_vals
     t_o, t_b = so.time_at(n_o), sb.time_at(n_b)
     w_o, w_b = so.time_at(n_o, wall=True), sb.time_at(n_b, wall=True)
     return {"label": label, "target_noise": target,
-            "ours": {"samples": so.samples.tolist(), "noise": so.noise.tolist(), "seconds": so.seconds.tolist(),
-                     "wall": so.wall.tolist(), "slope": so.slope(), "samples_at_target": n_o,
+            "ours": {"samples": so.samples.tolist(), "noise": so.noise.tolist(), "robust_noise": so.robust.tolist(),
+                     "seconds": so.seconds.tolist(), "wall": so.wall.tolist(), "others": so.others.tolist(),
+                     "slope": so.slope(), "samples_at_target": n_o,
                      "seconds_at_target": t_o, "wall_at_target": w_o, "extrapolated": so.extrapolated(target)},
-            "blender": {"samples": sb.samples.tolist(), "noise": sb.noise.tolist(), "seconds": sb.seconds.tolist(),
-                        "wall": sb.wall.tolist(), "slope": sb.slope(), "samples_at_target": n_b,
+            "blender": {"samples": sb.samples.tolist(), "noise": sb.noise.tolist(),
+                        "robust_noise": sb.robust.tolist(), "seconds": sb.seconds.tolist(), "wall": sb.wall.tolist(),
+                        "others": sb.others.tolist(), "slope": sb.slope(), "samples_at_target": n_b,
                         "seconds_at_target": t_b, "wall_at_target": w_b, "extrapolated": sb.extrapolated(target)},
             "ratio": t_b / t_o, "ratio_wall": w_b / w_o,
             "agreement": agreement(best_o, best_b, float(so.noise[-1]), float(sb.noise[-1]))}
@@ -397,11 +457,12 @@ def compare_vertices(ours: list[Run], blender: list[Run], keys: np.ndarray, labe
 def print_result(r: dict) -> None:
     """One comparison: both sides' noise and time per sample count, the equal-noise line, agreement."""
     print(f"\n{r['label']}: {r['compared']}, target noise {r['target_noise']:.4f}")
-    print(f"  {'side':8} {'samples':>8} {'noise':>8} {'bake s':>8} {'process s':>10}")
+    print(f"  {'side':8} {'samples':>8} {'noise':>8} {'robust':>8} {'bake s':>8} {'process s':>10} {'others':>7}")
     for name in ("ours", "blender"):
         s = r[name]
-        for n, e, t, w in zip(s["samples"], s["noise"], s["seconds"], s["wall"]):
-            print(f"  {name:8} {n:8.0f} {e:8.4f} {t:8.2f} {w:10.2f}")
+        for n, e, q, t, w, o in zip(s["samples"], s["noise"], s["robust_noise"], s["seconds"], s["wall"],
+                                    s["others"]):
+            print(f"  {name:8} {n:8.0f} {e:8.4f} {q:8.4f} {t:8.2f} {w:10.2f} {100 * o:6.0f}%")
     print(f"  {'side':8} {'N@target':>8} {'slope':>8} {'bake s':>8} {'process s':>10}")
     for name in ("ours", "blender"):
         s = r[name]

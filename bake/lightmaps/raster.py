@@ -21,7 +21,7 @@ from .charts import Layout
 #: A UV triangle or clipped fragment with less area than this (texels squared) covers nothing.
 MIN_AREA = 1e-9
 #: (triangle, texel) candidate pairs clipped per block (memory: about 1 kB each).
-_BLOCK = 1 << 18
+_BLOCK = 1 << 16
 
 
 @dataclass
@@ -178,12 +178,25 @@ class Patches:
 
 
 def patches(fp: Footprint, obj: SceneObject, lay: Layout, centre: np.ndarray) -> Patches:
-    """`fp`'s sub-triangles on `obj`'s surface, relative to `centre` (world, float64) as float32."""
-    src = lay.vmap[lay.faces[fp.face]]
-    tri = lay.uv[lay.faces[fp.face]]
+    """`fp`'s sub-triangles on `obj`'s surface, relative to `centre` (world, float64) as float32; in blocks
+    of _PATCH_BLOCK sub-triangles (the float64 temporaries of all at once would be gigabytes)."""
+    parts = [_patches(fp.face[i:i + _PATCH_BLOCK], fp.corners[i:i + _PATCH_BLOCK], obj, lay, centre)
+             for i in range(0, len(fp.face), _PATCH_BLOCK)] or [_patches(fp.face, fp.corners, obj, lay, centre)]
+    return Patches(*(np.concatenate(arrays) for arrays in zip(*parts)))
+
+
+#: Sub-triangles per block of `patches`.
+_PATCH_BLOCK = 1 << 16
+
+
+def _patches(face: np.ndarray, sub: np.ndarray, obj: SceneObject, lay: Layout, centre: np.ndarray
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The `Patches` fields of sub-triangles `sub` (S, 3, 2) UV of faces `face` (S,)."""
+    src = lay.vmap[lay.faces[face]]
+    tri = lay.uv[lay.faces[face]]
     e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
     det = (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])[:, None]  # nonzero: rasterize left out faces without area
-    d = fp.corners - tri[:, None, 0]
+    d = sub - tri[:, None, 0]
     # Barycentrics (b1, b2) of each sub-triangle corner in its face, by Cramer's rule.
     b12 = np.stack([(d[..., 0] * e2[:, None, 1] - d[..., 1] * e2[:, None, 0]) / det,
                     (e1[:, None, 0] * d[..., 1] - e1[:, None, 1] * d[..., 0]) / det], axis=2)
@@ -197,7 +210,7 @@ def patches(fp: Footprint, obj: SceneObject, lay: Layout, centre: np.ndarray) ->
     normals = np.einsum("sci,sij->scj", bary, obj.normals[src])
     normals /= np.maximum(np.linalg.norm(normals, axis=2, keepdims=True), 1e-300)
     flat = (normals == normals[:, :1]).all(axis=(1, 2))
-    return Patches(corners.astype(np.float32), normals.astype(np.float32), flat, normals[:, 0].astype(np.float32))
+    return corners.astype(np.float32), normals.astype(np.float32), flat, normals[:, 0].astype(np.float32)
 
 
 def sample(fp: Footprint, pt: Patches, receivers: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
