@@ -22,7 +22,9 @@ stages:
                         # errors per receiver; fewer: less noise for the same rays)
     distance: 4.0       # cutoff D, world units (metres in the sample level); a number or inf
     falloff: 1.0        # exponent p of (1 - t/D)^p; 0 = binary occlusion within D
-    target_error: null  # adaptive: keep adding passes to receivers whose standard error exceeds this
+    target_error: null  # adaptive, per receiver: keep adding passes to receivers whose standard error exceeds this
+    target_rms_error: null  # adaptive, per object: passes for the noisiest receivers until the RMS of the
+                            # standard errors over the object is at most this (cheaper for the same RMS)
     max_samples: 1024   # adaptive: cap on rays per receiver
     seed: 0             # Sobol scramble and per-receiver rotations; same seed, same bytes
     inside_threshold: 0.5  # back-face fraction of 16 probe rays above which a point is inside geometry:
@@ -51,6 +53,7 @@ stages:
     distance: 4.0
     falloff: 1.0
     target_error: null
+    target_rms_error: null
     max_samples: 1024
     seed: 0
     inside_threshold: 0.5  # texels whose probe rays hit closed back faces more often are inside geometry and
@@ -68,6 +71,7 @@ stages:
     distance: 1.0         # the field's reach D: how far the prop darkens its surroundings (finite)
     falloff: 1.0
     target_error: null
+    target_rms_error: null
     max_samples: 1024
     seed: 0
     inside_threshold: 0.1  # nodes whose probe rays hit closed back faces more often are inside the object

@@ -55,8 +55,12 @@ class RaySettings:
     distance: float = math.inf
     #: Falloff exponent p >= 0 of w(t) = (1 - t/D)^p; 0 is binary occlusion within D.
     falloff: float = 0.0
-    #: Adaptive mode: add passes to receivers whose standard error is above this (None: one pass).
+    #: Adaptive, per receiver: add passes to every receiver whose standard error is above this (None: off).
     target_error: float | None = None
+    #: Adaptive, per object: add passes to all the object's receivers until the RMS of their standard
+    #: errors is at most this (None: off). No receiver's samples then depend on its own values, so it has
+    #: none of the bias of `target_error`, whose receivers that look less noisy than they are stop early.
+    target_rms_error: float | None = None
     #: Adaptive mode's cap on rays per receiver.
     max_samples: int = 1024
     #: Seed of the Sobol scramble and of every per-receiver rotation.
@@ -79,8 +83,9 @@ class RaySettings:
             raise ValueError(f"'inside_threshold' must be in (0, 1] or null, got {self.inside_threshold}")
         if not 2 <= self.replicates <= 64:
             raise ValueError(f"'replicates' must be in [2, 64], got {self.replicates}")
-        if self.target_error is not None and not self.target_error > 0:
-            raise ValueError(f"'target_error' must be > 0 or null, got {self.target_error}")
+        for name in ("target_error", "target_rms_error"):
+            if getattr(self, name) is not None and not getattr(self, name) > 0:
+                raise ValueError(f"'{name}' must be > 0 or null, got {getattr(self, name)}")
 
     @property
     def net_size(self) -> int:
@@ -174,8 +179,8 @@ def run_passes(scene: rays.RayScene, n: int, rays_for: RaysFor, active: np.ndarr
                jobs: int = 1, progress: Callable[[int], None] | None = None,
                outside_only: bool | np.ndarray = False, moments: Moments = WEIGHT,
                keep_replicates: bool = False) -> Passes:
-    """RQMC passes over receivers `active` of n: one pass, or adaptive passes while their standard error
-    (`moments.error`) is above `target_error` and another pass fits `max_samples`. Blocks of receivers run
+    """RQMC passes over receivers `active` of n: one pass, or adaptive passes (`target_error`,
+    `target_rms_error`, on `moments.error`) while another pass fits `max_samples`. Blocks of receivers run
     on `jobs` threads; a receiver's rays depend only on its identity, so results do not depend on the
     blocking. Each replicate keeps the mean of `moments.values` over its rays.
 
@@ -192,6 +197,7 @@ def run_passes(scene: rays.RayScene, n: int, rays_for: RaysFor, active: np.ndarr
     per_pass = reps * m
     c = moments.channels
     outside = np.broadcast_to(np.asarray(outside_only, bool), (n,))
+    receivers = active
     acc = Passes(np.zeros((n, c)), np.zeros((n, c)), np.zeros(n, np.int64), np.zeros(n, np.int64),
                  np.zeros(n, np.int64), by_replicate=np.zeros((n, reps, c)) if keep_replicates else None)
     while len(active):
@@ -230,13 +236,28 @@ def run_passes(scene: rays.RayScene, n: int, rays_for: RaysFor, active: np.ndarr
             acc.by_replicate[active] += means
         acc.passes[active] += 1
         acc.rays += len(active) * per_pass
-        if settings.target_error is None:
-            break
-        r = acc.reps[active, None]
-        se = moments.error(np.where(r >= 2, standard_error(acc.s1[active], acc.s2[active], np.maximum(r, 2)),
-                                    np.inf))
-        active = active[(se > settings.target_error) & ((acc.passes[active] + 1) * per_pass <= settings.max_samples)]
+        active = _needing_more(acc, receivers, settings, moments, per_pass)
     return acc
+
+
+def _needing_more(acc: Passes, receivers: np.ndarray, settings: RaySettings, moments: Moments,
+                  per_pass: int) -> np.ndarray:
+    """Of `receivers` (those the passes started with), the ones another pass is for: above `target_error`,
+    or all of them while the RMS of their standard errors is above `target_rms_error`; and under the
+    `max_samples` cap. None without a target."""
+    if settings.target_error is None and settings.target_rms_error is None:
+        return receivers[:0]
+    r = acc.reps[receivers, None]
+    se = moments.error(np.where(r >= 2, standard_error(acc.s1[receivers], acc.s2[receivers], np.maximum(r, 2)),
+                                np.inf))
+    more = np.zeros(len(receivers), bool)
+    if settings.target_error is not None:
+        more |= se > settings.target_error
+    if settings.target_rms_error is not None:
+        counted = se[np.isfinite(se)]  # a receiver with no replicate outside geometry has no error to count
+        if len(counted) and np.sqrt(np.mean(np.square(counted))) > settings.target_rms_error:
+            more[:] = True
+    return receivers[more & ((acc.passes[receivers] + 1) * per_pass <= settings.max_samples)]
 
 
 @dataclass

@@ -531,6 +531,26 @@ def test_fallback_from_existing_uvs_keeps_the_input_uv1(tmp_path):
     assert validate(tmp_path / "out" / "level.glb")["issues"]["numErrors"] == 0
 
 
+def test_an_rms_target_gives_every_texel_the_same_passes_and_is_met(tmp_path):
+    """target_rms_error: passes go to all the floor's texels until the RMS of their SEs is at most the target
+    (no texel's samples depend on its own values), and the values stay exact against the table-top AO."""
+    v, f, n = grid(8, -3.0, 3.0, -3.0, 3.0)
+    top_v, top_f = quad((-1, -0.5, 1), (1, -0.5, 1), (1, 0.5, 1), (-1, 0.5, 1))
+    plan, rep = bake_lightmaps(tmp_path, [
+        {"name": "floor", "vertices": v, "faces": f, "normals": n, "tags": ["structural"]},
+        {"name": "top", "vertices": top_v, "faces": top_f, "tags": ["structural"]}],
+        samples=32, target_rms_error=0.006, max_samples=1024, texels_per_unit=4)
+    floor = read_lightmapped(tmp_path / "out", plan, "floor")
+    valid = ~(floor.flags.ravel()[floor.result.texels] & lightmap_ao.INVALID).astype(bool)
+    assert np.sqrt(np.mean(floor.se[valid] ** 2)) <= 0.006
+    assert floor.samples[valid].min() > 32 and len(np.unique(floor.samples[valid])) == 1  # open shells: no ray inside
+
+    def exact(p):
+        return 1.0 - analytic.parallel_rectangle(p[:, 0], p[:, 1], -1.0, 1.0, -0.5, 0.5, 1.0)
+
+    _check_against(floor, exact, exact, "lightmap table top, RMS target")
+
+
 def test_adaptive_passes_reach_the_target_and_stay_exact(tmp_path):
     """target_error: passes go on until a texel's SE is at most the target or another pass would pass
     max_samples; the values still agree with the exact table-top AO within their (smaller) errors."""
