@@ -236,6 +236,25 @@ def _read_primitive(doc: gltf.Document, prim: dict, name: str, p: int):
     return pos, nrm, _triangles(mode, idx)
 
 
+def _positions(vertices: np.ndarray) -> np.ndarray:
+    """Per vertex (n, 3): the index of its exact position among the distinct ones (in lexicographic order of
+    z, y, x; -0.0 and 0.0 are one). A lexsort of the columns: np.unique over rows sorts byte strings, 10x slower."""
+    rows = np.asarray(vertices, np.float64) + 0.0
+    order = np.lexsort(rows.T)
+    sorted_rows = rows[order]
+    new = np.r_[True, (sorted_rows[1:] != sorted_rows[:-1]).any(axis=1)] if len(rows) else np.zeros(0, bool)
+    pos = np.empty(len(rows), np.int64)
+    pos[order] = np.cumsum(new) - 1
+    return pos
+
+
+def _unique_pairs(a: np.ndarray, b: np.ndarray, b_count: int) -> np.ndarray:
+    """The distinct pairs (a, b) of integer arrays (b < b_count), sorted by a then b, as rows (k, 2)."""
+    key = np.sort(a.astype(np.int64) * max(b_count, 1) + b)
+    key = key[np.r_[True, key[1:] != key[:-1]]] if len(key) else key
+    return np.stack(np.divmod(key, max(b_count, 1)), axis=1)
+
+
 def welded_normals(vertices: np.ndarray, faces: np.ndarray, crease: float = CREASE_ANGLE) -> np.ndarray:
     """Normals (n, 3) for a mesh without them, one per surface point: vertex v gets the area-weighted sum of
     the normals of every face at its position (vertices welded by exact position) within `crease` radians
@@ -245,14 +264,13 @@ def welded_normals(vertices: np.ndarray, faces: np.ndarray, crease: float = CREA
     more than MAX_CREASE_FACES faces (a fan's centre: the pairs would grow with the square of it), takes
     the sum of every face at its position; one with none at all gets +Z."""
     m = len(faces)
-    rows = np.ascontiguousarray(vertices, np.float64) + 0.0  # -0.0 becomes 0.0: equal bytes, equal points
-    _, pos = np.unique(rows.view(np.dtype((np.void, 24))).ravel(), return_inverse=True)
+    pos = _positions(vertices)
     cross = face_cross(vertices, faces)
     unit = cross / np.maximum(np.linalg.norm(cross, axis=1, keepdims=True), 1e-300)
     corner_v, corner_f = faces.ravel(), np.repeat(np.arange(m), 3)
     corner_p = pos.ravel()[corner_v]
     # Faces at each position: (position, face) pairs, sorted by position.
-    at = np.unique(np.stack([corner_p, corner_f], 1), axis=0)
+    at = _unique_pairs(corner_p, corner_f, m)
     start = np.searchsorted(at[:, 0], np.arange(pos.max(initial=-1) + 2))
     count = start[corner_p + 1] - start[corner_p]
     count[count > MAX_CREASE_FACES] = 0
@@ -261,7 +279,7 @@ def welded_normals(vertices: np.ndarray, faces: np.ndarray, crease: float = CREA
     g = at[start[corner_p[k]] + within, 1]
     # Faces exactly at the crease (a hexagonal prism's 60 degrees) are smooth whatever the rounding of cos.
     keep = np.einsum("ij,ij->i", unit[corner_f[k]], unit[g]) >= np.cos(crease) - 1e-9
-    pairs = np.unique(np.stack([corner_v[k][keep], g[keep]], 1), axis=0)  # sorted: the same order for copies
+    pairs = _unique_pairs(corner_v[k][keep], g[keep], m)  # sorted: the same order for copies
     acc = np.zeros((len(vertices), 3))
     np.add.at(acc, pairs[:, 0], cross[pairs[:, 1]])
     # A vertex no face of its own uses (another primitive's, over a shared accessor) takes its position's.
