@@ -97,16 +97,19 @@ def layout(obj: SceneObject, texels_per_unit: float, max_resolution: int, paddin
     area = surface_area(obj)
     if math.sqrt(area) * density > 4 * max_resolution:
         density = 2 * max_resolution / math.sqrt(area)
-    pieces, before = 1, math.inf
+    pieces, before, fits = 1, math.inf, False
     for _ in range(_FIT_TRIES):
         atlas = _xatlas(obj, density, padding, uvs)
         side = max(atlas.width, atlas.height)
         w, h = atlas.width + 2 * padding, atlas.height + 2 * padding
-        if max(w, h) <= max_resolution or side > 0.9 * before:
+        fits = max(w, h) <= max_resolution
+        if fits or side > 0.9 * before:
             break  # fits, or a lower density no longer shrinks it: the padding of many small charts does not
         before = side
         density *= 0.97 * (max_resolution - 2 * padding) / side
-    if max(w, h) > max_resolution:
+        if atlas.chart_count * (1 + 2 * padding) ** 2 > max_resolution ** 2 / 2:
+            break  # each chart takes (1 + 2 padding)^2 texels at least: no density fits them, pieces will
+    if not fits:
         atlas = _xatlas(obj, density, padding, uvs, max_resolution - 2 * padding)
         pieces = atlas.atlas_count
         w, h = atlas.width + 2 * padding, pieces * (atlas.height + 2 * padding)
