@@ -13,20 +13,27 @@ cosine weighted: our falloff 0, Cycles' AO pass with the world's AO distance), 2
 - **Noise** of one side at one sample count: RMS over the compared values of (seed a - seed b) / sqrt(2).
   Lightmaps compare the texels we cover (not found inside geometry) that Blender also baked (a texel
   centre inside a triangle; ours are conservative), vertices our unique receivers (position + normal) that
-  Blender's vertices match. Values where the two sides' best estimates differ by more than `OUTLIER` (far
-  beyond either's noise: geometry the two treat differently, see below) are left out of the noise.
-- **Equal noise**: per side, noise = c N^k (fitted in log-log) and time = t0 + t1 N (least squares),
-  so each side's time at a common target noise (default: Blender's at its largest sample count); the
-  ratio is Blender's time over ours. A target outside a side's measured noise range is extrapolated,
-  marked `*`.
-- **Agreement**: the mean of Blender minus ours (seed-averaged, largest sample counts) over the compared
-  values, the share of outliers, the mean over the rest, and the RMS of the rest with both sides'
-  remaining noise taken out. Where both converge they should agree to ~0.005; the outliers are faces
-  that touch or overlap other geometry (a building's bottom on the ground, a wall's end coplanar with
-  the wall it meets, a wall top under a roof slab): Cycles skips only the ray's own triangle, so a
-  coplanar neighbour is hit at t = 0 (AO 0); we start rays a small offset along the normal (AO of the
-  free side). Vertex AO compares against our `point` method (AO at the vertex, Blender's quantity) and
-  our default `least_squares` (values fitted over the faces: not the same quantity, so expect a bias).
+  Blender's vertices match. The fitted noise leaves out values that are not ray noise: *unstable* ones
+  (the two seeds differ by more than `OUTLIER` at the largest sample count: a decision that flips with
+  the seed, such as our inside-geometry test of a vertex on a wall's foot, or a least-squares fit's
+  surface points) and *disagreeing* ones (the two sides' best estimates differ by more than `OUTLIER`:
+  geometry they treat differently, below). The shares left out, and the noise over all values, are
+  printed too.
+- **Equal noise**: per side, noise = c N^k (fitted in log-log) and time = t0 + t1 N (least squares), so
+  each side's time at a common target noise (default: Blender's at its largest sample count); the ratio
+  is Blender's time over ours. A target outside a side's measured noise range is extrapolated, marked `*`.
+- **Agreement**: the mean of Blender minus ours (seed-averaged, largest sample counts) over all compared
+  values and over the kept ones, with the kept ones' RMS less both sides' remaining noise; for
+  lightmaps also over the interior texels (not on a chart's border, where the two footprints differ).
+  Where both converge they should agree to ~0.005. Disagreeing values are faces that touch or overlap
+  other geometry (a building's bottom on the ground, a wall's end coplanar with the wall it meets, a
+  wall top under a roof slab): Cycles skips only the ray's own triangle, so a coplanar neighbour is hit
+  at t = 0 (AO 0), where we start rays a small offset along the normal (the AO of the free side). Vertex
+  AO is compared with our `point` method (AO at the vertex, Blender's quantity) and our default
+  `least_squares` (values fitted over the faces: not the same quantity, so expect a bias).
+- **Contention**: the machine may be shared; each timed run waits for idle CPUs and records the other
+  processes' share of the CPUs meanwhile (`others`), a run they disturbed by more than `CONTENDED` runs
+  once more. numba compiles our loops on first use (cached on disk): an untimed warm-up bake comes first.
 
 Usage: python benchmarks/vs_blender.py [LEVEL.glb ...] [--quick] [--work build/vs_blender]
        [--blender-python /tmp/bpyenv/bin/python] [--jobs 2] [--distance 2] [--seeds 1 2]
@@ -50,6 +57,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from bake import config, gltf, images, pipeline
@@ -340,41 +348,39 @@ def flat(run: Run, mask: dict[int, np.ndarray]) -> np.ndarray:
 
 
 def by_samples(runs: list[Run], values: dict[int, np.ndarray]) -> dict[int, list[tuple[Run, np.ndarray]]]:
-    """Runs grouped by sample count, each with its compared values."""
+    """Runs grouped by sample count (ascending), each with its compared values, in seed order."""
     groups: dict[int, list[tuple[Run, np.ndarray]]] = {}
     for r in runs:
         groups.setdefault(r.samples, []).append((r, values[id(r)]))
     return dict(sorted(groups.items()))
 
 
-def noise(pair: list[tuple[Run, np.ndarray]], keep: np.ndarray) -> tuple[float, float]:
-    """One estimate's standard deviation from two seeds over the kept values: RMS of (a - b) / sqrt(2), and
-    its robust form 1.4826 median |a - b| / sqrt(2) (the same for Gaussian noise; lower where a few values
-    carry most of the RMS)."""
+def noise(pair: list[tuple[Run, np.ndarray]], keep: np.ndarray | None = None) -> float:
+    """One estimate's standard deviation from two seeds: RMS of (a - b) / sqrt(2) over the kept values."""
     (_, a), (_, b) = pair[:2]
-    d = (a[keep] - b[keep]) / math.sqrt(2)
-    return float(np.sqrt(np.mean(d ** 2))), float(1.4826 * np.median(np.abs(d)))
+    d = a - b if keep is None else a[keep] - b[keep]
+    return float(np.sqrt(np.mean(d ** 2) / 2))
 
 
 @dataclass
 class Side:
-    """One side's measurements per sample count and its fits."""
+    """One side's measurements per sample count (noise over the kept values and over all) and its fits."""
 
     samples: np.ndarray
     noise: np.ndarray
-    robust: np.ndarray
+    noise_all: np.ndarray
     seconds: np.ndarray
     wall: np.ndarray
     others: np.ndarray
+
+    def slope(self) -> float:
+        """Fitted exponent k of noise ~ N^k (-0.5 for plain Monte Carlo)."""
+        return float(np.polyfit(np.log(self.samples), np.log(self.noise), 1)[0])
 
     def samples_at(self, target: float) -> float:
         """Samples for noise `target` by the power law through the measured noise (log-log fit)."""
         k, a = np.polyfit(np.log(self.samples), np.log(self.noise), 1)
         return float(math.exp((math.log(target) - a) / k))
-
-    def slope(self) -> float:
-        """Fitted exponent k of noise ~ N^k (-0.5 for plain Monte Carlo)."""
-        return float(np.polyfit(np.log(self.samples), np.log(self.noise), 1)[0])
 
     def time_at(self, samples: float, wall: bool = False) -> float:
         """Seconds at `samples` by the line through the measured (samples, seconds)."""
@@ -385,59 +391,82 @@ class Side:
         """Whether noise `target` lies outside the measured range."""
         return not self.noise.min() * 0.999 <= target <= self.noise.max() * 1.001
 
+    def at(self, target: float) -> dict:
+        """Everything measured and fitted, and the samples and times at noise `target`."""
+        n = self.samples_at(target)
+        return {"samples": self.samples.tolist(), "noise": self.noise.tolist(), "noise_all": self.noise_all.tolist(),
+                "seconds": self.seconds.tolist(), "wall": self.wall.tolist(), "others": self.others.tolist(),
+                "slope": self.slope(), "samples_at_target": n, "seconds_at_target": self.time_at(n),
+                "wall_at_target": self.time_at(n, wall=True), "extrapolated": self.extrapolated(target)}
+
 
 def side(groups: dict[int, list[tuple[Run, np.ndarray]]], keep: np.ndarray) -> Side:
     """A side's noise, seed-averaged times and the others' largest CPU share per sample count."""
-    noises = np.array([noise(g, keep) for g in groups.values()])
-    return Side(np.array(list(groups), float), noises[:, 0], noises[:, 1],
-                np.array([np.mean([r.seconds for r, _ in g]) for g in groups.values()]),
-                np.array([np.mean([r.wall for r, _ in g]) for g in groups.values()]),
-                np.array([max(r.others for r, _ in g) for g in groups.values()]))
+    g = list(groups.values())
+    return Side(np.array(list(groups), float), np.array([noise(x, keep) for x in g]), np.array([noise(x) for x in g]),
+                np.array([np.mean([r.seconds for r, _ in x]) for x in g]),
+                np.array([np.mean([r.wall for r, _ in x]) for x in g]),
+                np.array([max(r.others for r, _ in x) for x in g]))
 
 
-def agreement(ours: np.ndarray, blender: np.ndarray, noise_ours: float, noise_blender: float) -> dict:
-    """Blender minus ours (each the mean of its two seeds): mean, outlier share, mean and noise-free RMS
-    of the rest (each mean of two carries noise^2 / 2)."""
+def unstable(groups: dict[int, list[tuple[Run, np.ndarray]]]) -> np.ndarray:
+    """Values whose two seeds differ by more than OUTLIER at the largest sample count: a decision that
+    flips with the seed (our inside-geometry tests, a least-squares fit's surface points), not ray noise."""
+    (_, a), (_, b) = groups[max(groups)][:2]
+    return np.abs(a - b) > OUTLIER
+
+
+def agreement(ours: np.ndarray, blender: np.ndarray, keep: np.ndarray, noise_ours: float,
+              noise_blender: float) -> dict:
+    """Blender minus ours (each the mean of its two seeds): mean over all values and over the kept ones,
+    and the kept ones' RMS with both sides' remaining noise taken out (a mean of two has noise^2 / 2)."""
     d = blender - ours
-    rest = np.abs(d) <= OUTLIER
-    excess = np.mean(d[rest] ** 2) - (noise_ours ** 2 + noise_blender ** 2) / 2
-    return {"values": int(d.size), "mean": float(d.mean()), "outliers": float(1 - rest.mean()),
-            "mean_rest": float(d[rest].mean()), "rms_rest": float(math.sqrt(max(excess, 0.0))),
-            "ours_mean": float(ours.mean()), "blender_mean": float(blender.mean())}
+    excess = np.mean(d[keep] ** 2) - (noise_ours ** 2 + noise_blender ** 2) / 2
+    return {"values": int(d.size), "mean": float(d.mean()), "ours_mean": float(ours.mean()),
+            "blender_mean": float(blender.mean()), "disagree": float(np.mean(np.abs(d) > OUTLIER)),
+            "kept": float(keep.mean()), "mean_kept": float(d[keep].mean()),
+            "rms_kept": float(math.sqrt(max(excess, 0.0)))}
 
 
 def compare(label: str, ours_runs: list[Run], blender_runs: list[Run], ours_vals: dict, bl_vals: dict,
-            target_noise: float | None) -> dict:
-    """Noise, equal-noise times and agreement of one (level, kind, method) from compared value arrays."""
+            target_noise: float | None, subset: np.ndarray | None = None) -> dict:
+    """Noise, equal-noise times and agreement of one (level, kind, method) from compared value arrays.
+
+    The noise is fitted over the kept values: neither side unstable (`unstable`) and the two sides within
+    OUTLIER of each other (geometry they treat differently); the shares left out are reported, and the
+    noise over all values too. `subset`: a further mask for the agreement figures alone (`interior`)."""
     go, gb = by_samples(ours_runs, ours_vals), by_samples(blender_runs, bl_vals)
     best_o = np.mean([v for _, v in go[max(go)]], axis=0)
     best_b = np.mean([v for _, v in gb[max(gb)]], axis=0)
-    keep = np.abs(best_b - best_o) <= OUTLIER
+    unstable_o, unstable_b = unstable(go), unstable(gb)
+    keep = ~(unstable_o | unstable_b | (np.abs(best_b - best_o) > OUTLIER))
     so, sb = side(go, keep), side(gb, keep)
     target = target_noise or float(sb.noise[-1])
-    n_o, n_b = so.samples_at(target), sb.samples_at(target)
-    t_o, t_b = so.time_at(n_o), sb.time_at(n_b)
-    w_o, w_b = so.time_at(n_o, wall=True), sb.time_at(n_b, wall=True)
-    return {"label": label, "target_noise": target,
-            "ours": {"samples": so.samples.tolist(), "noise": so.noise.tolist(), "robust_noise": so.robust.tolist(),
-                     "seconds": so.seconds.tolist(), "wall": so.wall.tolist(), "others": so.others.tolist(),
-                     "slope": so.slope(), "samples_at_target": n_o,
-                     "seconds_at_target": t_o, "wall_at_target": w_o, "extrapolated": so.extrapolated(target)},
-            "blender": {"samples": sb.samples.tolist(), "noise": sb.noise.tolist(),
-                        "robust_noise": sb.robust.tolist(), "seconds": sb.seconds.tolist(), "wall": sb.wall.tolist(),
-                        "others": sb.others.tolist(), "slope": sb.slope(), "samples_at_target": n_b,
-                        "seconds_at_target": t_b, "wall_at_target": w_b, "extrapolated": sb.extrapolated(target)},
-            "ratio": t_b / t_o, "ratio_wall": w_b / w_o,
-            "agreement": agreement(best_o, best_b, float(so.noise[-1]), float(sb.noise[-1]))}
+    ours, blender = so.at(target), sb.at(target)
+    result = {"label": label, "target_noise": target, "ours": ours, "blender": blender,
+              "ratio": blender["seconds_at_target"] / ours["seconds_at_target"],
+              "ratio_wall": blender["wall_at_target"] / ours["wall_at_target"],
+              "unstable_ours": float(unstable_o.mean()), "unstable_blender": float(unstable_b.mean()),
+              "agreement": agreement(best_o, best_b, keep, float(so.noise[-1]), float(sb.noise[-1]))}
+    if subset is not None:
+        result["agreement_interior"] = agreement(best_o[subset], best_b[subset], keep[subset],
+                                                 float(so.noise[-1]), float(sb.noise[-1]))
+    return result
 
 
 def compare_lightmaps(ours: list[Run], blender: list[Run], domain: dict, label: str, target) -> dict:
-    """Lightmaps: the texels both baked (ours valid, Blender's >= 0 in its first run)."""
+    """Lightmaps: the texels both baked (ours valid, Blender's >= 0 in its first run). Agreement is also
+    given over the interior texels (all 8 neighbours compared too): at a chart's border the two
+    footprints differ (ours: the texel square clipped to the triangles, rays starting inside geometry left
+    out; Cycles: its pixel-centre sample jittered and mirrored back into that one triangle)."""
     mask = {k: domain[k] & (blender[0].values[k] >= 0) for k in domain}
+    interior = {k: ndimage.binary_erosion(m, np.ones((3, 3), bool)) for k, m in mask.items()}
+    subset = np.concatenate([interior[k][mask[k]] for k in sorted(mask)])
     ov = {id(r): flat(r, mask) for r in ours}
     bv = {id(r): flat(r, mask) for r in blender}
-    result = compare(label, ours, blender, ov, bv, target)
-    result["compared"] = f"{sum(int(m.sum()) for m in mask.values()):,} of {sum(int(m.sum()) for m in domain.values()):,} texels"
+    result = compare(label, ours, blender, ov, bv, target, subset)
+    result["compared"] = (f"{sum(int(m.sum()) for m in mask.values()):,} of "
+                          f"{sum(int(m.sum()) for m in domain.values()):,} texels")
     return result
 
 
@@ -454,13 +483,21 @@ def compare_vertices(ours: list[Run], blender: list[Run], keys: np.ndarray, labe
 # --- the tables ------------------------------------------------------------------------------------
 
 
+def print_agreement(name: str, a: dict) -> None:
+    """One line of Blender minus ours."""
+    print(f"  {name}: Blender - ours mean {a['mean']:+.4f} over {a['values']:,} (ours {a['ours_mean']:.4f}, "
+          f"Blender {a['blender_mean']:.4f}); |d| > {OUTLIER}: {100 * a['disagree']:.2f}%; kept "
+          f"{100 * a['kept']:.1f}%: mean {a['mean_kept']:+.4f}, rms {a['rms_kept']:.4f} (noise removed)")
+
+
 def print_result(r: dict) -> None:
     """One comparison: both sides' noise and time per sample count, the equal-noise line, agreement."""
-    print(f"\n{r['label']}: {r['compared']}, target noise {r['target_noise']:.4f}")
-    print(f"  {'side':8} {'samples':>8} {'noise':>8} {'robust':>8} {'bake s':>8} {'process s':>10} {'others':>7}")
+    print(f"\n{r['label']}: {r['compared']}, target noise {r['target_noise']:.4f}; unstable across seeds "
+          f"(|a - b| > {OUTLIER}): ours {100 * r['unstable_ours']:.2f}%, Blender {100 * r['unstable_blender']:.2f}%")
+    print(f"  {'side':8} {'samples':>8} {'noise':>8} {'(all)':>8} {'bake s':>8} {'process s':>10} {'others':>7}")
     for name in ("ours", "blender"):
         s = r[name]
-        for n, e, q, t, w, o in zip(s["samples"], s["noise"], s["robust_noise"], s["seconds"], s["wall"],
+        for n, e, q, t, w, o in zip(s["samples"], s["noise"], s["noise_all"], s["seconds"], s["wall"],
                                     s["others"]):
             print(f"  {name:8} {n:8.0f} {e:8.4f} {q:8.4f} {t:8.2f} {w:10.2f} {100 * o:6.0f}%")
     print(f"  {'side':8} {'N@target':>8} {'slope':>8} {'bake s':>8} {'process s':>10}")
@@ -469,11 +506,10 @@ def print_result(r: dict) -> None:
         star = "*" if s["extrapolated"] else " "
         print(f"  {name:8} {s['samples_at_target']:8.0f} {s['slope']:8.2f} {s['seconds_at_target']:8.2f}{star}"
               f" {s['wall_at_target']:10.2f}")
-    a = r["agreement"]
     print(f"  ratio Blender / ours at equal noise: {r['ratio']:.2f}x (bake), {r['ratio_wall']:.2f}x (process)")
-    print(f"  Blender - ours: mean {a['mean']:+.4f} over {a['values']:,} (ours {a['ours_mean']:.4f}, Blender "
-          f"{a['blender_mean']:.4f}); outliers (|d| > {OUTLIER}) {100 * a['outliers']:.2f}%; "
-          f"rest mean {a['mean_rest']:+.4f}, rms {a['rms_rest']:.4f} (noise removed)")
+    print_agreement("all", r["agreement"])
+    if "agreement_interior" in r:
+        print_agreement("interior texels", r["agreement_interior"])
 
 
 def print_phases(label: str, runs: list[Run]) -> None:
@@ -553,8 +589,7 @@ def main() -> None:
         a = r["agreement"]
         print(f"  {r['label']:34} noise {r['target_noise']:.4f}: ours {r['ours']['seconds_at_target']:7.2f} s, "
               f"Blender {r['blender']['seconds_at_target']:7.2f} s -> {r['ratio']:5.2f}x "
-              f"(process {r['ratio_wall']:5.2f}x); mean diff {a['mean']:+.4f}, rest {a['mean_rest']:+.4f}, "
-              f"outliers {100 * a['outliers']:.1f}%")
+              f"(process {r['ratio_wall']:5.2f}x); Blender - ours {a['mean']:+.4f}, kept {a['mean_kept']:+.4f}")
     if args.json:
         args.json.write_text(json.dumps(results, indent=1))
 

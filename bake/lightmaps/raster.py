@@ -5,7 +5,7 @@ clipped against each UV triangle touching it (Sutherland-Hodgman, as lightmapper
 "Texels"): a union of convex polygons, kept as fan sub-triangles. A sample (u1, u2) in [0, 1)^2 picks a
 sub-triangle by area with u1 (the remainder of u1 rescaled, so stratification survives) and a uniform point
 in it, then maps it through the face's barycentrics to the world point and interpolated normal there.
-Everything is vectorised over (triangle, texel) pairs, in blocks.
+The clipping is a compiled loop over (triangle, texel) pairs, in blocks; the rest is vectorised.
 """
 from __future__ import annotations
 
@@ -50,69 +50,77 @@ def _cross(o: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return (a[..., 0] - o[..., 0]) * (b[..., 1] - o[..., 1]) - (a[..., 1] - o[..., 1]) * (b[..., 0] - o[..., 0])
 
 
-def clip_polygons(poly: np.ndarray, count: np.ndarray, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Clip convex polygons (N, K, 2) with `count` vertices each to the left of the directed lines a -> b
-    (N, 2): Sutherland-Hodgman, one half-plane, vectorised. Returns (N, K + 1, 2) and the new counts; unused
-    slots repeat the last vertex."""
-    n, k = poly.shape[:2]
-    idx = np.arange(k)
-    nxt = np.where(idx[None, :] + 1 < count[:, None], idx[None, :] + 1, 0)
-    cur_p, next_p = poly, np.take_along_axis(poly, nxt[..., None], axis=1)
-    side_c = _cross(a[:, None], b[:, None], cur_p)
-    side_n = _cross(a[:, None], b[:, None], next_p)
-    live = idx[None, :] < count[:, None]
-    keep = live & (side_c >= 0)
-    crosses = live & ((side_c >= 0) != (side_n >= 0))
-    t = np.where(crosses, side_c / np.where(crosses, side_c - side_n, 1.0), 0.0)
-    hit = cur_p + t[..., None] * (next_p - cur_p)
-    cand = np.stack([cur_p, hit], axis=2).reshape(n, 2 * k, 2)
-    mask = np.stack([keep, crosses], axis=2).reshape(n, 2 * k)
-    # Compact the kept candidates to the front of each row (a convex polygon gains at most one vertex).
-    slot = np.cumsum(mask, axis=1) - 1
-    new_count = np.minimum(mask.sum(axis=1), k + 1)
-    rows, cols = np.nonzero(mask & (slot <= k))
-    out = np.zeros((n, k + 1, 2))
-    out[rows, slot[rows, cols]] = cand[rows, cols]
-    last = out[np.arange(n), np.maximum(new_count - 1, 0)]
-    out = np.where((np.arange(k + 1)[None, :] < new_count[:, None])[..., None], out, last[:, None])
-    return out, new_count
-
-
 def _fragments(tri: np.ndarray, face_ids: np.ndarray, width: int, height: int):
-    """Clip every texel of each UV triangle's bounding box (clamped to the rectangle) against it.
+    """The fan sub-triangles of every texel of each UV triangle's bounding box (clamped to the rectangle)
+    clipped against it (`_clip_cells`, compiled), in blocks of about _BLOCK cells.
 
-    tri: (m, 3, 2) counter-clockwise UV triangles. Yields (texel ids, face ids, polygons (N, 7, 2), counts).
+    tri: (m, 3, 2) counter-clockwise UV triangles. Yields (texel ids, face ids, sub-triangles (S, 3, 2), areas).
     """
     lo = np.clip(np.floor(tri.min(axis=1)).astype(np.int64), 0, [width - 1, height - 1])
     hi = np.clip(np.ceil(tri.max(axis=1)).astype(np.int64) - 1, lo, [width - 1, height - 1])
     nx, ny = hi[:, 0] - lo[:, 0] + 1, hi[:, 1] - lo[:, 1] + 1
-    cells = nx * ny
-    ends = np.cumsum(cells)
-    starts = ends - cells
-    total = int(ends[-1]) if len(ends) else 0
-    # Blocks of candidates, not of triangles: one huge triangle (a floor quad) is cut into blocks too.
-    for c0 in range(0, total, _BLOCK):
-        ids = np.arange(c0, min(c0 + _BLOCK, total))
-        f = np.searchsorted(ends, ids, side="right")
-        local = ids - starts[f]
-        x, y = lo[f, 0] + local % nx[f], lo[f, 1] + local // nx[f]
-        square = np.stack([np.stack([x, y], 1), np.stack([x + 1, y], 1), np.stack([x + 1, y + 1], 1),
-                           np.stack([x, y + 1], 1)], axis=1).astype(np.float64)
-        # Per edge of the triangle, whether all four texel corners lie inside its half-plane: then that
-        # edge cannot cut the texel (most texels of a big triangle are cut by none, those along an edge by
-        # one). All four outside one edge: the texel is not touched. Only the cuts left are clipped.
-        inside = np.stack([(_cross(tri[f, e][:, None], tri[f, (e + 1) % 3][:, None], square) >= 0)
-                           for e in range(3)], axis=1)
-        touched = inside.any(axis=2).all(axis=1)
-        poly = np.repeat(square[:, -1:], 7, axis=1)
-        poly[:, :4] = square
-        count = np.where(touched, 4, 0)
-        for e in range(3):
-            cut = np.flatnonzero(touched & ~inside[:, e].all(axis=1))
-            clipped, n_clipped = clip_polygons(poly[cut], count[cut], tri[f[cut], e], tri[f[cut], (e + 1) % 3])
-            # A triangle cuts a square to at most 7 corners.
-            poly[cut], count[cut] = clipped[:, :7], np.minimum(n_clipped, 7)
-        yield y * width + x, face_ids[f], poly, count
+    ends = np.cumsum(nx * ny)
+    start = 0
+    while start < len(tri):  # whole triangles per block; one huge triangle (a floor quad) is a block alone
+        before = ends[start - 1] if start else 0
+        stop = max(start + 1, int(np.searchsorted(ends, before + _BLOCK, side="right")))
+        cells = int(ends[stop - 1] - before)
+        # A triangle cuts a square to at most 7 corners: 5 fan triangles.
+        texel = np.empty(5 * cells, np.int64)
+        face = np.empty(5 * cells, np.int64)
+        corners = np.empty((5 * cells, 3, 2))
+        area = np.empty(5 * cells)
+        n = _clip_cells(np.ascontiguousarray(tri[start:stop]), lo[start:stop], nx[start:stop], ny[start:stop],
+                        width, MIN_AREA, texel, face, corners, area)
+        yield texel[:n], face_ids[start:stop][face[:n]], corners[:n], area[:n]
+        start = stop
+
+
+@compiled
+def _clip_cells(tri, lo, nx, ny, width, min_area, texel, face, corners, area):  # pragma: no cover
+    """Per triangle and texel of its box: the texel square clipped to the triangle's three half-planes
+    (Sutherland-Hodgman, one half-plane at a time), fanned from its first corner; sub-triangles over min_area
+    are written out. Returns how many."""
+    n = 0
+    poly = np.empty((8, 2))
+    nxt = np.empty((8, 2))
+    for f in range(len(tri)):
+        for cell in range(nx[f] * ny[f]):
+            x, y = lo[f, 0] + cell % nx[f], lo[f, 1] + cell // nx[f]
+            poly[0, 0], poly[0, 1], poly[1, 0], poly[1, 1] = x, y, x + 1, y
+            poly[2, 0], poly[2, 1], poly[3, 0], poly[3, 1] = x + 1, y + 1, x, y + 1
+            count = 4
+            for e in range(3):
+                ax, ay = tri[f, e, 0], tri[f, e, 1]
+                bx, by = tri[f, (e + 1) % 3, 0], tri[f, (e + 1) % 3, 1]
+                k = 0
+                for i in range(count):
+                    j = i + 1 if i + 1 < count else 0
+                    sc = (bx - ax) * (poly[i, 1] - ay) - (by - ay) * (poly[i, 0] - ax)
+                    sn = (bx - ax) * (poly[j, 1] - ay) - (by - ay) * (poly[j, 0] - ax)
+                    if sc >= 0:
+                        nxt[k, 0], nxt[k, 1] = poly[i, 0], poly[i, 1]
+                        k += 1
+                    if (sc >= 0) != (sn >= 0):
+                        t = sc / (sc - sn)
+                        nxt[k, 0] = poly[i, 0] + t * (poly[j, 0] - poly[i, 0])
+                        nxt[k, 1] = poly[i, 1] + t * (poly[j, 1] - poly[i, 1])
+                        k += 1
+                count = min(k, 7)
+                for i in range(count):
+                    poly[i, 0], poly[i, 1] = nxt[i, 0], nxt[i, 1]
+                if count == 0:
+                    break
+            for j in range(1, count - 1):
+                a = ((poly[j, 0] - poly[0, 0]) * (poly[j + 1, 1] - poly[0, 1]) -
+                     (poly[j, 1] - poly[0, 1]) * (poly[j + 1, 0] - poly[0, 0])) / 2
+                if a > min_area:
+                    texel[n], face[n], area[n] = y * width + x, f, a
+                    corners[n, 0, 0], corners[n, 0, 1] = poly[0, 0], poly[0, 1]
+                    corners[n, 1, 0], corners[n, 1, 1] = poly[j, 0], poly[j, 1]
+                    corners[n, 2, 0], corners[n, 2, 1] = poly[j + 1, 0], poly[j + 1, 1]
+                    n += 1
+    return n
 
 
 def rasterize(lay: Layout) -> Footprint:
@@ -124,16 +132,11 @@ def rasterize(lay: Layout) -> Footprint:
     tri = tri[faces]
     tri[signed[faces] < 0] = tri[signed[faces] < 0][:, ::-1]  # counter-clockwise, so "inside" is "left"
     texel, face, corners, area = [], [], [], []
-    for tex, fid, poly, count in _fragments(tri, faces, lay.width, lay.height):
-        # Fan sub-triangles (v0, v_j, v_j+1); the repeated trailing vertices give zero-area ones, dropped.
-        for j in range(1, poly.shape[1] - 1):
-            sub = np.stack([poly[:, 0], poly[:, j], poly[:, j + 1]], axis=1)
-            a = _cross(sub[:, 0], sub[:, 1], sub[:, 2]) / 2
-            ok = (j + 1 < count) & (a > MIN_AREA)
-            texel.append(tex[ok])
-            face.append(fid[ok])
-            corners.append(sub[ok])
-            area.append(a[ok])
+    for tex, fid, sub, a in _fragments(tri, faces, lay.width, lay.height):
+        texel.append(tex)
+        face.append(fid)
+        corners.append(sub)
+        area.append(a)
     texel = np.concatenate(texel) if texel else np.zeros(0, np.int64)
     face = np.concatenate(face) if face else np.zeros(0, np.int64)
     corners = np.concatenate(corners) if corners else np.zeros((0, 3, 2))
