@@ -38,7 +38,7 @@ cosine weighted: our falloff 0, Cycles' AO pass with the world's AO distance), 2
 Usage: python benchmarks/vs_blender.py [LEVEL.glb ...] [--quick] [--work build/vs_blender]
        [--blender-python /tmp/bpyenv/bin/python] [--jobs 2] [--distance 2] [--seeds 1 2]
        [--our-samples 64 256] [--blender-samples 16 64] [--vertex-methods least_squares point]
-       [--kinds lightmap vertex] [--json FILE]
+       [--kinds lightmap vertex] [--json FILE] [--reuse]
 Default levels: assets/market/market.glb. To measure a fixed revision, put its `bake` and `cli` first on
 PYTHONPATH (both the bake subprocesses and this process import from there).
 """
@@ -79,6 +79,8 @@ OFF = {"vertex_ao": "vertex_ao.receivers=[]", "lightmap_ao": "lightmap_ao.receiv
 CONTENDED = 0.1
 #: Longest wait for idle CPUs before a timed run, seconds.
 MAX_WAIT = 300.0
+#: What a timed run recorded beside its outputs: its command, wall seconds, the others' CPU share.
+RUN_FILE = "vs_blender_run.json"
 #: Position (metres) and normal tolerance when matching Blender's vertices to our receivers.
 MATCH_TOLERANCE = 1e-3
 NORMAL_WEIGHT = 0.01
@@ -200,17 +202,32 @@ def measured(cmd: list[str], cwd: Path | None, prepare) -> tuple[subprocess.Comp
 # --- our side --------------------------------------------------------------------------------------
 
 
-def bake_ours(level: Path, out: Path, cfg_path: Path, sets: list[str], jobs: int) -> tuple[dict, float, float]:
+def bake_ours(level: Path, out: Path, cfg_path: Path, sets: list[str], jobs: int,
+              reuse: bool = False) -> tuple[dict, float, float]:
     """`bake level` in a fresh folder (a cached object would report 0 s); (report, process wall seconds,
-    the other processes' share of the CPUs meanwhile)."""
+    the other processes' share of the CPUs meanwhile). `reuse`: an earlier run's, when its command was the
+    same (to re-analyse without re-baking)."""
     cmd = [sys.executable, "-m", "cli.main", "level", str(level), "-c", str(cfg_path), "-o", str(out),
            "--jobs", str(jobs), "--json"] + [a for s in sets for a in ("--set", s)]
+    kept = earlier(out, cmd) if reuse else None
+    if kept:
+        return json.loads((out / "report.json").read_text()), kept["wall"], kept["others"]
     # Run from the work folder: `-m` puts the current folder first on sys.path, and this process's `bake`
     # (PYTHONPATH or the installed one) must be the one that bakes, not a checkout's in the cwd.
     done, wall, others = measured(cmd, out.parent, lambda: shutil.rmtree(out, ignore_errors=True))
     if done.returncode:
         raise SystemExit(f"bake failed ({done.returncode}): {done.stderr.strip()}")
+    (out / RUN_FILE).write_text(json.dumps({"command": cmd, "wall": wall, "others": others}))
     return json.loads(done.stdout), wall, others
+
+
+def earlier(out: Path, cmd: list[str]) -> dict | None:
+    """What `measured` recorded for `cmd` in `out` (RUN_FILE), if that is what ran there."""
+    path = out / RUN_FILE
+    if not path.is_file():
+        return None
+    kept = json.loads(path.read_text())
+    return kept if kept["command"] == cmd else None
 
 
 def read_pages(out: Path) -> dict[int, tuple[np.ndarray, dict]]:
@@ -276,7 +293,7 @@ def our_runs(kind: str, method: str | None, level: Path, work: Path, args) -> tu
             tag = f"{kind}_{method}" if method else kind
             out = work / f"ours_{tag}_s{samples}_seed{seed}"
             sets = stage_overrides(kind, method, samples, seed, args.distance)
-            report, wall, others = bake_ours(level, out, args.config, sets, args.jobs)
+            report, wall, others = bake_ours(level, out, args.config, sets, args.jobs, args.reuse)
             stage = report["stages"]["lightmap_ao" if kind == "lightmap" else "vertex_ao"]
             phases: dict[str, float] = {}
             for obj in stage["objects"]:
@@ -310,9 +327,14 @@ def blender_runs(kind: str, level_glb: Path, work: Path, args, pages: dict[int, 
            "--samples", *map(str, args.blender_samples), "--seeds", *map(str, args.seeds),
            "--distance", str(args.distance), "--threads", str(args.jobs),
            "--pages", json.dumps({str(k): list(v) for k, v in pages.items()})]
-    done, wall, others = measured(cmd, None, lambda: shutil.rmtree(out, ignore_errors=True))
-    if done.returncode:
-        raise SystemExit(f"Blender failed ({done.returncode}): {done.stderr.strip()[-2000:]}")
+    kept = earlier(out, cmd) if args.reuse else None
+    if kept:
+        wall, others = kept["wall"], kept["others"]
+    else:
+        done, wall, others = measured(cmd, None, lambda: shutil.rmtree(out, ignore_errors=True))
+        if done.returncode:
+            raise SystemExit(f"Blender failed ({done.returncode}): {done.stderr.strip()[-2000:]}")
+        (out / RUN_FILE).write_text(json.dumps({"command": cmd, "wall": wall, "others": others}))
     summary = json.loads((out / "blender.json").read_text())
     runs = []
     for r in summary["runs"]:
@@ -576,13 +598,16 @@ def main() -> None:
                     help="common noise (default: Blender's at its largest sample count)")
     ap.add_argument("--quick", action="store_true", help="fewer samples, one vertex method")
     ap.add_argument("--json", type=Path, default=None, help="also write every figure here")
+    ap.add_argument("--reuse", action="store_true",
+                    help="take the bakes an earlier run left in --work with the same commands (re-analysis)")
     args = ap.parse_args()
     args.our_samples = args.our_samples or ([32, 128] if args.quick else [64, 256])
     args.blender_samples = args.blender_samples or ([8, 32] if args.quick else [16, 64])
     args.vertex_methods = args.vertex_methods or (["least_squares"] if args.quick else ["least_squares", "point"])
     args.work, args.config = args.work.resolve(), args.config.resolve()
     args.work.mkdir(parents=True, exist_ok=True)
-    warm_up(args.work, args)
+    if not args.reuse:
+        warm_up(args.work, args)
     results = [r for level in args.levels for r in run_level(level.resolve(), args)]
     print("\nsummary: Blender bake time / our stage time at equal noise")
     for r in results:

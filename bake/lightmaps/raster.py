@@ -194,26 +194,57 @@ _PATCH_BLOCK = 1 << 16
 
 def _patches(face: np.ndarray, sub: np.ndarray, obj: SceneObject, lay: Layout, centre: np.ndarray
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """The `Patches` fields of sub-triangles `sub` (S, 3, 2) UV of faces `face` (S,)."""
+    """The `Patches` fields of sub-triangles `sub` (S, 3, 2) UV of faces `face` (S,): their corners'
+    barycentrics in the face mapped to world points and normals (`_on_surface`, compiled), then lifted."""
     src = lay.vmap[lay.faces[face]]
-    tri = lay.uv[lay.faces[face]]
-    e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
-    det = (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])[:, None]  # nonzero: rasterize left out faces without area
-    d = sub - tri[:, None, 0]
-    # Barycentrics (b1, b2) of each sub-triangle corner in its face, by Cramer's rule.
-    b12 = np.stack([(d[..., 0] * e2[:, None, 1] - d[..., 1] * e2[:, None, 0]) / det,
-                    (e1[:, None, 0] * d[..., 1] - e1[:, None, 1] * d[..., 0]) / det], axis=2)
-    bary = np.clip(np.concatenate([1.0 - b12.sum(axis=2, keepdims=True), b12], axis=2), 0.0, 1.0)
-    bary /= bary.sum(axis=2, keepdims=True)
-    world = np.einsum("sci,sij->scj", bary, obj.vertices[src]) - centre
-    front = obj.normals[src].sum(axis=1)
-    front /= np.maximum(np.linalg.norm(front, axis=1, keepdims=True), 1e-300)
+    world = np.empty((len(face), 3, 3))
+    front = np.empty((len(face), 3))
+    normals = np.empty((len(face), 3, 3), np.float32)
+    flat = np.empty(len(face), bool)
+    _on_surface(np.ascontiguousarray(sub, np.float64), lay.uv[lay.faces[face]], obj.vertices[src] - centre,
+                obj.normals[src], world, front, normals, flat)
     lift = front * rays.offset_step(np.abs(world).max(axis=(1, 2)))[:, None]
     corners = np.stack([world[:, 0] + lift, world[:, 1] - world[:, 0], world[:, 2] - world[:, 0]], axis=1)
-    normals = np.einsum("sci,sij->scj", bary, obj.normals[src])
-    normals /= np.maximum(np.linalg.norm(normals, axis=2, keepdims=True), 1e-300)
-    flat = (normals == normals[:, :1]).all(axis=(1, 2))
-    return corners.astype(np.float32), normals.astype(np.float32), flat, normals[:, 0].astype(np.float32)
+    return corners.astype(np.float32), normals, flat, normals[:, 0].copy()
+
+
+@compiled
+def _on_surface(sub, tri, verts, vnormals, world, front, normals, flat):  # pragma: no cover
+    """Per sub-triangle: barycentrics of its UV corners in its face's UV triangle (Cramer's rule, clipped to
+    the face and renormalised), the world corners and unit interpolated normals there, the face's front
+    (the direction of the sum of its vertex normals), and whether the three normals are equal."""
+    bary, n = np.empty(3), np.empty(3)
+    for s in range(len(sub)):
+        e1x, e1y = tri[s, 1, 0] - tri[s, 0, 0], tri[s, 1, 1] - tri[s, 0, 1]
+        e2x, e2y = tri[s, 2, 0] - tri[s, 0, 0], tri[s, 2, 1] - tri[s, 0, 1]
+        det = e1x * e2y - e1y * e2x  # nonzero: rasterize left out faces without area
+        for c in range(3):
+            dx, dy = sub[s, c, 0] - tri[s, 0, 0], sub[s, c, 1] - tri[s, 0, 1]
+            b1 = min(max((dx * e2y - dy * e2x) / det, 0.0), 1.0)
+            b2 = min(max((e1x * dy - e1y * dx) / det, 0.0), 1.0)
+            b0 = min(max(1.0 - (dx * e2y - dy * e2x) / det - (e1x * dy - e1y * dx) / det, 0.0), 1.0)
+            total = b0 + b1 + b2
+            bary[0], bary[1], bary[2] = b0 / total, b1 / total, b2 / total
+            length = 0.0
+            for d in range(3):
+                world[s, c, d] = bary[0] * verts[s, 0, d] + bary[1] * verts[s, 1, d] + bary[2] * verts[s, 2, d]
+                n[d] = bary[0] * vnormals[s, 0, d] + bary[1] * vnormals[s, 1, d] + bary[2] * vnormals[s, 2, d]
+                length += n[d] * n[d]
+            length = max(np.sqrt(length), 1e-300)
+            for d in range(3):
+                normals[s, c, d] = n[d] / length
+        length = 0.0
+        for d in range(3):
+            front[s, d] = vnormals[s, 0, d] + vnormals[s, 1, d] + vnormals[s, 2, d]
+            length += front[s, d] * front[s, d]
+        length = max(np.sqrt(length), 1e-300)
+        for d in range(3):
+            front[s, d] /= length
+        flat[s] = True
+        for c in range(1, 3):
+            for d in range(3):
+                if normals[s, c, d] != normals[s, 0, d]:
+                    flat[s] = False
 
 
 def sample(fp: Footprint, pt: Patches, receivers: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

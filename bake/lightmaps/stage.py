@@ -181,8 +181,9 @@ def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = Non
     except ValueError as e:
         raise BakeError(str(e)) from None
     clock.lap("charts")
-    fp = raster.rasterize(lay)
     scene = scene or tasks_mod.occluder_scene(task.occluders)
+    clock.lap("scene")
+    fp = raster.rasterize(lay)
     pt = raster.patches(fp, obj, lay, scene.centre)
     clock.lap("raster")
     key = sampling.object_key(s.seed, task.name)
