@@ -14,8 +14,6 @@ import hashlib
 
 import numpy as np
 
-from .compiled import compiled
-
 #: Replicates per pass by default (`estimator.RaySettings.replicates`): 8 gives the standard error estimate
 #: 7 degrees of freedom (about 27% spread) and nets of samples / 8 points, whose QMC gain 16 replicates of
 #: samples / 16 points give up (1.5x the rays for the same noise at 64 samples, 1.2x at 256: measured on
@@ -104,15 +102,11 @@ def hemisphere_directions(normals: np.ndarray, net: np.ndarray, shifts: np.ndarr
     """World directions, float32 (n * R * m, 3), cosine-distributed about each unit normal (n, 3).
 
     net: (m, >= 2) points of [0, 1)^d, its first two coordinates used; shifts: (n, R, >= 2) per receiver and
-    replicate; normals (n, 3) per receiver or (n, R * m, 3) per ray (`_local_directions`).
+    replicate; normals (n, 3) per receiver (`_local_directions`; per ray: `lightmaps.raster.texel_rays`).
     Ordering: receiver-major, then replicate, then net point.
     """
     n, reps, m = len(normals), shifts.shape[1], len(net)
     local = _local_directions(net, shifts, sphere=False)
-    if normals.ndim == 3:
-        out = np.empty((n * reps * m, 3), np.float32)
-        _about_normals(local.reshape(-1, 3), np.ascontiguousarray(normals.reshape(-1, 3), np.float32), out)
-        return out
     t, b = tangent_frames(normals)
     frame = np.stack([t, b, normals], axis=1).astype(np.float32)
     return np.matmul(local.reshape(n, reps * m, 3), frame).reshape(-1, 3)
@@ -136,18 +130,3 @@ def triangle_grid(k: int) -> np.ndarray:
     uv = np.array(out)
     return np.c_[1.0 - uv.sum(axis=1), uv]
 
-
-@compiled
-def _about_normals(local, normals, out):  # pragma: no cover
-    """out[i] = local[i] in the frame (t, b, n) of normals[i] (`tangent_frames`, per ray)."""
-    for i in range(len(local)):
-        x, y, z = normals[i, 0], normals[i, 1], normals[i, 2]
-        sign = np.float32(1.0) if z >= 0 else np.float32(-1.0)
-        a = np.float32(-1.0) / (sign + z)
-        b = x * y * a
-        t0, t1, t2 = np.float32(1.0) + sign * x * x * a, sign * b, -sign * x
-        b0, b1, b2 = b, sign + y * y * a, -y
-        lx, ly, lz = local[i, 0], local[i, 1], local[i, 2]
-        out[i, 0] = lx * t0 + ly * b0 + lz * x
-        out[i, 1] = lx * t1 + ly * b1 + lz * y
-        out[i, 2] = lx * t2 + ly * b2 + lz * z

@@ -50,15 +50,16 @@ def test_footprints_cover_each_triangle_exactly_and_every_touched_texel():
 
 def test_samples_stay_in_their_texel_and_spread_evenly():
     """Footprint samples of each texel land inside it and on the surface (world = UV here), and cover a
-    fully covered texel uniformly: each quarter of it gets a quarter of the points, within 4 binomial SD."""
+    fully covered texel uniformly: each quarter of it gets a quarter of the points, within 4 binomial SD;
+    their directions are cosine-distributed about the normal."""
     uv = np.array([[0.0, 0.0], [8.0, 0.0], [0.0, 8.0], [8.0, 0.0], [8.0, 8.0], [0.0, 8.0]])
     lay, obj = _flat_layout(uv, size=8)
     fp = raster.rasterize(lay)
     pt = raster.patches(fp, obj, lay, np.zeros(3))
     k = 4096
     rec = np.repeat(np.arange(len(fp.texels)), k)
-    u = np.random.default_rng(2).random((len(rec), 2))
-    pos, normals = raster.sample(fp, pt, rec, u)
+    net = np.random.default_rng(2).random((k, 4))  # one replicate, no shift: net dimensions 2-3 place points
+    pos, dirs = raster.texel_rays(fp, pt, np.arange(len(fp.texels)), net, np.zeros((len(fp.texels), 1, 4)))
     texel = fp.texels[rec]
     tx, ty = texel % 8, texel // 8
     eps = 1e-4  # the origins sit a few ULPs off the surface, and float32
@@ -66,7 +67,10 @@ def test_samples_stay_in_their_texel_and_spread_evenly():
     assert np.all((pos[:, 1] >= ty - eps) & (pos[:, 1] <= ty + 1 + eps))
     # Lifted off the surface along the front normal by the patch's ULP step (at most that of 8 units).
     assert np.all((pos[:, 2] > 0) & (pos[:, 2] <= rays.offset_step(np.float32(8.0))))
-    assert np.allclose(normals, [0, 0, 1])
+    # Directions: unit, about the normal +z, cosine-distributed: E[cos theta] = 2/3 within 4 SD (Var = 1/18;
+    # every texel shares the k net points, so k independent ones).
+    assert np.allclose(np.linalg.norm(dirs, axis=1), 1.0, atol=1e-5) and np.all(dirs[:, 2] >= 0)
+    assert abs(dirs[:, 2].mean() - 2 / 3) < 4 * np.sqrt(1 / 18 / k)
     quarter = (pos[:, 0] - tx >= 0.5).astype(int) * 2 + (pos[:, 1] - ty >= 0.5)
     counts = np.stack([np.bincount(quarter[rec == r], minlength=4) for r in range(len(fp.texels))])
     assert np.all(np.abs(counts - k / 4) < 4 * np.sqrt(k * 0.25 * 0.75))

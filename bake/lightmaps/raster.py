@@ -247,49 +247,83 @@ def _on_surface(sub, tri, verts, vnormals, world, front, normals, flat):  # prag
                     flat[s] = False
 
 
-def sample(fp: Footprint, pt: Patches, receivers: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Ray origins (k, 3) just off the surface and unit interpolated normals (k, 3), float32 in the patches'
-    frame, of samples u (k, 2) in [0, 1)^2 over the footprints of receivers (k,) (indices into fp.texels):
-    u1 picks the sub-triangle by area and, rescaled, with u2 a uniform point in it (compiled: `_sample`)."""
-    origins = np.empty((len(receivers), 3), np.float32)
-    normals = np.empty((len(receivers), 3), np.float32)
-    _sample(fp.search, fp.first, fp.cdf, pt.corners, pt.normals, pt.normal, pt.flat,
-            np.ascontiguousarray(receivers, np.int64), np.ascontiguousarray(u, np.float64), origins, normals)
-    return origins, normals
+def texel_rays(fp: Footprint, pt: Patches, chunk: np.ndarray, net: np.ndarray, shifts: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """Rays of receivers `chunk` (indices into fp.texels): float32 origins just off the surface (the
+    patches' frame) and unit world directions, (k R m, 3) each, receiver-major, then replicate, then net
+    point. Net points (m, 4) shifted per receiver and replicate (shifts (k, R, 4)), modulo 1: dimensions
+    2-3 pick the footprint point (u1 the sub-triangle by area and, rescaled, with u2 a uniform point in it),
+    0-1 the direction, cosine-distributed about the interpolated normal there (`sampling._local_directions`'
+    map and angle sums). One compiled loop (`_texel_rays`)."""
+    k, reps, m = len(chunk), shifts.shape[1], len(net)
+    c0, s0 = np.cos(2 * np.pi * net[:, 1]).astype(np.float32), np.sin(2 * np.pi * net[:, 1]).astype(np.float32)
+    c1 = np.cos(2 * np.pi * shifts[:, :, 1]).astype(np.float32)
+    s1 = np.sin(2 * np.pi * shifts[:, :, 1]).astype(np.float32)
+    origins = np.empty((k * reps * m, 3), np.float32)
+    dirs = np.empty((k * reps * m, 3), np.float32)
+    _texel_rays(fp.search, fp.first, fp.cdf, pt.corners, pt.normals, pt.normal, pt.flat,
+                np.ascontiguousarray(chunk, np.int64), np.ascontiguousarray(net, np.float64),
+                np.ascontiguousarray(shifts, np.float64), c0, s0, c1, s1, origins, dirs)
+    return origins, dirs
 
 
 @compiled
-def _sample(search, first, cdf, corners, normals_at, normal, flat, receivers, u, origins, normals):  # pragma: no cover
-    for i in range(len(receivers)):
-        r = receivers[i]
+def _texel_rays(search, first, cdf, corners, normals_at, normal, flat, chunk, net, shifts, c0, s0, c1, s1,
+                origins, dirs):  # pragma: no cover
+    nrm = np.empty(3, np.float32)
+    k, reps, m = len(chunk), shifts.shape[1], len(net)
+    for i in range(k):
+        r = chunk[i]
         lo_s, hi_s = first[r], first[r + 1] - 1
-        # The first sub-triangle whose cumulative share passes u1 (search = texel + cdf, ascending).
-        key = r + u[i, 0]
-        a_, b_ = lo_s, hi_s
-        while a_ < b_:
-            mid = (a_ + b_) // 2
-            if search[mid] <= key:
-                a_ = mid + 1
-            else:
-                b_ = mid
-        s = a_
-        lo = cdf[s - 1] if s > lo_s else 0.0
-        share = cdf[s] - lo
-        t = (u[i, 0] - lo) / share if share > 0 else 0.0
-        rr = np.float32(np.sqrt(min(max(t, 0.0), 1.0)))
-        u2 = np.float32(u[i, 1])
-        a, b = rr * (np.float32(1.0) - u2), rr * u2
-        for d in range(3):
-            origins[i, d] = corners[s, 0, d] + a * corners[s, 1, d] + b * corners[s, 2, d]
-        if flat[s]:
-            for d in range(3):
-                normals[i, d] = normal[s, d]
-        else:
-            n0 = normals_at[s, 0, 0] + a * (normals_at[s, 1, 0] - normals_at[s, 0, 0]) + \
-                b * (normals_at[s, 2, 0] - normals_at[s, 0, 0])
-            n1 = normals_at[s, 0, 1] + a * (normals_at[s, 1, 1] - normals_at[s, 0, 1]) + \
-                b * (normals_at[s, 2, 1] - normals_at[s, 0, 1])
-            n2 = normals_at[s, 0, 2] + a * (normals_at[s, 1, 2] - normals_at[s, 0, 2]) + \
-                b * (normals_at[s, 2, 2] - normals_at[s, 0, 2])
-            length = max(np.float32(np.sqrt(n0 * n0 + n1 * n1 + n2 * n2)), np.float32(1e-30))
-            normals[i, 0], normals[i, 1], normals[i, 2] = n0 / length, n1 / length, n2 / length
+        for q in range(reps):
+            for j in range(m):
+                out = (i * reps + q) * m + j
+                u1 = net[j, 2] + shifts[i, q, 2]
+                u1 -= np.floor(u1)
+                u2 = net[j, 3] + shifts[i, q, 3]
+                u2 -= np.floor(u2)
+                # The first sub-triangle whose cumulative share passes u1 (search = texel + cdf, ascending).
+                key = r + u1
+                a_, b_ = lo_s, hi_s
+                while a_ < b_:
+                    mid = (a_ + b_) // 2
+                    if search[mid] <= key:
+                        a_ = mid + 1
+                    else:
+                        b_ = mid
+                s = a_
+                lo = cdf[s - 1] if s > lo_s else 0.0
+                share = cdf[s] - lo
+                t = (u1 - lo) / share if share > 0 else 0.0
+                rr = np.float32(np.sqrt(min(max(t, 0.0), 1.0)))
+                a, b = rr * (np.float32(1.0) - np.float32(u2)), rr * np.float32(u2)
+                for d in range(3):
+                    origins[out, d] = corners[s, 0, d] + a * corners[s, 1, d] + b * corners[s, 2, d]
+                if flat[s]:
+                    for d in range(3):
+                        nrm[d] = normal[s, d]
+                else:
+                    length = np.float32(0.0)
+                    for d in range(3):
+                        nrm[d] = normals_at[s, 0, d] + a * (normals_at[s, 1, d] - normals_at[s, 0, d]) + \
+                            b * (normals_at[s, 2, d] - normals_at[s, 0, d])
+                        length += nrm[d] * nrm[d]
+                    length = max(np.float32(np.sqrt(length)), np.float32(1e-30))
+                    for d in range(3):
+                        nrm[d] /= length
+                # Cosine hemisphere about +z (r = sqrt(u), z = sqrt(1 - u)), phi = 2 pi (net + shift).
+                u = np.float32(net[j, 0]) + np.float32(shifts[i, q, 0])
+                if u >= 1.0:
+                    u -= np.float32(1.0)
+                rho = np.float32(np.sqrt(u))
+                lx = rho * (c0[j] * c1[i, q] - s0[j] * s1[i, q])
+                ly = rho * (s0[j] * c1[i, q] + c0[j] * s1[i, q])
+                lz = np.float32(np.sqrt(max(np.float32(1.0) - u, np.float32(0.0))))
+                # Into the normal's frame: Duff et al. 2017's branch-free basis (`sampling.tangent_frames`).
+                x, y, z = nrm[0], nrm[1], nrm[2]
+                sign = np.float32(1.0) if z >= 0 else np.float32(-1.0)
+                e = np.float32(-1.0) / (sign + z)
+                f = x * y * e
+                dirs[out, 0] = lx * (np.float32(1.0) + sign * x * x * e) + ly * f + lz * x
+                dirs[out, 1] = lx * sign * f + ly * (sign + y * y * e) + lz * y
+                dirs[out, 2] = -lx * sign * x - ly * y + lz * z

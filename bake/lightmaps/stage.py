@@ -160,12 +160,7 @@ def _rays_for(fp: raster.Footprint, pt: raster.Patches, net: np.ndarray, key: np
     surface), the interpolated normal there and a cosine direction about it."""
 
     def rays_for(chunk: np.ndarray, replicate_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        shifts = sampling.receiver_shifts(key, fp.texels[chunk], replicate_ids, 4)
-        u = net[None, None, :, 2:4] + shifts[:, :, None, 2:4]
-        u -= np.floor(u)
-        per = len(replicate_ids) * len(net)
-        origins, normals = raster.sample(fp, pt, np.repeat(chunk, per), u.reshape(-1, 2))
-        return origins, sampling.hemisphere_directions(normals.reshape(len(chunk), per, 3), net, shifts)
+        return raster.texel_rays(fp, pt, chunk, net, sampling.receiver_shifts(key, fp.texels[chunk], replicate_ids, 4))
 
     return rays_for
 
@@ -189,12 +184,10 @@ def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = Non
     key = sampling.object_key(s.seed, task.name)
     n = len(fp.texels)
     back = np.zeros(n)
-    probe_rays = 0
+    probe_cast = 0
     if n and s.distance > 0 and s.inside_threshold is not None:
-        probe = _rays_for(fp, pt, sampling.sobol_net(estimator.INSIDE_RAYS, s.seed + 1, 4),
-                          key ^ estimator.INSIDE_SALT)
-        back = estimator.back_fraction(scene, probe, np.arange(n), jobs, progress)
-        probe_rays = n * estimator.INSIDE_RAYS
+        back = estimator.back_fraction(scene, probe_rays(fp, pt, s, key), np.arange(n), jobs, progress)
+        probe_cast = n * estimator.INSIDE_RAYS
     invalid = back > s.inside_threshold if s.inside_threshold is not None else np.zeros(n, bool)
     clock.lap("probe")
     if s.distance > 0:
@@ -229,7 +222,7 @@ def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = Non
     clock.lap("check")
     return Result(lay, image, flags.reshape(h, w), fp.texels, values[:, 1].astype(np.float32),
                   samples.astype(np.int32), stats, clock.seconds, representation, warnings=warnings,
-                  rays=cast + probe_rays + check_rays, seconds=time.perf_counter() - start)
+                  rays=cast + probe_cast + check_rays, seconds=time.perf_counter() - start)
 
 
 def check_error(task: Task, lay: charts.Layout, image: np.ndarray, scene: rays.RayScene, jobs: int = 1,
@@ -249,6 +242,11 @@ def check_error(task: Task, lay: charts.Layout, image: np.ndarray, scene: rays.R
 def ao_rays(fp: raster.Footprint, pt: raster.Patches, s: Settings, key: np.uint64) -> estimator.RaysFor:
     """The AO rays of a layout's texels (`_rays_for` with the stage's Sobol net)."""
     return _rays_for(fp, pt, sampling.sobol_net(s.net_size, s.seed, 4), key)
+
+
+def probe_rays(fp: raster.Footprint, pt: raster.Patches, s: Settings, key: np.uint64) -> estimator.RaysFor:
+    """The inside-geometry probe rays of a layout's texels (`_rays_for`, INSIDE_RAYS, their own stream)."""
+    return _rays_for(fp, pt, sampling.sobol_net(estimator.INSIDE_RAYS, s.seed + 1, 4), key ^ estimator.INSIDE_SALT)
 
 
 class _Phases:
