@@ -13,12 +13,13 @@ cosine weighted: our falloff 0, Cycles' AO pass with the world's AO distance), 2
 - **Noise** of one side at one sample count: RMS over the compared values of (seed a - seed b) / sqrt(2).
   Lightmaps compare the texels we cover (not found inside geometry) that Blender also baked (a texel
   centre inside a triangle; ours are conservative), vertices our unique receivers (position + normal) that
-  Blender's vertices match. The fitted noise leaves out values that are not ray noise: *unstable* ones
-  (the two seeds differ by more than `OUTLIER` at the largest sample count: a decision that flips with
-  the seed, such as our inside-geometry test of a vertex on a wall's foot, or a least-squares fit's
-  surface points) and *disagreeing* ones (the two sides' best estimates differ by more than `OUTLIER`:
-  geometry they treat differently, below). The shares left out, and the noise over all values, are
-  printed too.
+  Blender's vertices match, less those where the two sides' best estimates differ by more than
+  `OUTLIER` (geometry they treat differently, below). The fitted noise is that RMS sigma-clipped at
+  `CLIP` x RMS: ray noise has light tails, so clipping leaves out almost none of it, while values that
+  flip with the seed (our inside-geometry test of a vertex on a wall's foot, a buried vertex moved to
+  another spot, a least-squares fit's surface points) sit far out and would otherwise set the RMS. The
+  clipped share and the plain RMS over all values are printed too: the latter is the noise a user who
+  re-bakes with another seed sees.
 - **Equal noise**: per side, noise = c N^k (fitted in log-log) and time = t0 + t1 N (least squares), so
   each side's time at a common target noise (default: Blender's at its largest sample count); the ratio
   is Blender's time over ours. A target outside a side's measured noise range is extrapolated, marked `*`.
@@ -32,8 +33,8 @@ cosine weighted: our falloff 0, Cycles' AO pass with the world's AO distance), 2
   AO is compared with our `point` method (AO at the vertex, Blender's quantity) and our default
   `least_squares` (values fitted over the faces: not the same quantity, so expect a bias).
 - **Contention**: the machine may be shared; each timed run waits for idle CPUs and records the other
-  processes' share of the CPUs meanwhile (`others`), a run they disturbed by more than `CONTENDED` runs
-  once more. numba compiles our loops on first use (cached on disk): an untimed warm-up bake comes first.
+  processes' share of the CPUs meanwhile (`others`); a run they disturbed by more than `CONTENDED` is
+  repeated (`ATTEMPTS` in all) and the least disturbed kept. numba compiles our loops on first use (cached on disk): an untimed warm-up bake comes first.
 
 Usage: python benchmarks/vs_blender.py [LEVEL.glb ...] [--quick] [--work build/vs_blender]
        [--blender-python /tmp/bpyenv/bin/python] [--jobs 2] [--distance 2] [--seeds 1 2]
@@ -53,6 +54,7 @@ import shutil
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -75,14 +77,21 @@ OUTLIER = 0.25
 OFF = {"vertex_ao": "vertex_ao.receivers=[]", "lightmap_ao": "lightmap_ao.receivers=[]",
        "ao_fields": "ao_fields.receivers=[]", "character_ao": "character_ao.receivers=[]",
        "occluders": "occluders.sources=[]"}
+#: Farthest extrapolation of a noise fit, as a multiple of the largest sample count measured.
+REACH = 16
+#: Sigma clipping of a side's noise: values beyond CLIP x RMS are not ray noise.
+CLIP = 5.0
 #: Share of the CPUs other processes may use while a bake is timed; above it the bake waits or reruns.
 CONTENDED = 0.1
+#: Tries at a timed run the others disturbed.
+ATTEMPTS = 3
 #: Longest wait for idle CPUs before a timed run, seconds.
 MAX_WAIT = 300.0
 #: What a timed run recorded beside its outputs: its command, wall seconds, the others' CPU share.
 RUN_FILE = "vs_blender_run.json"
 #: Position (metres) and normal tolerance when matching Blender's vertices to our receivers.
 MATCH_TOLERANCE = 1e-3
+#: Normals enter the match scaled by this, so a position within MATCH_TOLERANCE and a normal within 0.1 match.
 NORMAL_WEIGHT = 0.01
 
 
@@ -181,22 +190,36 @@ def wait_idle(limit: float = MAX_WAIT) -> None:
         time.sleep(4.0)
 
 
-def measured(cmd: list[str], cwd: Path | None, prepare) -> tuple[subprocess.CompletedProcess, float, float]:
-    """Run `cmd` on idle cores: (its result, wall seconds, the others' share of the CPUs meanwhile: the
-    machine's busy time less the child's). A run the others disturbed by more than CONTENDED is run
-    again once, after waiting for idle; `prepare` runs before each try."""
-    for attempt in range(2):
+def measured(cmd: list[str], cwd: Path | None, out: Path, collect: Callable[[subprocess.CompletedProcess], dict],
+             reuse: bool = False) -> tuple[dict, float, float]:
+    """Run `cmd` on idle cores into the fresh folder `out`: (what `collect` reads from the finished run,
+    wall seconds, the others' share of the CPUs meanwhile: the machine's busy time less the child's).
+    A run the others disturbed by more than CONTENDED is run again (ATTEMPTS in all, after waiting for
+    idle) and the least disturbed one kept: the outputs are the same bytes each time, only the times
+    differ. The kept figures go into out/RUN_FILE; `reuse` takes them from there when `cmd` is the same."""
+    path = out / RUN_FILE
+    if reuse and path.is_file():
+        kept = json.loads(path.read_text())
+        if kept["command"] == cmd:
+            return kept["data"], kept["wall"], kept["others"]
+    best = None
+    for attempt in range(ATTEMPTS):
         wait_idle()
-        prepare()
+        shutil.rmtree(out, ignore_errors=True)
         b0, c0, t0 = busy_seconds(), children_seconds(), time.perf_counter()
-        done = subprocess.run(cmd, capture_output=True, text=True, cwd=cwd)
+        done = subprocess.run(cmd, check=False, capture_output=True, text=True, cwd=cwd)
         wall = time.perf_counter() - t0
         others = max(0.0, (busy_seconds() - b0) - (children_seconds() - c0)) / (wall * os.cpu_count())
-        if others < CONTENDED or done.returncode:
+        if done.returncode:
+            raise SystemExit(f"{Path(cmd[1]).name} failed ({done.returncode}): {done.stderr.strip()[-2000:]}")
+        if best is None or others < best[2]:
+            best = (collect(done), wall, others)
+        if others < CONTENDED:
             break
-        print(f"  (others used {100 * others:.0f}% of the CPUs during the run: {'again' if attempt == 0 else 'kept'})",
-              flush=True)
-    return done, wall, others
+        print(f"  (others used {100 * others:.0f}% of the CPUs during the run"
+              f"{': again' if attempt < ATTEMPTS - 1 else ''})", flush=True)
+    path.write_text(json.dumps({"command": cmd, "data": best[0], "wall": best[1], "others": best[2]}))
+    return best
 
 
 # --- our side --------------------------------------------------------------------------------------
@@ -205,29 +228,12 @@ def measured(cmd: list[str], cwd: Path | None, prepare) -> tuple[subprocess.Comp
 def bake_ours(level: Path, out: Path, cfg_path: Path, sets: list[str], jobs: int,
               reuse: bool = False) -> tuple[dict, float, float]:
     """`bake level` in a fresh folder (a cached object would report 0 s); (report, process wall seconds,
-    the other processes' share of the CPUs meanwhile). `reuse`: an earlier run's, when its command was the
-    same (to re-analyse without re-baking)."""
+    the other processes' share of the CPUs meanwhile)."""
     cmd = [sys.executable, "-m", "cli.main", "level", str(level), "-c", str(cfg_path), "-o", str(out),
            "--jobs", str(jobs), "--json"] + [a for s in sets for a in ("--set", s)]
-    kept = earlier(out, cmd) if reuse else None
-    if kept:
-        return json.loads((out / "report.json").read_text()), kept["wall"], kept["others"]
     # Run from the work folder: `-m` puts the current folder first on sys.path, and this process's `bake`
     # (PYTHONPATH or the installed one) must be the one that bakes, not a checkout's in the cwd.
-    done, wall, others = measured(cmd, out.parent, lambda: shutil.rmtree(out, ignore_errors=True))
-    if done.returncode:
-        raise SystemExit(f"bake failed ({done.returncode}): {done.stderr.strip()}")
-    (out / RUN_FILE).write_text(json.dumps({"command": cmd, "wall": wall, "others": others}))
-    return json.loads(done.stdout), wall, others
-
-
-def earlier(out: Path, cmd: list[str]) -> dict | None:
-    """What `measured` recorded for `cmd` in `out` (RUN_FILE), if that is what ran there."""
-    path = out / RUN_FILE
-    if not path.is_file():
-        return None
-    kept = json.loads(path.read_text())
-    return kept if kept["command"] == cmd else None
+    return measured(cmd, out.parent, out, lambda done: json.loads(done.stdout), reuse)
 
 
 def read_pages(out: Path) -> dict[int, tuple[np.ndarray, dict]]:
@@ -327,15 +333,8 @@ def blender_runs(kind: str, level_glb: Path, work: Path, args, pages: dict[int, 
            "--samples", *map(str, args.blender_samples), "--seeds", *map(str, args.seeds),
            "--distance", str(args.distance), "--threads", str(args.jobs),
            "--pages", json.dumps({str(k): list(v) for k, v in pages.items()})]
-    kept = earlier(out, cmd) if args.reuse else None
-    if kept:
-        wall, others = kept["wall"], kept["others"]
-    else:
-        done, wall, others = measured(cmd, None, lambda: shutil.rmtree(out, ignore_errors=True))
-        if done.returncode:
-            raise SystemExit(f"Blender failed ({done.returncode}): {done.stderr.strip()[-2000:]}")
-        (out / RUN_FILE).write_text(json.dumps({"command": cmd, "wall": wall, "others": others}))
-    summary = json.loads((out / "blender.json").read_text())
+    summary, wall, others = measured(cmd, None, out, lambda _: json.loads((out / "blender.json").read_text()),
+                                     args.reuse)
     runs = []
     for r in summary["runs"]:
         name = f"s{r['samples']}_seed{r['seed']}"
@@ -377,20 +376,35 @@ def by_samples(runs: list[Run], values: dict[int, np.ndarray]) -> dict[int, list
     return dict(sorted(groups.items()))
 
 
-def noise(pair: list[tuple[Run, np.ndarray]], keep: np.ndarray | None = None) -> float:
-    """One estimate's standard deviation from two seeds: RMS of (a - b) / sqrt(2) over the kept values."""
+def seed_difference(pair: list[tuple[Run, np.ndarray]]) -> np.ndarray:
+    """(seed a - seed b) / sqrt(2) per value: an estimate's own noise, sampled."""
     (_, a), (_, b) = pair[:2]
-    d = a - b if keep is None else a[keep] - b[keep]
-    return float(np.sqrt(np.mean(d ** 2) / 2))
+    return (a - b) / math.sqrt(2)
+
+
+def clipped(d: np.ndarray, keep: np.ndarray) -> tuple[float, np.ndarray]:
+    """RMS of d over `keep`, iteratively leaving out |d| > CLIP x RMS (sigma clipping); (RMS, the values
+    left out). Ray noise has light tails, so that leaves out almost nothing of it; values that flip with
+    the seed (an inside-geometry decision, a fit's surface points) are far out, and would set the RMS."""
+    out = np.zeros(d.shape, bool)
+    for _ in range(50):
+        rms = float(np.sqrt(np.mean(d[keep & ~out] ** 2)))
+        new = np.abs(d) > CLIP * rms
+        if np.array_equal(new, out):
+            break
+        out = new
+    return rms, out & keep
 
 
 @dataclass
 class Side:
-    """One side's measurements per sample count (noise over the kept values and over all) and its fits."""
+    """One side's measurements per sample count (clipped noise, noise over all values, the clipped share)
+    and its fits."""
 
     samples: np.ndarray
     noise: np.ndarray
     noise_all: np.ndarray
+    clipped: np.ndarray
     seconds: np.ndarray
     wall: np.ndarray
     others: np.ndarray
@@ -417,25 +431,23 @@ class Side:
         """Everything measured and fitted, and the samples and times at noise `target`."""
         n = self.samples_at(target)
         return {"samples": self.samples.tolist(), "noise": self.noise.tolist(), "noise_all": self.noise_all.tolist(),
+                "clipped": self.clipped.tolist(),
                 "seconds": self.seconds.tolist(), "wall": self.wall.tolist(), "others": self.others.tolist(),
                 "slope": self.slope(), "samples_at_target": n, "seconds_at_target": self.time_at(n),
                 "wall_at_target": self.time_at(n, wall=True), "extrapolated": self.extrapolated(target)}
 
 
-def side(groups: dict[int, list[tuple[Run, np.ndarray]]], keep: np.ndarray) -> Side:
-    """A side's noise, seed-averaged times and the others' largest CPU share per sample count."""
+def side(groups: dict[int, list[tuple[Run, np.ndarray]]], keep: np.ndarray) -> tuple[Side, np.ndarray]:
+    """A side's noise (clipped, over `keep`; and over all values), seed-averaged times and the others'
+    largest CPU share per sample count; and the values clipped at its largest sample count."""
     g = list(groups.values())
-    return Side(np.array(list(groups), float), np.array([noise(x, keep) for x in g]), np.array([noise(x) for x in g]),
+    noises = [clipped(seed_difference(x), keep) for x in g]
+    every = [float(np.sqrt(np.mean(seed_difference(x) ** 2))) for x in g]
+    return Side(np.array(list(groups), float), np.array([n for n, _ in noises]), np.array(every),
+                np.array([out.sum() / keep.sum() for _, out in noises]),
                 np.array([np.mean([r.seconds for r, _ in x]) for x in g]),
                 np.array([np.mean([r.wall for r, _ in x]) for x in g]),
-                np.array([max(r.others for r, _ in x) for x in g]))
-
-
-def unstable(groups: dict[int, list[tuple[Run, np.ndarray]]]) -> np.ndarray:
-    """Values whose two seeds differ by more than OUTLIER at the largest sample count: a decision that
-    flips with the seed (our inside-geometry tests, a least-squares fit's surface points), not ray noise."""
-    (_, a), (_, b) = groups[max(groups)][:2]
-    return np.abs(a - b) > OUTLIER
+                np.array([max(r.others for r, _ in x) for x in g])), noises[-1][1]
 
 
 def agreement(ours: np.ndarray, blender: np.ndarray, keep: np.ndarray, noise_ours: float,
@@ -454,21 +466,24 @@ def compare(label: str, ours_runs: list[Run], blender_runs: list[Run], ours_vals
             target_noise: float | None, subset: np.ndarray | None = None) -> dict:
     """Noise, equal-noise times and agreement of one (level, kind, method) from compared value arrays.
 
-    The noise is fitted over the kept values: neither side unstable (`unstable`) and the two sides within
-    OUTLIER of each other (geometry they treat differently); the shares left out are reported, and the
-    noise over all values too. `subset`: a further mask for the agreement figures alone (`interior`)."""
+    Each side's noise is its clipped RMS (`clipped`) over the values where the two sides' best estimates
+    agree within OUTLIER (elsewhere they treat the geometry differently); the clipped shares and the
+    noise over all values are reported too. Agreement is over the values neither side clipped at its
+    largest sample count. `subset`: a further mask for the agreement figures alone (`interior`)."""
     go, gb = by_samples(ours_runs, ours_vals), by_samples(blender_runs, bl_vals)
     best_o = np.mean([v for _, v in go[max(go)]], axis=0)
     best_b = np.mean([v for _, v in gb[max(gb)]], axis=0)
-    unstable_o, unstable_b = unstable(go), unstable(gb)
-    keep = ~(unstable_o | unstable_b | (np.abs(best_b - best_o) > OUTLIER))
-    so, sb = side(go, keep), side(gb, keep)
+    agree = np.abs(best_b - best_o) <= OUTLIER
+    (so, clip_o), (sb, clip_b) = side(go, agree), side(gb, agree)
+    keep = agree & ~clip_o & ~clip_b
     target = target_noise or float(sb.noise[-1])
     ours, blender = so.at(target), sb.at(target)
-    result = {"label": label, "target_noise": target, "ours": ours, "blender": blender,
-              "ratio": blender["seconds_at_target"] / ours["seconds_at_target"],
-              "ratio_wall": blender["wall_at_target"] / ours["wall_at_target"],
-              "unstable_ours": float(unstable_o.mean()), "unstable_blender": float(unstable_b.mean()),
+    # A side whose noise hardly falls with samples (a floor) reaches the target, if ever, far beyond what
+    # was measured: no time is given for it.
+    reached = all(x["samples_at_target"] <= REACH * max(x["samples"]) for x in (ours, blender))
+    result = {"label": label, "target_noise": target, "ours": ours, "blender": blender, "reached": reached,
+              "ratio": blender["seconds_at_target"] / ours["seconds_at_target"] if reached else None,
+              "ratio_wall": blender["wall_at_target"] / ours["wall_at_target"] if reached else None,
               "agreement": agreement(best_o, best_b, keep, float(so.noise[-1]), float(sb.noise[-1]))}
     if subset is not None:
         result["agreement_interior"] = agreement(best_o[subset], best_b[subset], keep[subset],
@@ -487,8 +502,15 @@ def compare_lightmaps(ours: list[Run], blender: list[Run], domain: dict, label: 
     ov = {id(r): flat(r, mask) for r in ours}
     bv = {id(r): flat(r, mask) for r in blender}
     result = compare(label, ours, blender, ov, bv, target, subset)
-    result["compared"] = (f"{sum(int(m.sum()) for m in mask.values()):,} of "
-                          f"{sum(int(m.sum()) for m in domain.values()):,} texels")
+    ours_texels, both = sum(int(m.sum()) for m in domain.values()), sum(int(m.sum()) for m in mask.values())
+    result["compared"] = f"{both:,} of {ours_texels:,} texels"
+    # Cycles bakes only texels whose centre lies in a triangle; where triangles are smaller than texels it
+    # skips many that we bake. Its per-sample cost scaled to our texel count (the fixed part kept):
+    b = result["blender"]
+    t1, t0 = np.polyfit(b["samples"], b["seconds"], 1)
+    scaled = t0 + t1 * b["samples_at_target"] * ours_texels / both
+    result["blender_texel_scaled_seconds"] = float(scaled)
+    result["ratio_texel_scaled"] = float(scaled / result["ours"]["seconds_at_target"])
     return result
 
 
@@ -514,21 +536,31 @@ def print_agreement(name: str, a: dict) -> None:
 
 def print_result(r: dict) -> None:
     """One comparison: both sides' noise and time per sample count, the equal-noise line, agreement."""
-    print(f"\n{r['label']}: {r['compared']}, target noise {r['target_noise']:.4f}; unstable across seeds "
-          f"(|a - b| > {OUTLIER}): ours {100 * r['unstable_ours']:.2f}%, Blender {100 * r['unstable_blender']:.2f}%")
-    print(f"  {'side':8} {'samples':>8} {'noise':>8} {'(all)':>8} {'bake s':>8} {'process s':>10} {'others':>7}")
+    print(f"\n{r['label']}: {r['compared']}, target noise {r['target_noise']:.4f}")
+    print(f"  {'side':8} {'samples':>8} {'noise':>8} {'clipped':>8} {'all':>8} {'bake s':>8} {'process s':>10} "
+          f"{'others':>7}")
     for name in ("ours", "blender"):
         s = r[name]
-        for n, e, q, t, w, o in zip(s["samples"], s["noise"], s["noise_all"], s["seconds"], s["wall"],
-                                    s["others"]):
-            print(f"  {name:8} {n:8.0f} {e:8.4f} {q:8.4f} {t:8.2f} {w:10.2f} {100 * o:6.0f}%")
+        for n, e, c, q, t, w, o in zip(s["samples"], s["noise"], s["clipped"], s["noise_all"], s["seconds"],
+                                       s["wall"], s["others"]):
+            print(f"  {name:8} {n:8.0f} {e:8.4f} {100 * c:7.2f}% {q:8.4f} {t:8.2f} {w:10.2f} {100 * o:6.0f}%")
     print(f"  {'side':8} {'N@target':>8} {'slope':>8} {'bake s':>8} {'process s':>10}")
     for name in ("ours", "blender"):
         s = r[name]
         star = "*" if s["extrapolated"] else " "
-        print(f"  {name:8} {s['samples_at_target']:8.0f} {s['slope']:8.2f} {s['seconds_at_target']:8.2f}{star}"
-              f" {s['wall_at_target']:10.2f}")
-    print(f"  ratio Blender / ours at equal noise: {r['ratio']:.2f}x (bake), {r['ratio_wall']:.2f}x (process)")
+        if s["samples_at_target"] > REACH * max(s["samples"]):
+            print(f"  {name:8} {'> ' + str(REACH * max(s['samples'])):>8} {s['slope']:8.2f} (the noise hardly falls: "
+                  f"not reached)")
+        else:
+            print(f"  {name:8} {s['samples_at_target']:8.0f} {s['slope']:8.2f} {s['seconds_at_target']:8.2f}{star}"
+                  f" {s['wall_at_target']:10.2f}")
+    if r["reached"]:
+        print(f"  ratio Blender / ours at equal noise: {r['ratio']:.2f}x (bake), {r['ratio_wall']:.2f}x (process)")
+    else:
+        print("  ratio Blender / ours at equal noise: none (a side does not reach the target noise)")
+    if "ratio_texel_scaled" in r and r["reached"]:
+        print(f"  Blender's per-sample time scaled to all our texels ({r['compared']} compared): "
+              f"{r['blender_texel_scaled_seconds']:.2f} s -> {r['ratio_texel_scaled']:.2f}x")
     print_agreement("all", r["agreement"])
     if "agreement_interior" in r:
         print_agreement("interior texels", r["agreement_interior"])
@@ -612,9 +644,14 @@ def main() -> None:
     print("\nsummary: Blender bake time / our stage time at equal noise")
     for r in results:
         a = r["agreement"]
-        print(f"  {r['label']:34} noise {r['target_noise']:.4f}: ours {r['ours']['seconds_at_target']:7.2f} s, "
-              f"Blender {r['blender']['seconds_at_target']:7.2f} s -> {r['ratio']:5.2f}x "
-              f"(process {r['ratio_wall']:5.2f}x); Blender - ours {a['mean']:+.4f}, kept {a['mean_kept']:+.4f}")
+        where = f"  {r['label']:34} noise {r['target_noise']:.4f}: "
+        if r["reached"]:
+            where += (f"ours {r['ours']['seconds_at_target']:7.2f} s, Blender {r['blender']['seconds_at_target']:7.2f}"
+                      f" s -> {r['ratio']:5.2f}x (process {r['ratio_wall']:5.2f}x")
+            where += f", texels scaled {r['ratio_texel_scaled']:5.2f}x); " if "ratio_texel_scaled" in r else "); "
+        else:
+            where += "not reached by a side; "
+        print(where + f"Blender - ours {a['mean']:+.4f}, kept {a['mean_kept']:+.4f}")
     if args.json:
         args.json.write_text(json.dumps(results, indent=1))
 
