@@ -23,6 +23,14 @@ MAX_SAMPLES = 1 << 16
 #: Probe rays per receiver for the inside-geometry test (one Sobol net, its own rotation stream).
 INSIDE_RAYS = 16
 INSIDE_SALT = np.uint64(0x5EED_1A51DE)
+
+
+def probe_net(dims: int = 2) -> np.ndarray:
+    """The inside-geometry probe's net (INSIDE_RAYS points, `dims`). It, and the probe's rotations (keyed by
+    INSIDE_SALT and the receiver alone), do not depend on the `seed` setting: whether a receiver is inside
+    geometry is the geometry's, and a re-bake with another seed must not flip it (a vertex at a wall's foot
+    read AO 0 with one seed and 0.5 with another, `benchmarks/vs_blender.py`)."""
+    return sampling.sobol_net(INSIDE_RAYS, 1, dims)
 #: Rays per block handed to one thread: large enough for Embree's batching, small enough for memory.
 BLOCK_RAYS = 1 << 18
 
@@ -309,10 +317,10 @@ def estimate(scene: rays.RayScene, points: np.ndarray, normals: np.ndarray, key:
                         np.ones((n, settings.replicates)) if replicates else None)
     origins = rays.offset_origins(scene.to_local(points), normals)
     normals = np.array(normals, np.float64)
-    probe_net = sampling.sobol_net(INSIDE_RAYS, settings.seed + 1)
+    net = probe_net()
 
     def probe(org: np.ndarray, nrm: np.ndarray) -> RaysFor:
-        return lambda chunk, reps: block_rays(org, nrm, probe_net, key ^ INSIDE_SALT, chunk, reps)
+        return lambda chunk, reps: block_rays(org, nrm, net, INSIDE_SALT, chunk, reps)
 
     probe_rays = 0
     if settings.inside_threshold is not None:

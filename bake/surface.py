@@ -54,9 +54,11 @@ def spread(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray, count: 
 
 
 def seeds(seed: int, name: str, purpose: str) -> tuple[int, np.uint64]:
-    """(the Sobol seed of an object's point set, the key of their rays), its own per object and purpose."""
-    key = sampling.object_key(seed, f"{name}\0{purpose}")
-    return int(key), key
+    """(the Sobol seed of an object's point set, the key of their rays), its own per object and purpose.
+    Where the points lie does not depend on `seed`, only their rays do: a re-bake with another seed then
+    differs by the ray noise the standard error reports (a least-squares fit whose points moved with the
+    seed differed 5x more than its SE said, `benchmarks/vs_blender.py`)."""
+    return int(sampling.object_key(0, f"{name}\0{purpose}")), sampling.object_key(seed, f"{name}\0{purpose}")
 
 
 def held_out_error(scene: rays.RayScene, vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray,

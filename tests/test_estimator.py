@@ -98,3 +98,24 @@ def test_back_faces_are_judged_by_the_face_plane_on_smooth_shaded_boxes():
     t, back = rays.hits(scene, scene.to_local(outside), dirs, math.inf)
     assert (t < 1e30).sum() > 1000 and not back.any()
     assert rays.back_hits(scene, scene.to_local(inside), dirs, math.inf).all()
+
+
+def test_the_seed_varies_the_rays_not_what_is_inside():
+    """Points along a wall's foot, some just inside the wall, some just outside: which ones are inside (and
+    moved out) is the same for every seed; the AO values are not (the seed varies the rays)."""
+    bv, bf = _box((-2.0, 0.0, -0.1), (2.0, 2.0, 0.1))
+    gv, gf, _ = grid(8, -4.0, 4.0, -4.0, 4.0)
+    gv = gv[:, [0, 2, 1]]
+    v, f = np.concatenate([bv, gv]), np.concatenate([bf, gf[:, [0, 2, 1]] + len(bv)])
+    scene = rays.build_scene([(v, f, np.tile([0.0, 1.0, 0.0], (len(v), 1)))])
+    z = np.linspace(-0.2, 0.2, 41)
+    points = np.stack([np.zeros_like(z), np.full_like(z, 1e-3), z], axis=1)
+    normals = np.tile([0.0, 1.0, 0.0], (len(z), 1))
+    toward = (points + [0.0, 0.0, 0.3], normals)  # a face point of theirs outside the wall
+    runs = [estimator.estimate(scene, points, normals, sampling.object_key(seed, "foot"),
+                               estimator.RaySettings(samples=64, distance=1.0), toward=toward)
+            for seed in (0, 1, 2)]
+    assert runs[0].inside.any() or runs[0].moved.any()
+    for other in runs[1:]:
+        assert np.array_equal(other.inside, runs[0].inside) and np.array_equal(other.moved, runs[0].moved)
+    assert not np.array_equal(runs[1].ao, runs[0].ao)

@@ -245,8 +245,8 @@ def ao_rays(fp: raster.Footprint, pt: raster.Patches, s: Settings, key: np.uint6
 
 
 def probe_rays(fp: raster.Footprint, pt: raster.Patches, s: Settings, key: np.uint64) -> estimator.RaysFor:
-    """The inside-geometry probe rays of a layout's texels (`_rays_for`, INSIDE_RAYS, their own stream)."""
-    return _rays_for(fp, pt, sampling.sobol_net(estimator.INSIDE_RAYS, s.seed + 1, 4), key ^ estimator.INSIDE_SALT)
+    """The inside-geometry probe rays of a layout's texels (`_rays_for`, `estimator.probe_net`: not the seed's)."""
+    return _rays_for(fp, pt, estimator.probe_net(4), estimator.INSIDE_SALT)
 
 
 class _Phases:
