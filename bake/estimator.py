@@ -2,9 +2,10 @@
 probes, and hemisphere AO at points (`estimate`: vertices, field checks, character checks).
 
 AO(x) = 1 - (1/pi) * integral over the hemisphere of w(t(x, w)) (n.w) dw, with w(t) = (1 - t/D)^p for
-t < D, else 0 (p = 0: binary within D) (docs/ARCHITECTURE.md, "The AO quantity"). Each pass casts `replicates` (8) replicates of an
-m-point scrambled Sobol net per receiver (`bake.sampling`); a receiver's estimate is 1 - the mean of its
-replicate means, and its standard error the spread of those means. A stage supplies the rays of a block of
+t < D, else 0 (p = 0: binary within D) (docs/ARCHITECTURE.md, "The AO quantity"). Each pass casts
+`replicates` (8) m-point blocks of one scrambled Sobol sequence per receiver (`bake.sampling.Sequence`); a
+receiver's estimate is 1 - the mean of its replicate means, and its standard error the spread of those
+means (conservative: the blocks stratify each other). A stage supplies the rays of a block of
 receivers for given replicates (`RaysFor`): fixed origins for vertices, points spread over a texel's
 footprint for lightmaps.
 """
@@ -284,16 +285,16 @@ class Estimate:
     replicates: np.ndarray | None = None
 
 
-def block_rays(origins: np.ndarray, normals: np.ndarray, net: np.ndarray, key: np.uint64, chunk: np.ndarray,
-               replicate_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def block_rays(origins: np.ndarray, normals: np.ndarray, net: np.ndarray | sampling.Sequence, key: np.uint64,
+               chunk: np.ndarray, replicate_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The rays of receivers `chunk` for replicates `replicate_ids`: float32 origins and directions (k, 3).
 
     origins: offset ray origins of all receivers (scene frame); normals: their unit normals (world).
     Receiver-major, then replicate, then net point: the layout `estimate` reduces.
     """
-    shifts = sampling.receiver_shifts(key, chunk, replicate_ids)
-    dirs = sampling.hemisphere_directions(normals[chunk], net, shifts)
-    return np.repeat(origins[chunk], len(replicate_ids) * len(net), axis=0), dirs
+    points, shifts = sampling.pass_samples(net, key, chunk, replicate_ids)
+    dirs = sampling.hemisphere_directions(normals[chunk], points, shifts)
+    return np.repeat(origins[chunk], len(dirs) // max(len(chunk), 1), axis=0), dirs
 
 
 def estimate(scene: rays.RayScene, points: np.ndarray, normals: np.ndarray, key: np.uint64,
@@ -317,10 +318,10 @@ def estimate(scene: rays.RayScene, points: np.ndarray, normals: np.ndarray, key:
                         np.ones((n, settings.replicates)) if replicates else None)
     origins = rays.offset_origins(scene.to_local(points), normals)
     normals = np.array(normals, np.float64)
-    net = probe_net()
+    probe_points = probe_net()
 
     def probe(org: np.ndarray, nrm: np.ndarray) -> RaysFor:
-        return lambda chunk, reps: block_rays(org, nrm, net, INSIDE_SALT, chunk, reps)
+        return lambda chunk, reps: block_rays(org, nrm, probe_points, INSIDE_SALT, chunk, reps)
 
     probe_rays = 0
     if settings.inside_threshold is not None:
@@ -338,7 +339,7 @@ def estimate(scene: rays.RayScene, points: np.ndarray, normals: np.ndarray, key:
             free = idx[fraction <= settings.inside_threshold / 2]
             probe_rays += len(idx) * INSIDE_RAYS
             origins[free], normals[free], inside[free], moved[free] = trial[free], trial_n[free], False, True
-    net = sampling.sobol_net(m, settings.seed)
+    net = sampling.Sequence(m, settings.seed)
     acc = run_passes(scene, n, lambda chunk, reps: block_rays(origins, normals, net, key, chunk, reps),
                      np.flatnonzero(~inside), settings, jobs, progress, keep_replicates=replicates)
     # Buried receivers cast no AO rays: they read as fully occluded until the caller fills them.

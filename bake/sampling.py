@@ -1,23 +1,26 @@
 """Sample directions: cosine-weighted hemispheres from Owen-scrambled Sobol points, randomized per receiver.
 
-Randomized quasi-Monte Carlo (RQMC) with replicates: a receiver's samples are R independent
-randomizations ("replicates") of one m-point scrambled Sobol net, each shifted on the unit square by a
-per-receiver, per-replicate Cranley-Patterson rotation drawn from a hash of (seed, object, receiver,
-replicate). Each replicate is an unbiased estimate on its own, so the spread of the R replicate means
-gives an honest standard error of their average; the plain sample variance would overstate the error of a
-QMC estimate (REFERENCES.md: QMC beats random at equal count). The shift depends only on the receiver's
+Randomized quasi-Monte Carlo (RQMC) with replicates: a pass's R replicates are consecutive m-point
+blocks of one Owen-scrambled Sobol sequence (`Sequence`), shifted on the unit square by one
+per-receiver Cranley-Patterson rotation drawn from a hash of (seed, object, receiver). Each block is an
+unbiased estimate on its own and the R blocks together an R m-point net; the spread of the block means
+gives a conservative standard error of their average (the blocks stratify each other); the plain sample
+variance would overstate the error of a QMC estimate more (REFERENCES.md: QMC beats random at equal
+count). The inside probes keep one net with a shift per receiver and replicate. The shift depends only on the receiver's
 identity, never on threads or chunking, so results are identical whatever the job count.
 """
 from __future__ import annotations
 
+import functools
 import hashlib
+from dataclasses import dataclass
 
 import numpy as np
 
 #: Replicates per pass by default (`estimator.RaySettings.replicates`): 8 gives the standard error estimate
-#: 7 degrees of freedom (about 27% spread) and nets of samples / 8 points, whose QMC gain 16 replicates of
-#: samples / 16 points give up (1.5x the rays for the same noise at 64 samples, 1.2x at 256: measured on
-#: the market's lightmaps, `benchmarks/replicates_noise.py`).
+#: 7 degrees of freedom (about 27% spread); with blocks of one sequence (`Sequence`) the replicate count
+#: no longer changes the noise, only how steady and how conservative the error estimate is
+#: (`benchmarks/replicates_noise.py`).
 REPLICATES = 8
 
 _M1 = np.uint64(0xBF58476D1CE4E5B9)
@@ -53,10 +56,48 @@ def receiver_shifts(key: np.uint64, receivers: np.ndarray, replicates: np.ndarra
 
 def sobol_net(m: int, seed: int, dims: int = 2) -> np.ndarray:
     """The first m points (m rounded up to a power of two) of an Owen-scrambled Sobol sequence, (m, dims)."""
+    m2 = 1 << max(0, int(np.ceil(np.log2(max(m, 1)))))
+    return _sobol(m2, seed, dims)
+
+
+@functools.lru_cache(maxsize=64)
+def _sobol(m: int, seed: int, dims: int) -> np.ndarray:
     from scipy.stats import qmc  # scipy.stats costs 0.4 s to import: only a bake that samples pays it
 
-    m2 = 1 << max(0, int(np.ceil(np.log2(max(m, 1)))))
-    return qmc.Sobol(d=dims, scramble=True, seed=np.random.default_rng(seed)).random(m2)
+    out = qmc.Sobol(d=dims, scramble=True, seed=np.random.default_rng(seed)).random(m)
+    out.flags.writeable = False  # shared by every caller
+    return out
+
+
+@dataclass(frozen=True)
+class Sequence:
+    """The samples of an estimator's passes: one Owen-scrambled Sobol sequence (`seed`, `dims`) of which
+    replicate r takes the points [r m, (r + 1) m), each block a net of its own, and one shift per receiver
+    for all of them (`pass_samples`). The union of a pass's R blocks is then an R m-point net, stratified
+    as a whole (Blender's Cycles draws one such sequence per pixel), where R independently shifted copies of
+    one m-point net are not: the market's lightmaps at 64 rays have noise 0.016 so, 0.024 with 8 shifted
+    copies of an 8-point net (`benchmarks/replicates_noise.py`). The blocks' means are not independent:
+    they stratify each other, so their spread overstates the error of their mean (1.5x there), never
+    understates it in practice: the reported standard error is conservative."""
+
+    m: int
+    seed: int
+    dims: int = 2
+
+    def blocks(self, replicate_ids: np.ndarray) -> np.ndarray:
+        """The blocks of replicates `replicate_ids` (R, m, dims)."""
+        seq = sobol_net((int(replicate_ids.max()) + 1) * self.m, self.seed, self.dims)
+        return seq[np.asarray(replicate_ids)[:, None] * self.m + np.arange(self.m)]
+
+
+def pass_samples(net: np.ndarray | Sequence, key: np.uint64, receivers: np.ndarray, replicate_ids: np.ndarray,
+                 dims: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """(net points, shifts) of receivers for replicates: from a `Sequence`, its blocks (R, m, dims) and one
+    shift per receiver (k, 1, dims); from a net (m, dims), that net and a shift per receiver and replicate
+    (k, R, dims), independent replicates (the inside probes' one replicate)."""
+    if isinstance(net, Sequence):
+        return net.blocks(replicate_ids), receiver_shifts(key, receivers, np.zeros(1, np.int64), dims)
+    return net, receiver_shifts(key, receivers, replicate_ids, dims)
 
 
 def tangent_frames(normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -74,16 +115,17 @@ def tangent_frames(normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _local_directions(net: np.ndarray, shifts: np.ndarray, sphere: bool) -> np.ndarray:
-    """Unit directions (n, R, m, 3) float32 from net points (m, >= 2) shifted per receiver and replicate by
-    shifts (n, R, >= 2): u = frac(net + shift), phi = 2 pi u2. Cosine hemisphere about +z: r = sqrt(u1),
+    """Unit directions (n, R, m, 3) float32 from net points (m, >= 2), or per replicate (R, m, >= 2),
+    shifted by shifts (n, R or 1, >= 2) (`pass_samples`): u = frac(net + shift), phi = 2 pi u2. Cosine hemisphere about +z: r = sqrt(u1),
     z = sqrt(1 - u1) (density cos(theta)/pi); uniform sphere: z = 1 - 2 u1, r = 2 sqrt(u1 (1 - u1))
     (density 1/(4 pi), Archimedes' hat-box map). The shift of u2 is a rotation by 2 pi s2 about z, so
     phi's cosine and sine come from angle sums of the net's and the shift's (a few float32 multiplies per
     ray instead of trigonometry per ray)."""
-    n, reps, m = shifts.shape[0], shifts.shape[1], len(net)
-    u = net[None, None, :, 0].astype(np.float32) + shifts[:, :, None, 0].astype(np.float32)
+    net = net if net.ndim == 3 else net[None]
+    n, reps, m = shifts.shape[0], max(shifts.shape[1], len(net)), net.shape[1]
+    u = net[None, :, :, 0].astype(np.float32) + shifts[:, :, None, 0].astype(np.float32)
     u -= u >= 1.0
-    c0, s0 = np.cos(2 * np.pi * net[:, 1]).astype(np.float32), np.sin(2 * np.pi * net[:, 1]).astype(np.float32)
+    c0, s0 = np.cos(2 * np.pi * net[..., 1]).astype(np.float32), np.sin(2 * np.pi * net[..., 1]).astype(np.float32)
     c1 = np.cos(2 * np.pi * shifts[:, :, 1:2]).astype(np.float32)
     s1 = np.sin(2 * np.pi * shifts[:, :, 1:2]).astype(np.float32)
     local = np.empty((n, reps, m, 3), np.float32)  # written in place: no stacked temporaries
@@ -101,20 +143,19 @@ def _local_directions(net: np.ndarray, shifts: np.ndarray, sphere: bool) -> np.n
 def hemisphere_directions(normals: np.ndarray, net: np.ndarray, shifts: np.ndarray) -> np.ndarray:
     """World directions, float32 (n * R * m, 3), cosine-distributed about each unit normal (n, 3).
 
-    net: (m, >= 2) points of [0, 1)^d, its first two coordinates used; shifts: (n, R, >= 2) per receiver and
-    replicate; normals (n, 3) per receiver (`_local_directions`; per ray: `lightmaps.raster.texel_rays`).
-    Ordering: receiver-major, then replicate, then net point.
+    net, shifts: `pass_samples` (`_local_directions`); normals (n, 3) per receiver (per ray:
+    `lightmaps.raster.texel_rays`). Ordering: receiver-major, then replicate, then net point.
     """
-    n, reps, m = len(normals), shifts.shape[1], len(net)
     local = _local_directions(net, shifts, sphere=False)
+    n, reps, m = local.shape[:3]
     t, b = tangent_frames(normals)
     frame = np.stack([t, b, normals], axis=1).astype(np.float32)
     return np.matmul(local.reshape(n, reps * m, 3), frame).reshape(-1, 3)
 
 
 def sphere_directions(net: np.ndarray, shifts: np.ndarray) -> np.ndarray:
-    """World directions, float32 (n * R * m, 3), uniform over the whole sphere, for n receivers with
-    shifts (n, R, >= 2) (`_local_directions`). Same ordering as `hemisphere_directions`."""
+    """World directions, float32 (n * R * m, 3), uniform over the whole sphere, for n receivers
+    (`pass_samples`, `_local_directions`). Same ordering as `hemisphere_directions`."""
     return _local_directions(net, shifts, sphere=True).reshape(-1, 3)
 
 

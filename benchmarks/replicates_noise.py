@@ -2,8 +2,9 @@
 structural objects baked with two seeds, noise = RMS(a - b) / sqrt(2) over the texels both find outside
 geometry, beside the reported standard error (its RMS should match the noise), for replicates x net points.
 
-Fewer replicates mean larger Sobol nets for the same rays, so more of the QMC gain; the standard error then
-has fewer degrees of freedom per texel. Binary AO within D = 2, as `benchmarks/vs_blender.py` bakes.
+The replicates are blocks of one Sobol sequence (`bake.sampling.Sequence`), so their count leaves the
+noise alone; what it changes is the standard error: fewer degrees of freedom with fewer replicates, and
+more conservative with more (about R^(1/4)). Binary AO within D = 2, as `benchmarks/vs_blender.py` bakes.
 
 Usage: python benchmarks/replicates_noise.py [LEVEL] [--objects 3] [--runs 16x4 8x8 4x16 ...] (replicates x points)
 """

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from bake import analytic, tasks
+from bake import analytic, sampling, tasks
 from conftest import assert_within_error, bake_objects, grid, quad
 
 
@@ -92,9 +92,13 @@ def _wall_scene():
 @pytest.mark.parametrize("samples,method", [(64, "point"), (256, "point"), (64, "least_squares"),
                                             (256, "least_squares")])
 def test_reported_error_matches_spread_across_seeds(tmp_path, samples, method):
-    """The reported standard error is honest: over 12 seeds, the RMS of each receiver's reported SE matches
-    the observed spread of its values across seeds, pooled over receivers, within a factor of 1.5 (for least
-    squares: the spread of 16 replicate fits, `vertex_ao._least_squares`)."""
+    """The reported standard error is conservative, and not by much: over 12 seeds, the RMS of each
+    receiver's reported SE is at least the observed spread of its values across seeds (pooled over
+    receivers; 10% allowed for that spread's own noise) and at most sqrt(R) times it. The R replicates are
+    blocks of one Sobol sequence (`sampling.Sequence`): their spread is that of R independent m-point
+    estimates, while their union is an R m-point net. With variance falling as N^-a, the overstatement is
+    R^((a - 1) / 2): R^(1/4) = 1.68 for a = 3/2 (a 2D integrand with edges, Owen-scrambled nets), sqrt(R)
+    at most (a = 2, smooth). For least squares: the spread of the replicate fits (`vertex_ao._least_squares`)."""
     runs = [bake_objects(tmp_path / f"s{seed}", _wall_scene(), samples=samples, seed=seed, method=method)["ground"]
             for seed in range(12)]
     ao = np.stack([r.ao for r in runs])
@@ -104,7 +108,8 @@ def test_reported_error_matches_spread_across_seeds(tmp_path, samples, method):
     reported = np.sqrt(np.mean(se[:, occluded] ** 2))
     print(f"{method}, samples {samples}: observed spread {observed:.5f}, reported SE {reported:.5f}, "
           f"ratio {reported / observed:.3f}")
-    assert 1 / 1.5 <= reported / observed <= 1.5
+    r = sampling.REPLICATES
+    assert 1 / 1.1 <= reported / observed <= np.sqrt(r)
 
 
 def _table_scene(n=30, **ground_kw):

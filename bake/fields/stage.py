@@ -165,11 +165,10 @@ def visibility(scene: rays.RayScene, points: np.ndarray, s: Settings, key: np.ui
     # to, as a point just off it would, instead of Embree's either-way hit at t = 0.
     steps = rays.offset_step(np.abs(origins).max(axis=1, initial=0.0))
 
-    def rays_for(net: np.ndarray, rotations: np.uint64) -> estimator.RaysFor:
+    def rays_for(net: np.ndarray | sampling.Sequence, rotations: np.uint64) -> estimator.RaysFor:
         def make(chunk: np.ndarray, replicate_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            shifts = sampling.receiver_shifts(rotations, chunk, replicate_ids)
-            dirs = sampling.sphere_directions(net, shifts)
-            per = len(replicate_ids) * len(net)
+            dirs = sampling.sphere_directions(*sampling.pass_samples(net, rotations, chunk, replicate_ids))
+            per = len(dirs) // max(len(chunk), 1)
             return np.repeat(origins[chunk], per, axis=0) + dirs * np.repeat(steps[chunk], per)[:, None], dirs
         return make
 
@@ -180,7 +179,7 @@ def visibility(scene: rays.RayScene, points: np.ndarray, s: Settings, key: np.ui
         probe = rays_for(estimator.probe_net(), estimator.INSIDE_SALT)
         inside = estimator.back_fraction(scene, probe, np.arange(n), jobs, progress) > s.inside_threshold
         probe_rays = n * estimator.INSIDE_RAYS
-    acc = estimator.run_passes(scene, n, rays_for(sampling.sobol_net(s.net_size, s.seed), key),
+    acc = estimator.run_passes(scene, n, rays_for(sampling.Sequence(s.net_size, s.seed), key),
                                np.flatnonzero(~inside), s, jobs, progress, moments=MOMENTS)
     means = acc.means()  # points without rays read 0 occlusion: the identity
     return Visibility(field_mod.encode(1.0 - means[:, 0], -means[:, 1:4]), MOMENTS.error(acc.errors()), inside,

@@ -251,19 +251,23 @@ def texel_rays(fp: Footprint, pt: Patches, chunk: np.ndarray, net: np.ndarray, s
                ) -> tuple[np.ndarray, np.ndarray]:
     """Rays of receivers `chunk` (indices into fp.texels): float32 origins just off the surface (the
     patches' frame) and unit world directions, (k R m, 3) each, receiver-major, then replicate, then net
-    point. Net points (m, 4) shifted per receiver and replicate (shifts (k, R, 4)), modulo 1: dimensions
-    2-3 pick the footprint point (u1 the sub-triangle by area and, rescaled, with u2 a uniform point in it),
-    0-1 the direction, cosine-distributed about the interpolated normal there (`sampling._local_directions`'
-    map and angle sums). One compiled loop (`_texel_rays`)."""
-    k, reps, m = len(chunk), shifts.shape[1], len(net)
-    c0, s0 = np.cos(2 * np.pi * net[:, 1]).astype(np.float32), np.sin(2 * np.pi * net[:, 1]).astype(np.float32)
-    c1 = np.cos(2 * np.pi * shifts[:, :, 1]).astype(np.float32)
-    s1 = np.sin(2 * np.pi * shifts[:, :, 1]).astype(np.float32)
+    point. Net points (m, 4), or per replicate (R, m, 4), shifted per receiver (shifts (k, R or 1, 4):
+    `sampling.pass_samples`), modulo 1: dimensions 2-3 pick the footprint point (u1 the sub-triangle by
+    area and, rescaled, with u2 a uniform point in it), 0-1 the direction, cosine-distributed about the
+    interpolated normal there (`sampling._local_directions`' map and angle sums). One compiled loop."""
+    net = net if net.ndim == 3 else net[None]
+    k, reps, m = len(chunk), max(shifts.shape[1], len(net)), net.shape[1]
+    c0, s0 = np.cos(2 * np.pi * net[..., 1]).astype(np.float32), np.sin(2 * np.pi * net[..., 1]).astype(np.float32)
     origins = np.empty((k * reps * m, 3), np.float32)
     dirs = np.empty((k * reps * m, 3), np.float32)
+    # numba's loop takes both as per replicate: one net or one shift repeated.
+    net = np.ascontiguousarray(np.broadcast_to(net, (reps,) + net.shape[1:]), np.float64)
+    shifts = np.ascontiguousarray(np.broadcast_to(shifts, (k, reps, 4)), np.float64)
+    c0, s0 = np.broadcast_to(c0, (reps, m)).copy(), np.broadcast_to(s0, (reps, m)).copy()
     _texel_rays(fp.search, fp.first, fp.cdf, pt.corners, pt.normals, pt.normal, pt.flat,
-                np.ascontiguousarray(chunk, np.int64), np.ascontiguousarray(net, np.float64),
-                np.ascontiguousarray(shifts, np.float64), c0, s0, c1, s1, origins, dirs)
+                np.ascontiguousarray(chunk, np.int64), net, shifts, c0, s0,
+                np.cos(2 * np.pi * shifts[:, :, 1]).astype(np.float32),
+                np.sin(2 * np.pi * shifts[:, :, 1]).astype(np.float32), origins, dirs)
     return origins, dirs
 
 
@@ -271,16 +275,16 @@ def texel_rays(fp: Footprint, pt: Patches, chunk: np.ndarray, net: np.ndarray, s
 def _texel_rays(search, first, cdf, corners, normals_at, normal, flat, chunk, net, shifts, c0, s0, c1, s1,
                 origins, dirs):  # pragma: no cover
     nrm = np.empty(3, np.float32)
-    k, reps, m = len(chunk), shifts.shape[1], len(net)
+    k, reps, m = len(chunk), shifts.shape[1], net.shape[1]
     for i in range(k):
         r = chunk[i]
         lo_s, hi_s = first[r], first[r + 1] - 1
         for q in range(reps):
             for j in range(m):
                 out = (i * reps + q) * m + j
-                u1 = net[j, 2] + shifts[i, q, 2]
+                u1 = net[q, j, 2] + shifts[i, q, 2]
                 u1 -= np.floor(u1)
-                u2 = net[j, 3] + shifts[i, q, 3]
+                u2 = net[q, j, 3] + shifts[i, q, 3]
                 u2 -= np.floor(u2)
                 # The first sub-triangle whose cumulative share passes u1 (search = texel + cdf, ascending).
                 key = r + u1
@@ -312,12 +316,12 @@ def _texel_rays(search, first, cdf, corners, normals_at, normal, flat, chunk, ne
                     for d in range(3):
                         nrm[d] /= length
                 # Cosine hemisphere about +z (r = sqrt(u), z = sqrt(1 - u)), phi = 2 pi (net + shift).
-                u = np.float32(net[j, 0]) + np.float32(shifts[i, q, 0])
+                u = np.float32(net[q, j, 0]) + np.float32(shifts[i, q, 0])
                 if u >= 1.0:
                     u -= np.float32(1.0)
                 rho = np.float32(np.sqrt(u))
-                lx = rho * (c0[j] * c1[i, q] - s0[j] * s1[i, q])
-                ly = rho * (s0[j] * c1[i, q] + c0[j] * s1[i, q])
+                lx = rho * (c0[q, j] * c1[i, q] - s0[q, j] * s1[i, q])
+                ly = rho * (s0[q, j] * c1[i, q] + c0[q, j] * s1[i, q])
                 lz = np.float32(np.sqrt(max(np.float32(1.0) - u, np.float32(0.0))))
                 # Into the normal's frame: Duff et al. 2017's branch-free basis (`sampling.tangent_frames`).
                 x, y, z = nrm[0], nrm[1], nrm[2]

@@ -155,12 +155,13 @@ def tasks(level: Level, settings_for: Callable[[SceneObject], Settings], handed:
     return out
 
 
-def _rays_for(fp: raster.Footprint, pt: raster.Patches, net: np.ndarray, key: np.uint64) -> estimator.RaysFor:
+def _rays_for(fp: raster.Footprint, pt: raster.Patches, net: np.ndarray | sampling.Sequence,
+              key: np.uint64) -> estimator.RaysFor:
     """Rays of texels (indices into fp.texels) for given replicates: per ray a footprint point (just off the
     surface), the interpolated normal there and a cosine direction about it."""
 
     def rays_for(chunk: np.ndarray, replicate_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return raster.texel_rays(fp, pt, chunk, net, sampling.receiver_shifts(key, fp.texels[chunk], replicate_ids, 4))
+        return raster.texel_rays(fp, pt, chunk, *sampling.pass_samples(net, key, fp.texels[chunk], replicate_ids, 4))
 
     return rays_for
 
@@ -241,7 +242,7 @@ def check_error(task: Task, lay: charts.Layout, image: np.ndarray, scene: rays.R
 
 def ao_rays(fp: raster.Footprint, pt: raster.Patches, s: Settings, key: np.uint64) -> estimator.RaysFor:
     """The AO rays of a layout's texels (`_rays_for` with the stage's Sobol net)."""
-    return _rays_for(fp, pt, sampling.sobol_net(s.net_size, s.seed, 4), key)
+    return _rays_for(fp, pt, sampling.Sequence(s.net_size, s.seed, 4), key)
 
 
 def probe_rays(fp: raster.Footprint, pt: raster.Patches, s: Settings, key: np.uint64) -> estimator.RaysFor:
