@@ -68,7 +68,9 @@ def _xatlas(obj: SceneObject, density: float, padding: int, uvs: np.ndarray | No
     pack.resolution = resolution
     pack.padding = padding
     pack.bilinear = True  # a texel of space around every chart, for bilinear taps and dilation
-    pack.rotate_charts = True
+    # Rotating charts packs one atlas tighter; over several atlases of many small charts it gains nothing
+    # (utilization 0.81 either way on the monastery) and costs a third of the packing.
+    pack.rotate_charts = resolution == 0
     atlas.generate(options, pack)
     return atlas
 
