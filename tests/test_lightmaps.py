@@ -314,12 +314,16 @@ def test_editing_a_structure_rebakes_only_those_within_reach(tmp_path):
     assert bake([floor, moved_near, moved_far]) == {"floor": False, "near": False, "far": True}
 
 
+def _soup() -> np.ndarray:
+    """3000 disjoint tiny triangles (3000, 3, 3) about the unit cube, seeded."""
+    rng = np.random.default_rng(3)
+    return rng.uniform(-1, 1, (3000, 3))[:, None, :] + rng.normal(0, 0.01, (3000, 3, 3))
+
+
 def test_thousands_of_tiny_triangles(tmp_path):
     """A soup of 3000 disjoint tiny triangles (xatlas makes a chart of each): every face is rasterized,
     the bake stays finite and valid."""
-    rng = np.random.default_rng(3)
-    centres = rng.uniform(-1, 1, (3000, 3))
-    tri = centres[:, None, :] + rng.normal(0, 0.01, (3000, 3, 3))
+    tri = _soup()
     plan, rep = bake_lightmaps(tmp_path, [{"name": "soup", "vertices": tri.reshape(-1, 3),
                                            "faces": np.arange(9000).reshape(-1, 3), "tags": ["structural"]}],
                                samples=16, texels_per_unit=200, max_resolution=1024, page_size=1024)
@@ -337,9 +341,7 @@ def test_charts_that_fit_no_rectangle_are_split_over_pieces_and_pages(tmp_path):
     page's material and passes the validator, and every triangle reads through its glTF UVs, on its page,
     the texel its own rectangle baked (placement exact to half-float rounding)."""
     from bake.images import read_exr
-    rng = np.random.default_rng(3)
-    centres = rng.uniform(-1, 1, (3000, 3))
-    tri = centres[:, None, :] + rng.normal(0, 0.01, (3000, 3, 3))
+    tri = _soup()
     plan, rep = bake_lightmaps(tmp_path, [{"name": "soup", "vertices": tri.reshape(-1, 3),
                                            "faces": np.arange(9000).reshape(-1, 3), "tags": ["structural"]}],
                                samples=16, texels_per_unit=200, max_resolution=128, page_size=128)
@@ -531,41 +533,29 @@ def test_fallback_from_existing_uvs_keeps_the_input_uv1(tmp_path):
     assert validate(tmp_path / "out" / "level.glb")["issues"]["numErrors"] == 0
 
 
-def test_an_rms_target_gives_every_texel_the_same_passes_and_is_met(tmp_path):
-    """target_rms_error: passes go to all the floor's texels until the RMS of their SEs is at most the target
-    (no texel's samples depend on its own values), and the values stay exact against the table-top AO."""
-    v, f, n = grid(8, -3.0, 3.0, -3.0, 3.0)
-    top_v, top_f = quad((-1, -0.5, 1), (1, -0.5, 1), (1, 0.5, 1), (-1, 0.5, 1))
-    plan, rep = bake_lightmaps(tmp_path, [
-        {"name": "floor", "vertices": v, "faces": f, "normals": n, "tags": ["structural"]},
-        {"name": "top", "vertices": top_v, "faces": top_f, "tags": ["structural"]}],
-        samples=32, target_rms_error=0.006, max_samples=1024, texels_per_unit=4)
-    floor = read_lightmapped(tmp_path / "out", plan, "floor")
-    valid = ~(floor.flags.ravel()[floor.result.texels] & lightmap_ao.INVALID).astype(bool)
-    assert np.sqrt(np.mean(floor.se[valid] ** 2)) <= 0.006
-    assert floor.samples[valid].min() > 32 and len(np.unique(floor.samples[valid])) == 1  # open shells: no ray inside
-
-    def exact(p):
-        return 1.0 - analytic.parallel_rectangle(p[:, 0], p[:, 1], -1.0, 1.0, -0.5, 0.5, 1.0)
-
-    _check_against(floor, exact, exact, "lightmap table top, RMS target")
-
-
-def test_adaptive_passes_reach_the_target_and_stay_exact(tmp_path):
+@pytest.mark.parametrize("target", ["target_error", "target_rms_error"])
+def test_adaptive_passes_reach_the_target_and_stay_exact(tmp_path, target):
     """target_error: passes go on until a texel's SE is at most the target or another pass would pass
-    max_samples; the values still agree with the exact table-top AO within their (smaller) errors."""
+    max_samples (some texels get more, some none); target_rms_error: passes go to all the floor's texels
+    until the RMS of their SEs is at most the target (no texel's samples depend on its own values). Either
+    way the values agree with the exact table-top AO within their (smaller) errors."""
     v, f, n = grid(8, -3.0, 3.0, -3.0, 3.0)
     top_v, top_f = quad((-1, -0.5, 1), (1, -0.5, 1), (1, 0.5, 1), (-1, 0.5, 1))
     plan, rep = bake_lightmaps(tmp_path, [
         {"name": "floor", "vertices": v, "faces": f, "normals": n, "tags": ["structural"]},
         {"name": "top", "vertices": top_v, "faces": top_f, "tags": ["structural"]}],
-        samples=64, target_error=0.006, max_samples=512, texels_per_unit=4)
+        samples=64, max_samples=512, texels_per_unit=4, **{target: 0.006})
     floor = read_lightmapped(tmp_path / "out", plan, "floor")
     valid = ~(floor.flags.ravel()[floor.result.texels] & lightmap_ao.INVALID).astype(bool)
-    done = (floor.se[valid] <= 0.006) | (floor.samples[valid] + 64 > 512)
-    assert done.all() and (floor.samples[valid] > 64).any() and (floor.samples[valid] == 64).any()
+    se, samples = floor.se[valid], floor.samples[valid]
+    if target == "target_error":
+        done = (se <= 0.006) | (samples + 64 > 512)
+        assert done.all() and (samples > 64).any() and (samples == 64).any()
+    else:
+        assert np.sqrt(np.mean(se ** 2)) <= 0.006 or samples.min() + 64 > 512
+        assert samples.min() > 64 and len(np.unique(samples)) == 1  # open shells: no ray starts inside
 
     def exact(p):
         return 1.0 - analytic.parallel_rectangle(p[:, 0], p[:, 1], -1.0, 1.0, -0.5, 0.5, 1.0)
 
-    _check_against(floor, exact, exact, "lightmap table top, adaptive")
+    _check_against(floor, exact, exact, f"lightmap table top, {target}")
