@@ -163,8 +163,9 @@ class Passes:
     used: np.ndarray
     rays: int = 0
     #: With `run_passes(keep_replicates=True)`: per receiver and replicate slot r, the sum over its passes
-    #: of replicate r's means (n, replicates, channels); divided by the passes, independent estimates
-    #: of the receiver's mean (for errors of quantities linear in the receivers' means).
+    #: of replicate r's means (n, replicates, channels); divided by the passes, R estimates of the
+    #: receiver's mean whose spread bounds the error of their mean as the receivers' own SE does (for
+    #: errors of quantities linear in the receivers' means).
     by_replicate: np.ndarray | None = None
 
     def means(self) -> np.ndarray:
