@@ -7,6 +7,19 @@ from __future__ import annotations
 import numpy as np
 
 
+def positions(vertices: np.ndarray) -> np.ndarray:
+    """Per vertex (n, 3): the index of its exact position among the distinct ones (in lexicographic order of
+    z, y, x; -0.0 and 0.0 are one). A lexsort of the columns: np.unique over rows sorts byte strings, 10x
+    slower."""
+    rows = np.asarray(vertices, np.float64) + 0.0
+    order = np.lexsort(rows.T)
+    sorted_rows = rows[order]
+    new = np.r_[True, (sorted_rows[1:] != sorted_rows[:-1]).any(axis=1)] if len(rows) else np.zeros(0, bool)
+    pos = np.empty(len(rows), np.int64)
+    pos[order] = np.cumsum(new) - 1
+    return pos
+
+
 def face_cross(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Per face (m, 3): (v1 - v0) x (v2 - v0), the geometric normal scaled by twice the area (winding order)."""
     tri = vertices[faces]

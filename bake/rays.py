@@ -20,7 +20,7 @@ from scipy import sparse
 from scipy.sparse import csgraph
 
 from . import embree
-from .geometry import face_cross
+from .geometry import face_cross, positions
 
 T = TypeVar("T")
 R = TypeVar("R")
@@ -111,12 +111,10 @@ def closed_triangles(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     is open (its border edges have one face), however many of its edges are interior. Coincident faces
     (the two sides of a double-sided card, stored as a face and its reverse) count once, so a card stays
     open: a point in front of it is not inside because half its rays meet the reverse face first."""
-    rows = np.ascontiguousarray(vertices, np.float64) + 0.0  # -0.0 becomes 0.0: equal bytes, equal points
-    _, pos = np.unique(rows.view(np.dtype((np.void, rows.dtype.itemsize * 3))).ravel(), return_inverse=True)
-    corners = pos.ravel()[faces]
+    corners = positions(vertices)[faces]
     ends = corners[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
     ends.sort(axis=1)
-    _, edge, uses = np.unique(ends[:, 0] * np.int64(len(rows)) + ends[:, 1], return_inverse=True,
+    _, edge, uses = np.unique(ends[:, 0] * np.int64(len(vertices)) + ends[:, 1], return_inverse=True,
                               return_counts=True)
     edge = edge.ravel()
     if len(faces):  # edge uses over distinct faces: a face and its coincident copies count once

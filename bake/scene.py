@@ -15,7 +15,7 @@ import numpy as np
 
 from . import gltf
 from .files import BakeError, sha256_bytes
-from .geometry import face_cross
+from .geometry import face_cross, positions
 
 #: Tags an object may carry (README, "Tags and settings").
 KNOWN_TAGS = frozenset({"structural", "rigid", "field", "character", "occluder", "no_occluder"})
@@ -236,18 +236,6 @@ def _read_primitive(doc: gltf.Document, prim: dict, name: str, p: int):
     return pos, nrm, _triangles(mode, idx)
 
 
-def _positions(vertices: np.ndarray) -> np.ndarray:
-    """Per vertex (n, 3): the index of its exact position among the distinct ones (in lexicographic order of
-    z, y, x; -0.0 and 0.0 are one). A lexsort of the columns: np.unique over rows sorts byte strings, 10x slower."""
-    rows = np.asarray(vertices, np.float64) + 0.0
-    order = np.lexsort(rows.T)
-    sorted_rows = rows[order]
-    new = np.r_[True, (sorted_rows[1:] != sorted_rows[:-1]).any(axis=1)] if len(rows) else np.zeros(0, bool)
-    pos = np.empty(len(rows), np.int64)
-    pos[order] = np.cumsum(new) - 1
-    return pos
-
-
 def _unique_pairs(a: np.ndarray, b: np.ndarray, b_count: int) -> np.ndarray:
     """The distinct pairs (a, b) of integer arrays (b < b_count), sorted by a then b, as rows (k, 2)."""
     key = np.sort(a.astype(np.int64) * max(b_count, 1) + b)
@@ -264,7 +252,7 @@ def welded_normals(vertices: np.ndarray, faces: np.ndarray, crease: float = CREA
     more than MAX_CREASE_FACES faces (a fan's centre: the pairs would grow with the square of it), takes
     the sum of every face at its position; one with none at all gets +Z."""
     m = len(faces)
-    pos = _positions(vertices)
+    pos = positions(vertices)
     cross = face_cross(vertices, faces)
     unit = cross / np.maximum(np.linalg.norm(cross, axis=1, keepdims=True), 1e-300)
     corner_v, corner_f = faces.ravel(), np.repeat(np.arange(m), 3)

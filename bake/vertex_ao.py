@@ -197,8 +197,8 @@ def _judged(task: Task, result: Result) -> Result:
 def _least_squares(task: Task, scene: rays.RayScene, points: np.ndarray, corners: np.ndarray, normals: np.ndarray,
                    jobs: int, progress) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, dict]:
     """(AO, SE, rays behind each value, rays cast, counts) per receiver by least squares (`bake.vertex_fit`).
-    The fit is linear in the points' values, so the fit of their mean is the mean of independent fits,
-    one per replicate slot, and the SE is those fits' spread: fitted as their deviations from the mean
+    The fit is linear in the points' values, so the fit of their mean is the mean of the fits
+    of the replicate slots, and the SE is those fits' spread: fitted as their deviations from the mean
     (an exactly constant signal then has SE exactly 0). The slots share the points' positions, so the SE
     is the rays' noise, not where the points fell (that is in the representation error). A vertex's
     `samples` counts the rays of every visible point in its faces, whatever its weight there."""

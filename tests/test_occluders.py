@@ -185,7 +185,11 @@ def test_critical_pixels_value_what_lets_the_hzb_see_farther():
     v, f, piece, scene = _pieces(wall, ornament, building)
     view = hzb.look_at((0.0, 2.0, 12.0), (0.0, 2.0, 0.0))
     critical, seen = select.critical_pixels(scene, piece, [view], 16)
-    assert critical[0] > 100 and critical[1] == 0 and critical[2] == 0
+    # Every pixel of a 16 x 16 tile that shows only the wall is critical: the building behind is farther.
+    w, h = select.SIZE
+    tiles = (seen.first[0].reshape(h, w)[:h // 16 * 16, :w // 16 * 16] == 0).reshape(h // 16, 16, w // 16, 16)
+    walled = int(tiles.all(axis=(1, 3)).sum()) * 256
+    assert walled > 0 and critical[0] >= walled and critical[1] == 0 and critical[2] == 0
     assert (seen.first[0] == 1).sum() >= 4  # the ornament is seen, just not critical
 
 

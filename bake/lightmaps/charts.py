@@ -115,7 +115,7 @@ def layout(obj: SceneObject, texels_per_unit: float, max_resolution: int, paddin
         atlas = _xatlas(obj, density, padding, uvs, max_resolution - 2 * padding)
         pieces = atlas.atlas_count
         w, h = atlas.width + 2 * padding, pieces * (atlas.height + 2 * padding)
-        warnings.append(f"{obj.name}: {len(np.unique(atlas.get_mesh_vertex_assignment(0)[1]))} charts do not "
+        warnings.append(f"{obj.name}: {atlas.chart_count} charts do not "
                         f"fit one rectangle of max_resolution {max_resolution}: split over {pieces} rectangles "
                         f"of {w}x{h // pieces} at {density:.4g} texels/unit")
     elif density < texels_per_unit:

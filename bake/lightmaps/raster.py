@@ -182,7 +182,7 @@ class Patches:
 
 def patches(fp: Footprint, obj: SceneObject, lay: Layout, centre: np.ndarray) -> Patches:
     """`fp`'s sub-triangles on `obj`'s surface, relative to `centre` (world, float64) as float32; in blocks
-    of _PATCH_BLOCK sub-triangles (the float64 temporaries of all at once would be gigabytes)."""
+    of _PATCH_BLOCK sub-triangles (the float64 world corners of all at once: 300 MB for the monastery)."""
     parts = [_patches(fp.face[i:i + _PATCH_BLOCK], fp.corners[i:i + _PATCH_BLOCK], obj, lay, centre)
              for i in range(0, len(fp.face), _PATCH_BLOCK)] or [_patches(fp.face, fp.corners, obj, lay, centre)]
     return Patches(*(np.concatenate(arrays) for arrays in zip(*parts)))

@@ -47,6 +47,17 @@ def _tile_far(depth: np.ndarray, tile: int) -> np.ndarray:
     return np.repeat(np.repeat(level, tile, axis=0), tile, axis=1)[:h, :w].ravel()
 
 
+def _hit_beyond(scene: rays.RayScene, org: np.ndarray, dirs: np.ndarray, along: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Each ray's next hit past distance `along` (k,) from its world origin (org (k, 3), float32 unit dirs):
+    its distance from the origin and the triangle hit (-1: none, distance about rays.MISS). The ray starts
+    the origin offset of its magnitude past `along` (`rays.offset_step`), as any ray leaves a surface."""
+    local = scene.to_local(org + dirs * along[:, None])
+    step = rays.offset_step(np.abs(local).max(axis=1))
+    t, prim = scene.engine.intersect(local + dirs * step[:, None], dirs, rays.MISS)
+    return along + step + t, prim
+
+
 def _critical_view(scene: rays.RayScene, piece: np.ndarray, view: np.ndarray, tile: int
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """One sample view's first piece per pixel (-1: none), its tile's farthest source depth per pixel, and
@@ -65,22 +76,18 @@ def _critical_view(scene: rays.RayScene, piece: np.ndarray, view: np.ndarray, ti
     for _ in range(CONTINUATIONS):
         if not len(active):
             break
-        # Past the hit by the origin offset of its magnitude (rays.offset_step), as any ray leaves a surface.
-        start = org[active] + dirs[active] * along[active, None]
-        step = rays.offset_step(np.abs(scene.to_local(start)).max(axis=1))
-        t2, p2 = scene.engine.intersect(scene.to_local(start) + dirs[active] * step[:, None], dirs[active],
-                                        rays.MISS)
+        next_at, p2 = _hit_beyond(scene, org[active], dirs[active], along[active])
         hit = p2 >= 0
         other = hit & (piece[np.maximum(p2, 0)] != first[active])
         # The back of another closed piece: the ray was inside it since it left the last surface (an
         # ornament flush on a wall, whose back face the wall's front coincides with).
-        entered = np.where(rays.back_faces(scene, dirs[active], p2), 0.0, step + t2)
-        behind[active[other]] = (along[active[other]] + entered[other]) * cos[active[other]]
+        entered = np.where(rays.back_faces(scene, dirs[active], p2), along[active], next_at)
+        behind[active[other]] = entered[other] * cos[active[other]]
         same = hit & ~other
-        along[active[same]] += t2[same] + step[same]
+        along[active[same]] = next_at[same]
         active = active[same]
     far = _tile_far(depth.reshape(h, w), tile)
-    return first, far, first[(prim >= 0) & (behind > far * (1 + SLACK))]
+    return first, far, first[behind > far * (1 + SLACK)]
 
 
 def critical_pixels(scene: rays.RayScene, piece: np.ndarray, cams: list[np.ndarray], tile: int, jobs: int = 1
@@ -120,6 +127,7 @@ def _holes_view(visual: rays.RayScene, kept: rays.RayScene | None, keep: np.ndar
     along = far[hole] * (1 + SLACK) / cos
     onto = np.zeros(len(hole), bool)
     active = np.arange(len(hole))
+    # From the tile's depth itself, not `_hit_beyond` (no offset first): a surface just past it counts.
     for _ in range(CONTINUATIONS):  # past the backs of closed pieces: from inside a solid, its far side
         t, prim = visual.engine.intersect(visual.to_local(org[active] + dirs[active] * along[active, None]),
                                           dirs[active], rays.MISS)
