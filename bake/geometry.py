@@ -8,9 +8,9 @@ import numpy as np
 
 
 def positions(vertices: np.ndarray) -> np.ndarray:
-    """Per vertex (n, 3): the index of its exact position among the distinct ones (in lexicographic order of
-    z, y, x; -0.0 and 0.0 are one). A lexsort of the columns: np.unique over rows sorts byte strings, 10x
-    slower."""
+    """Per row of vertices (n, k) (positions, or positions and normals): the index of its exact value among
+    the distinct rows (in lexicographic order, last column first; -0.0 and 0.0 are one). A lexsort of the
+    columns: np.unique over rows sorts byte strings, 10x slower."""
     rows = np.asarray(vertices, np.float64) + 0.0
     order = np.lexsort(rows.T)
     sorted_rows = rows[order]

@@ -125,12 +125,13 @@ def unique_vertices(obj: SceneObject) -> tuple[np.ndarray, np.ndarray]:
     Exact float64 equality: UV-split copies of one input vertex are bit-identical after the transform, and
     rounding (to float32, say) would merge distinct vertices 3 mm apart 1e5 units from the origin.
     """
-    rows = np.concatenate([obj.vertices, obj.normals], axis=1)
-    _, first, inverse = np.unique(rows, axis=0, return_index=True, return_inverse=True)
+    pair = geometry.positions(np.concatenate([obj.vertices, obj.normals], axis=1))
+    first = np.full(pair.max(initial=-1) + 1, len(pair))
+    np.minimum.at(first, pair, np.arange(len(pair)))
     order = np.argsort(first)
     rank = np.empty_like(order)
     rank[order] = np.arange(len(order))
-    return first[order], rank[inverse.ravel()]
+    return first[order], rank[pair]
 
 
 def fill_from_neighbours(values: np.ndarray, valid: np.ndarray, edges: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

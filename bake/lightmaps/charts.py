@@ -3,8 +3,8 @@
 Each object gets its own rectangle (its charts packed by xatlas at the object's texel density, plus a
 margin of `padding` texels on every side); `bake.lightmaps.pages` then packs the rectangles of all receiver
 objects into shared pages. An object whose charts do not fit `max_resolution` even at a lower density
-(tens of thousands of small charts, each with its padding) is packed by xatlas into several atlases of
-that size, stacked into one tall rectangle of `pieces` equal pieces that go onto pages one by one. A rectangle depends only on its object's geometry and settings, so an unchanged
+(tens of thousands of small charts, each with its padding) has the charts xatlas cut shelf-packed into
+pieces of that size, stacked into one tall rectangle of `pieces` equal pieces that go onto pages one by one. A rectangle depends only on its object's geometry and settings, so an unchanged
 object keeps its baked texels when other objects change (the cache stays valid), and moving a rectangle by
 whole texels on a page leaves every texel value exact.
 """
@@ -50,11 +50,9 @@ class Layout:
         return self.height // self.pieces
 
 
-def _xatlas(obj: SceneObject, density: float, padding: int, uvs: np.ndarray | None, resolution: int = 0
-            ) -> xatlas.Atlas:
-    """Charts of `obj` packed at `density` texels per world unit into one xatlas atlas (`resolution` > 0:
-    into as many atlases of that side as they need); with `uvs` (n, 2), the charts are their islands
-    (xatlas `use_input_mesh_uvs`), scaled to the density and repacked."""
+def _xatlas(obj: SceneObject, density: float, padding: int, uvs: np.ndarray | None) -> xatlas.Atlas:
+    """Charts of `obj` packed at `density` texels per world unit into one xatlas atlas; with `uvs` (n, 2),
+    the charts are their islands (xatlas `use_input_mesh_uvs`), scaled to the density and repacked."""
     centre = (obj.vertices.min(axis=0) + obj.vertices.max(axis=0)) / 2
     # Positions in texel units, relative to the object's centre: float32 keeps its precision far from the
     # origin, and xatlas packs at 1 texel per unit.
@@ -65,12 +63,8 @@ def _xatlas(obj: SceneObject, density: float, padding: int, uvs: np.ndarray | No
     options.use_input_mesh_uvs = uvs is not None
     pack = xatlas.PackOptions()
     pack.texels_per_unit = 1.0
-    pack.resolution = resolution
     pack.padding = padding
     pack.bilinear = True  # a texel of space around every chart, for bilinear taps and dilation
-    # Rotating charts packs one atlas tighter; over several atlases of many small charts it gains nothing
-    # (utilization 0.81 either way on the monastery) and costs a third of the packing.
-    pack.rotate_charts = resolution == 0
     atlas.generate(options, pack)
     return atlas
 
@@ -101,7 +95,7 @@ def layout(obj: SceneObject, texels_per_unit: float, max_resolution: int, paddin
         density = 2 * max_resolution / math.sqrt(area)
     pieces, before, fits = 1, math.inf, False
     for _ in range(_FIT_TRIES):
-        atlas = _xatlas(obj, density, padding, uvs)
+        atlas, tried = _xatlas(obj, density, padding, uvs), density
         side = max(atlas.width, atlas.height)
         w, h = atlas.width + 2 * padding, atlas.height + 2 * padding
         fits = max(w, h) <= max_resolution
@@ -111,22 +105,68 @@ def layout(obj: SceneObject, texels_per_unit: float, max_resolution: int, paddin
         density *= 0.97 * (max_resolution - 2 * padding) / side
         if atlas.chart_count * (1 + 2 * padding) ** 2 > max_resolution ** 2 / 2:
             break  # each chart takes (1 + 2 padding)^2 texels at least: no density fits them, pieces will
+    vmap, faces, uv = atlas.get_mesh(0)
+    _, charts = atlas.get_mesh_vertex_assignment(0)
+    uv = uv.astype(np.float64) * [atlas.width, atlas.height]
+    chart = charts.astype(np.int64)[faces[:, 0]]
+    chart[chart == np.iinfo(np.uint32).max] = -1  # xatlas's "no chart"
     if not fits:
-        atlas = _xatlas(obj, density, padding, uvs, max_resolution - 2 * padding)
-        pieces = atlas.atlas_count
-        w, h = atlas.width + 2 * padding, pieces * (atlas.height + 2 * padding)
+        uv, density, pieces = _pieces(uv, charts.astype(np.int64), density / tried, padding, max_resolution)
+        density *= tried
+        w, h = max_resolution, pieces * max_resolution
         warnings.append(f"{obj.name}: {atlas.chart_count} charts do not "
                         f"fit one rectangle of max_resolution {max_resolution}: split over {pieces} rectangles "
                         f"of {w}x{h // pieces} at {density:.4g} texels/unit")
-    elif density < texels_per_unit:
-        warnings.append(f"{obj.name}: lightmap at {texels_per_unit:g} texels/unit would exceed max_resolution "
-                        f"{max_resolution}: density clamped to {density:.4g} texels/unit ({w}x{h} texels)")
-    vmap, faces, uv = atlas.get_mesh(0)
-    piece, charts = atlas.get_mesh_vertex_assignment(0)
-    uv = uv.astype(np.float64) * [atlas.width, atlas.height] + padding
-    if pieces > 1:  # each atlas below the one before, with its own margin
-        uv[:, 1] += np.where(piece == np.iinfo(np.uint32).max, 0, piece) * (h // pieces)
-    chart = charts.astype(np.int64)[faces[:, 0]]
-    chart[chart == np.iinfo(np.uint32).max] = -1  # xatlas's "no chart"
+    else:
+        uv += padding
+        if density < texels_per_unit:
+            warnings.append(f"{obj.name}: lightmap at {texels_per_unit:g} texels/unit would exceed max_resolution "
+                            f"{max_resolution}: density clamped to {density:.4g} texels/unit ({w}x{h} texels)")
     return Layout(vmap.astype(np.int64), faces.astype(np.int64), uv, chart, int(w), int(h), density,
                   uvs is not None, pieces), warnings
+
+
+def _pieces(uv: np.ndarray, vertex_chart: np.ndarray, scale: float, padding: int, side: int
+            ) -> tuple[np.ndarray, float, int]:
+    """xatlas's charts (lightmap vertex UVs (k, 2) in texels, each vertex's chart, no chart = 2^32 - 1)
+    scaled by `scale` and shelf-packed into square pieces of `side` texels stacked in y, each chart in a box
+    of its covered texels plus `padding` on every side. Packing the charts xatlas already cut, rather than
+    asking xatlas for several atlases (which charts the mesh again and packs 3x slower: monastery 8.7 s
+    against 0.1 s), costs nothing in space for the many small charts that need pieces. The scale is
+    lowered if a chart's box would not fit a piece. Returns the UVs, the scale used and the pieces."""
+    has = vertex_chart != np.iinfo(np.uint32).max
+    ids, of = np.unique(vertex_chart[has], return_inverse=True)
+    lo = np.full((len(ids), 2), np.inf)
+    hi = np.full((len(ids), 2), -np.inf)
+    np.minimum.at(lo, of, uv[has])
+    np.maximum.at(hi, of, uv[has])
+    extent = hi - lo
+    # A box's side is at most `side`: ceil(extent * scale) + 2 padding <= side.
+    scale = min(scale, (side - 2 * padding - 1) / max(extent.max(initial=0.0), 1e-12))
+    cover = np.maximum(np.ceil(extent * scale), 1.0)  # texels a chart centred in them covers
+    box = (cover + 2 * padding).astype(np.int64)
+    corner = _shelves(box, side)
+    # Each chart centred in its covered texels, `padding` in from its box's corner.
+    start = corner + padding + (cover - extent * scale) / 2
+    out = np.zeros_like(uv)
+    out[has] = (uv[has] - lo[of]) * scale + start[of]
+    return out, scale, int(corner[:, 1].max(initial=0)) // side + 1
+
+
+def _shelves(box: np.ndarray, side: int) -> np.ndarray:
+    """Corners (n, 2) (x, y; y over stacked pieces of side x side) of boxes (n, 2) of at most `side`, put
+    on shelves: tallest first, left to right, a new shelf when a row is full, a new piece when a shelf
+    would cross the piece's bottom (a loop over charts, not texels: 30k charts in 0.05 s)."""
+    order = np.lexsort((np.arange(len(box)), -box[:, 0], -box[:, 1]))
+    corner = np.zeros_like(box)
+    x = y = shelf = 0
+    for i in order.tolist():
+        bw, bh = int(box[i, 0]), int(box[i, 1])
+        if x + bw > side:  # next shelf
+            x, y, shelf = 0, y + shelf, 0
+        if y % side + bh > side:  # next piece
+            x, y, shelf = 0, (y // side + 1) * side, 0
+        corner[i] = x, y
+        x += bw
+        shelf = max(shelf, bh)
+    return corner

@@ -38,18 +38,15 @@ def fill_invalid(values: np.ndarray, valid: np.ndarray, texels: np.ndarray, char
     return filled, ~reached
 
 
+#: The 8-neighbourhood of a pixel, itself left out.
+_RING = np.ones((3, 3))
+_RING[1, 1] = 0.0
+
+
 def _neighbour_mean(image: np.ndarray, known: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per pixel, the mean of its known 8-neighbours (h, w) and how many there are."""
-    h, w = image.shape
-    pv = np.pad(np.where(known, image, 0.0), 1)
-    pk = np.pad(known.astype(np.float64), 1)
-    total, count = np.zeros((h, w)), np.zeros((h, w))
-    for dy in (0, 1, 2):
-        for dx in (0, 1, 2):
-            if dy == 1 and dx == 1:
-                continue
-            total += pv[dy:dy + h, dx:dx + w]
-            count += pk[dy:dy + h, dx:dx + w]
+    total = ndimage.correlate(np.where(known, image, 0.0), _RING, mode="constant")
+    count = ndimage.correlate(known.astype(np.float64), _RING, mode="constant")
     return total / np.maximum(count, 1.0), count
 
 

@@ -58,8 +58,8 @@ def find(obj: SceneObject, lay: Layout) -> Seams:
     cv = canon[lay.vmap[lv]]
     flip = cv[:, 0] > cv[:, 1]
     lv[flip], cv[flip] = lv[flip][:, ::-1], cv[flip][:, ::-1]
-    _, inverse, counts = np.unique(cv, axis=0, return_inverse=True, return_counts=True)
-    inverse = inverse.ravel()
+    _, inverse, counts = np.unique(cv[:, 0] * np.int64(len(canon)) + cv[:, 1], return_inverse=True,
+                                   return_counts=True)
     order = np.argsort(inverse, kind="stable")
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
     pair = starts[counts == 2]
