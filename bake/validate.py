@@ -10,7 +10,9 @@ validator's (error, warning, info); any error fails.
    (`bake.hzb.test_aabbs`, margin = the occluders' conservative tolerance). An object culled while it has
    a visible pixel is a false cull (error); the cull rate is culled / truly hidden; the power is culled /
    culled when the occluder sources' own visual mesh is the occluder (useful, not only safe; `min_power`
-   makes a lower one an error).
+   makes a lower one an error). With `--gpu` the same check runs on the GPU (`bake.preview.culling`:
+   rasterized depth and object ids, the pyramid and box tests in compute shaders), and each view's GPU
+   decisions must equal `bake.hzb.test_aabbs` on the GPU's own depth buffer (else GPU_MISMATCH, an error).
 """
 from __future__ import annotations
 
@@ -82,7 +84,75 @@ def check_gltf(out: Path, manifest: dict, rep: Report) -> None:
                 rep.add("info", "GLTF_WARNINGS", f"{rel}: {issues['numWarnings']} glTF-Validator warning(s)")
 
 
-def check_visibility(out: Path, level_path: Path, rep: Report, count: int, seed: int) -> None:
+def _embree_frames(occ: tuple, objs: list, sources: list, views: list, proj: np.ndarray, bounds: np.ndarray,
+                   margin: float, rep: Report):
+    """Per view (seen, visible, reference visible): Embree renders (one ray per pixel centre) and the numpy
+    HZB (`bake.hzb`)."""
+    w, h = SIZE
+    occ_scene = rays.build_scene([(occ[0], occ[1], vertex_normals(*occ))])
+    visual, source_scene = tasks.occluder_scene(objs), tasks.occluder_scene(sources)
+    face_start = np.cumsum([0] + [len(o.faces) for o in objs])
+    for view in views:
+        depth, _ = hzb.render(occ_scene, view, proj, w, h, NEAR)
+        _, prim_ids = hzb.render(visual, view, proj, w, h, NEAR)
+        reference = hzb.test_aabbs(hzb.build_pyramid(hzb.render(source_scene, view, proj, w, h, NEAR)[0]), view,
+                                   proj, bounds, NEAR, margin=margin)
+        seen = np.zeros(len(objs), bool)
+        hit = prim_ids[prim_ids >= 0]
+        seen[np.unique(np.searchsorted(face_start, hit, side="right") - 1)] = True
+        visible = hzb.test_aabbs(hzb.build_pyramid(depth), view, proj, bounds, NEAR, margin=margin)
+        yield seen, visible, reference
+
+
+def _gpu_frames(occ: tuple, objs: list, sources: list, views: list, proj: np.ndarray, bounds: np.ndarray,
+                margin: float, rep: Report):
+    """Per view (seen, visible, reference visible) on the GPU (`bake.preview.culling`): rasterized occluder
+    depth, the compute pyramid and box tests, the visual scene's id buffer; each view's GPU decisions are
+    also checked against `bake.hzb.test_aabbs` on the same depth buffer (a difference is an error)."""
+    from .preview import culling, gl
+
+    w, h = SIZE
+    ctx = gl.context()
+    cull = culling.Culler(ctx, w, h)
+    occ_mesh = culling.Mesh(ctx, *occ)
+    ids = np.concatenate([np.full(len(o.vertices), k + 1) for k, o in enumerate(objs)])
+    offsets = np.cumsum([0] + [len(o.vertices) for o in objs])
+    visual = culling.Mesh(ctx, np.concatenate([o.vertices for o in objs]),
+                          np.concatenate([o.faces + off for o, off in zip(objs, offsets)]), ids)
+    src_offsets = np.cumsum([0] + [len(o.vertices) for o in sources])
+    source_mesh = culling.Mesh(ctx, np.concatenate([o.vertices for o in sources] or [np.zeros((0, 3))]),
+                               np.concatenate([o.faces + off for o, off in zip(sources, src_offsets)]
+                                              or [np.zeros((0, 3), np.int64)]))
+    totals = {"depth": 0.0, "pyramid": 0.0, "tests": 0.0, "ids": 0.0}
+    mismatches = 0
+    for k, view in enumerate(views):
+        cull.depth(source_mesh, view, proj)
+        cull.pyramid()
+        reference = cull.test(view, proj, bounds, NEAR, margin=margin)
+        cull.depth(occ_mesh, view, proj)
+        cull.pyramid()
+        visible = cull.test(view, proj, bounds, NEAR, margin=margin)
+        for name in totals:
+            totals[name] += getattr(cull.timings, name)
+        cpu = hzb.test_aabbs(hzb.build_pyramid(cull.read_depth()), view, proj, bounds, NEAR, margin=margin)
+        differ = np.flatnonzero(cpu != visible)
+        for b in differ:
+            rep.add("error", "GPU_MISMATCH", f"{objs[b].name}: camera {k}: the GPU test says "
+                    f"{'visible' if visible[b] else 'culled'}, bake.hzb on the same depth the opposite")
+        mismatches += len(differ)
+        seen_ids = np.unique(cull.ids(visual, view, proj))
+        seen = np.zeros(len(objs), bool)
+        seen[seen_ids[seen_ids > 0].astype(np.int64) - 1] = True
+        yield seen, visible, reference
+    rep.figures.update({"gpu": gl.renderer(ctx), "gpu_mismatches": mismatches,
+                        **{f"gpu_ms_{name}": t / max(len(views), 1) for name, t in totals.items()}})
+    for m in (occ_mesh, visual, source_mesh):
+        m.release()
+    cull.release()
+    ctx.release()
+
+
+def check_visibility(out: Path, level_path: Path, rep: Report, count: int, seed: int, gpu: bool = False) -> None:
     meta_path = out / "occluders" / "occluders.json"
     if not meta_path.is_file():
         rep.add("info", "NO_OCCLUDERS", "no occluders were baked: visibility not checked")
@@ -95,32 +165,23 @@ def check_visibility(out: Path, level_path: Path, rep: Report, count: int, seed:
     prim = doc.json["meshes"][0]["primitives"][0]
     ov = gltf.accessor(doc, prim["attributes"]["POSITION"]).astype(np.float64)
     of = gltf.accessor(doc, prim["indices"]).astype(np.int64).reshape(-1, 3)
-    occ_scene = rays.build_scene([(ov, of, vertex_normals(ov, of))])
     level = load_level(level_path)
     objs = level.objects
-    visual = tasks.occluder_scene(objs)
-    face_start = np.cumsum([0] + [len(o.faces) for o in objs])
     bounds = np.stack([[o.vertices.min(axis=0), o.vertices.max(axis=0)] for o in objs])
     lo, hi = bounds[:, 0].min(axis=0), bounds[:, 1].max(axis=0)
-    views = cameras(visual, lo, hi, count, seed)
+    views = cameras(tasks.occluder_scene(objs), lo, hi, count, seed)
     if len(views) < count:
         rep.add("warning", "FEW_CAMERAS", f"only {len(views)} of {count} camera positions found over the ground")
     w, h = SIZE
     proj = hzb.perspective(FOV, w / h, NEAR)
-    sources = tasks.occluder_scene([o for o in objs if o.name in set(meta["sources"])])
+    sources = [o for o in objs if o.name in set(meta["sources"])]
     false_culls, culled_total, hidden_total, ahead_culled, ahead_hidden, source_culled = 0, 0, 0, 0, 0, 0
     margin = float(meta["conservative_tolerance"])
-    for k, view in enumerate(views):
-        depth, _ = hzb.render(occ_scene, view, proj, w, h, NEAR)
-        _, prim_ids = hzb.render(visual, view, proj, w, h, NEAR)
+    frames = (_gpu_frames if gpu else _embree_frames)((ov, of), objs, sources, views, proj, bounds, margin, rep)
+    for k, (seen, visible, reference) in enumerate(frames):  # to its end: the GPU's figures come last
+        view = views[k]
         # The reference: the occluder sources' own visual mesh as the occluder (what the HZB could cull).
-        reference = hzb.test_aabbs(hzb.build_pyramid(hzb.render(sources, view, proj, w, h, NEAR)[0]), view, proj,
-                                   bounds, NEAR, margin=margin)
         source_culled += int((~reference).sum())
-        seen = np.zeros(len(objs), bool)
-        hit = prim_ids[prim_ids >= 0]
-        seen[np.unique(np.searchsorted(face_start, hit, side="right") - 1)] = True
-        visible = hzb.test_aabbs(hzb.build_pyramid(depth), view, proj, bounds, NEAR, margin=margin)
         bad = np.flatnonzero(seen & ~visible)
         for b in bad:
             rep.add("error", "FALSE_CULL", f"{objs[b].name}: culled from camera {k} but it has a visible pixel")
@@ -143,9 +204,12 @@ def check_visibility(out: Path, level_path: Path, rep: Report, count: int, seed:
                         "chunks": meta["chunks"], "chunk_triangles": meta["chunk_triangles"]})
 
 
-def validate(out: Path, count: int = 64, seed: int = 0, min_power: float | None = None) -> Report:
+def validate(out: Path, count: int = 64, seed: int = 0, min_power: float | None = None, gpu: bool = False
+             ) -> Report:
     """Check a baked directory (module docstring). Raises BakeError when it has no manifest. min_power: an
-    occluder power (culls against the sources' own visual mesh as occluder) below it is an error."""
+    occluder power (culls against the sources' own visual mesh as occluder) below it is an error. gpu: the
+    visibility check on the GPU (`bake.preview.culling`: rasterized depth and ids, compute pyramid and
+    tests, each view's decisions checked against `bake.hzb` on the same depth)."""
     out = Path(out)
     path = out / "manifest.json"
     if not path.is_file():
@@ -156,7 +220,7 @@ def validate(out: Path, count: int = 64, seed: int = 0, min_power: float | None 
     check_gltf(out, manifest, rep)
     inputs = [Path(i["path"]) for i in manifest.get("inputs", []) if Path(i["path"]).is_file()]
     if inputs and not any(m["code"] == "STALE" for m in rep.messages):
-        check_visibility(out, inputs[0], rep, count, seed)
+        check_visibility(out, inputs[0], rep, count, seed, gpu)
     if min_power is not None and rep.figures.get("power", 1.0) < min_power:
         rep.add("error", "POWER_LOW", f"occluders cull {rep.figures['power']:.2f} of what their sources cull "
                                       f"(min_power {min_power:g})")

@@ -119,14 +119,17 @@ def plan(level: Path, config_path, out, sets, only) -> None:
 @click.option("--seed", default=0, show_default=True, help="Seed of the camera positions.")
 @click.option("--min-power", type=click.FloatRange(0, 1), default=None,
               help="Fail when the occluders cull less than this share of what their sources cull.")
-def validate(out: Path, json_path: Path | None, cameras: int, seed: int, min_power: float | None) -> None:
+@click.option("--gpu", is_flag=True, help="Run the visibility check on the GPU (OpenGL 4.3 through EGL; "
+              "llvmpipe without one), its decisions checked against the numpy reference.")
+def validate(out: Path, json_path: Path | None, cameras: int, seed: int, min_power: float | None,
+             gpu: bool) -> None:
     """Check a baked directory: files against the manifest, inputs unchanged, glTF valid, and no object
     culled by the occluders while visible. Exit 0 clean, 1 on errors, 2 on bad usage."""
     from bake import validate as validate_mod
     from bake.files import atomic_write
 
     try:
-        rep = validate_mod.validate(out, cameras, seed, min_power)
+        rep = validate_mod.validate(out, cameras, seed, min_power, gpu)
     except BakeError as e:
         _fail(str(e))
     for m in rep.messages:
