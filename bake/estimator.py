@@ -17,7 +17,7 @@ from typing import Callable
 
 import numpy as np
 
-from . import rays, sampling
+from . import inside as inside_mod, rays, sampling
 
 #: Rays per receiver beyond which more samples buy nothing a bake needs (and cost gigabytes of directions).
 MAX_SAMPLES = 1 << 16
@@ -148,6 +148,8 @@ def back_fraction(scene: rays.RayScene, probe_rays: RaysFor, idx: np.ndarray, jo
             progress(len(back))
         return back.reshape(len(chunk), -1).mean(axis=1)
 
+    if not len(idx):
+        return np.zeros(0)
     return np.concatenate(rays.parallel_map(probe, _blocks(idx, INSIDE_RAYS), jobs))
 
 
@@ -326,9 +328,11 @@ def estimate(scene: rays.RayScene, points: np.ndarray, normals: np.ndarray, key:
 
     probe_rays = 0
     if settings.inside_threshold is not None:
-        inside = back_fraction(scene, probe(origins, normals), np.arange(n), jobs, progress) > \
+        # Only receivers within a closed piece's box can be inside (`bake.inside`); the rest read 0.
+        maybe = np.flatnonzero(inside_mod.maybe_inside(scene, origins, origins))
+        inside[maybe] = back_fraction(scene, probe(origins, normals), maybe, jobs, progress) > \
             settings.inside_threshold
-        probe_rays += n * INSIDE_RAYS
+        probe_rays += len(maybe) * INSIDE_RAYS
         for step in (0.25, 0.5, 0.75, 1.0) if toward is not None else ():
             idx = np.flatnonzero(inside)
             if not len(idx):

@@ -66,6 +66,9 @@ class RayScene:
     judged by the face's own plane); a query's triangle index indexes it.
     closed: (triangles,) whether the triangle's piece is a closed surface (`closed_triangles`):
     only a closed surface has an inside, so only its back faces say a point is inside geometry.
+    piece: (triangles,) the closed piece of each triangle (numbered over the scene, -1 where open) and
+    piece_bounds: (pieces, 2, 3) float32 each closed piece's box in the scene's frame: a point outside every
+    box is outside every closed surface (`estimator.maybe_inside`).
     """
 
     engine: Engine
@@ -73,6 +76,8 @@ class RayScene:
     triangles: int
     front: np.ndarray
     closed: np.ndarray
+    piece: np.ndarray
+    piece_bounds: np.ndarray
 
     def to_local(self, points: np.ndarray) -> np.ndarray:
         """World points (n, 3) float64 -> this scene's float32 frame."""
@@ -90,9 +95,21 @@ def build_scene(parts: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]], back
     verts = np.concatenate([v for v, _, _ in parts]) - centre
     faces = np.concatenate([f + o for (_, f, _), o in zip(parts, offsets)])
     front = np.concatenate([_front(v, f, n) for v, f, n in parts]).astype(np.float32)
-    closed = np.concatenate([closed_triangles(v, f) for v, f, _ in parts])
-    engine = BACKENDS[backend](verts.astype(np.float32), faces.astype(np.int32))
-    return RayScene(engine, centre, len(faces), front, closed)
+    pieces, count = [], 0
+    for v, f, _ in parts:  # numbered over the scene
+        p = closed_pieces(v, f)
+        pieces.append(np.where(p >= 0, p + count, -1))
+        count += int(p.max(initial=-1)) + 1
+    piece = np.concatenate(pieces)
+    local = verts.astype(np.float32)
+    bounds = np.stack([np.full((count, 3), np.inf, np.float32), np.full((count, 3), -np.inf, np.float32)], axis=1)
+    closed = piece >= 0
+    corner_piece = np.repeat(piece[closed], 3)
+    corners = local[faces[closed].ravel()]
+    np.minimum.at(bounds[:, 0], corner_piece, corners)
+    np.maximum.at(bounds[:, 1], corner_piece, corners)
+    engine = BACKENDS[backend](local, faces.astype(np.int32))
+    return RayScene(engine, centre, len(faces), front, closed, piece, bounds)
 
 
 def _front(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray) -> np.ndarray:
@@ -104,7 +121,13 @@ def _front(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray) -> np.n
 
 
 def closed_triangles(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Per face (m, 3): whether its connected piece (faces joined by edges, as pairs of positions) is a
+    """Per face (m, 3): whether its connected piece is a closed surface (`closed_pieces`)."""
+    return closed_pieces(vertices, faces) >= 0
+
+
+def closed_pieces(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Per face (m, 3): its closed piece (a number from 0, per connected piece), or -1 where its piece is
+    open. A face's connected piece (faces joined by edges, as pairs of positions) is a
     closed surface, every edge of the piece shared by an even number of faces. A box is closed even with
     split normals, and each of several boxes in one mesh on its own, and so are boxes touching along
     edges (a crate's battens: such edges have four faces); a table top, an awning or a tessellated ground
@@ -129,7 +152,8 @@ def closed_triangles(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     _, piece = csgraph.connected_components(graph, directed=False)
     open_piece = np.zeros(piece.max(initial=-1) + 1, bool)
     np.logical_or.at(open_piece, piece[face], uses[edge] % 2 == 1)
-    return ~open_piece[piece[:m]]
+    number = np.cumsum(~open_piece) - 1
+    return np.where(open_piece, -1, number)[piece[:m]]
 
 
 def offset_origins(points: np.ndarray, normals: np.ndarray) -> np.ndarray:

@@ -331,3 +331,26 @@ def _texel_rays(search, first, cdf, corners, normals_at, normal, flat, chunk, ne
                 dirs[out, 0] = lx * (np.float32(1.0) + sign * x * x * e) + ly * f + lz * x
                 dirs[out, 1] = lx * sign * f + ly * (sign + y * y * e) + lz * y
                 dirs[out, 2] = -lx * sign * x - ly * y + lz * z
+
+
+def footprint_boxes(fp: Footprint, pt: Patches) -> tuple[np.ndarray, np.ndarray]:
+    """Per covered texel: the min and max corners (T, 3) of its footprint's sub-triangles on the surface
+    (lifted, in the patches' frame), float64."""
+    lo = np.empty((len(fp.texels), 3))
+    hi = np.empty((len(fp.texels), 3))
+    _boxes(fp.first, pt.corners, lo, hi)
+    return lo, hi
+
+
+@compiled
+def _boxes(first, corners, lo, hi):  # pragma: no cover
+    for t in range(len(first) - 1):
+        for d in range(3):
+            lo[t, d], hi[t, d] = np.inf, -np.inf
+        for s in range(first[t], first[t + 1]):
+            for d in range(3):
+                c = np.float64(corners[s, 0, d])
+                for v in (c, c + corners[s, 1, d], c + corners[s, 2, d]):
+                    lo[t, d] = min(lo[t, d], v)
+                    hi[t, d] = max(hi[t, d], v)
+

@@ -21,7 +21,7 @@ from typing import Callable
 
 import numpy as np
 
-from .. import estimator, images, rays, sampling, surface, tasks as tasks_mod
+from .. import estimator, images, inside, rays, sampling, surface, tasks as tasks_mod
 from ..files import BakeError, npy_bundle, read_npy_bundle, sha256_bytes
 from ..scene import Level, SceneObject
 from ..settings import as_dict
@@ -187,8 +187,10 @@ def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = Non
     back = np.zeros(n)
     probe_cast = 0
     if n and s.distance > 0 and s.inside_threshold is not None:
-        back = estimator.back_fraction(scene, probe_rays(fp, pt, s, key), np.arange(n), jobs, progress)
-        probe_cast = n * estimator.INSIDE_RAYS
+        # Only texels that could be inside another closed piece are probed (`bake.inside`): the rest read 0.
+        probe = np.flatnonzero(inside.maybe_inside(scene, *raster.footprint_boxes(fp, pt)))
+        back[probe] = estimator.back_fraction(scene, probe_rays(fp, pt, s, key), probe, jobs, progress)
+        probe_cast = len(probe) * estimator.INSIDE_RAYS
     invalid = back > s.inside_threshold if s.inside_threshold is not None else np.zeros(n, bool)
     clock.lap("probe")
     if s.distance > 0:
