@@ -137,20 +137,37 @@ def _blocks(idx: np.ndarray, rays_each: int) -> list[np.ndarray]:
 
 
 def back_fraction(scene: rays.RayScene, probe_rays: RaysFor, idx: np.ndarray, jobs: int,
-                  progress: Callable[[int], None] | None) -> np.ndarray:
+                  progress: Callable[[int], None] | None, threshold: float | None = None
+                  ) -> tuple[np.ndarray, int]:
     """Fraction of receivers `idx`'s probe rays (one replicate of INSIDE_RAYS from `probe_rays`) whose first
-    hit, at any distance, is a back face (lightmapper.h, Unity's backFaceTolerance)."""
+    hit, at any distance, is a back face (lightmapper.h, Unity's backFaceTolerance), and the rays cast.
 
-    def probe(chunk: np.ndarray) -> np.ndarray:
-        org, dirs = probe_rays(chunk, np.zeros(1, np.int64))
-        back = rays.back_hits(scene, org, dirs, math.inf)
+    threshold: only which side of it each fraction lies on is wanted. Half the rays are cast first; a
+    receiver with b back faces among them ends between b/16 and (b + 8)/16, so one whose bounds both lie
+    on one side is decided (nearly every receiver outside geometry: b = 0 <= 0.5 after 8) and reads b/16;
+    only the others cast the other half. The side is then exactly the 16-ray test's."""
+    half = INSIDE_RAYS // 2
+
+    def cast(org: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+        back = rays.back_hits(scene, org.reshape(-1, 3), dirs.reshape(-1, 3), math.inf)
         if progress:
             progress(len(back))
-        return back.reshape(len(chunk), -1).mean(axis=1)
+        return back.reshape(org.shape[:2]).sum(axis=1)
+
+    def probe(chunk: np.ndarray) -> tuple[np.ndarray, int]:
+        org, dirs = probe_rays(chunk, np.zeros(1, np.int64))
+        org, dirs = org.reshape(len(chunk), INSIDE_RAYS, 3), dirs.reshape(len(chunk), INSIDE_RAYS, 3)
+        if threshold is None:
+            return cast(org, dirs) / INSIDE_RAYS, org.shape[0] * INSIDE_RAYS
+        back = cast(org[:, :half], dirs[:, :half])
+        open_ = ((back + half) / INSIDE_RAYS > threshold) & (back / INSIDE_RAYS <= threshold)
+        back[open_] += cast(org[open_, half:], dirs[open_, half:])
+        return back / INSIDE_RAYS, (len(chunk) + int(open_.sum())) * half
 
     if not len(idx):
-        return np.zeros(0)
-    return np.concatenate(rays.parallel_map(probe, _blocks(idx, INSIDE_RAYS), jobs))
+        return np.zeros(0), 0
+    parts = rays.parallel_map(probe, _blocks(idx, INSIDE_RAYS), jobs)
+    return np.concatenate([f for f, _ in parts]), sum(c for _, c in parts)
 
 
 @dataclass
@@ -330,9 +347,9 @@ def estimate(scene: rays.RayScene, points: np.ndarray, normals: np.ndarray, key:
     if settings.inside_threshold is not None:
         # Only receivers within a closed piece's box can be inside (`bake.inside`); the rest read 0.
         maybe = np.flatnonzero(inside_mod.maybe_inside(scene, origins, origins))
-        inside[maybe] = back_fraction(scene, probe(origins, normals), maybe, jobs, progress) > \
-            settings.inside_threshold
-        probe_rays += len(maybe) * INSIDE_RAYS
+        fraction, probe_rays = back_fraction(scene, probe(origins, normals), maybe, jobs, progress,
+                                             settings.inside_threshold)
+        inside[maybe] = fraction > settings.inside_threshold
         for step in (0.25, 0.5, 0.75, 1.0) if toward is not None else ():
             idx = np.flatnonzero(inside)
             if not len(idx):
@@ -340,9 +357,10 @@ def estimate(scene: rays.RayScene, points: np.ndarray, normals: np.ndarray, key:
             spot, spot_n = points[idx] + step * (toward[0][idx] - points[idx]), toward[1][idx]
             trial, trial_n = origins.copy(), normals.copy()
             trial[idx], trial_n[idx] = rays.offset_origins(scene.to_local(spot), spot_n), spot_n
-            fraction = back_fraction(scene, probe(trial, trial_n), idx, jobs, progress)
+            fraction, cast = back_fraction(scene, probe(trial, trial_n), idx, jobs, progress,
+                                           settings.inside_threshold / 2)
             free = idx[fraction <= settings.inside_threshold / 2]
-            probe_rays += len(idx) * INSIDE_RAYS
+            probe_rays += cast
             origins[free], normals[free], inside[free], moved[free] = trial[free], trial_n[free], False, True
     net = sampling.Sequence(m, settings.seed)
     acc = run_passes(scene, n, lambda chunk, reps: block_rays(origins, normals, net, key, chunk, reps),

@@ -13,7 +13,9 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import os
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -62,11 +64,49 @@ def sobol_net(m: int, seed: int, dims: int = 2) -> np.ndarray:
 
 @functools.lru_cache(maxsize=64)
 def _sobol(m: int, seed: int, dims: int) -> np.ndarray:
-    from scipy.stats import qmc  # scipy.stats costs 0.4 s to import: only a bake that samples pays it
+    """scipy's scrambled Sobol points, memoized on disk (`_net_cache`): importing scipy.stats costs 0.4-1.8 s
+    per process, more than a small bake's rays, and the points depend only on (m, seed, dims) and scipy."""
+    path = _net_cache(m, seed, dims)
+    out = None
+    if path is not None and path.is_file():
+        try:
+            out = np.load(path)
+        except (OSError, ValueError):
+            out = None
+    if out is None or out.shape != (m, dims) or out.dtype != np.float64:
+        from scipy.stats import qmc
 
-    out = qmc.Sobol(d=dims, scramble=True, seed=np.random.default_rng(seed)).random(m)
+        out = qmc.Sobol(d=dims, scramble=True, seed=np.random.default_rng(seed)).random(m)
+        if path is not None:
+            try:
+                path.parent.mkdir(parents=True, exist_ok=True)
+                tmp = path.with_suffix(f".{os.getpid()}.tmp")
+                with open(tmp, "wb") as f:
+                    np.save(f, out)
+                os.replace(tmp, path)  # atomic: concurrent bakes never read half a file
+            except OSError:
+                pass  # a read-only home: recompute next time
     out.flags.writeable = False  # shared by every caller
     return out
+
+
+def _net_cache(m: int, seed: int, dims: int) -> Path | None:
+    """Where the points of `_sobol(m, seed, dims)` are kept (`_net_folder`)."""
+    folder = _net_folder()
+    return None if folder is None else folder / f"m{m}-s{seed}-d{dims}.npy"
+
+
+@functools.lru_cache(maxsize=1)
+def _net_folder() -> Path | None:
+    """$XDG_CACHE_HOME (or ~/.cache)/conviction-bake/sobol/scipy-<version>: scipy's generator defines the
+    points; None without a home."""
+    import scipy  # the package alone: 0.03 s
+
+    try:
+        root = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    except RuntimeError:
+        return None
+    return root / "conviction-bake" / "sobol" / f"scipy-{scipy.__version__}"
 
 
 @dataclass(frozen=True)

@@ -72,7 +72,7 @@ def main() -> None:
                           batches, args.jobs)
         print(f"{task.name}: raw {query:<9} {n / (time.perf_counter() - t0) / 1e6:6.2f} Mrays/s")
     probe = stage.probe_rays(fp, pt, settings, key)
-    back = estimator.back_fraction(scene, probe, np.arange(len(fp.texels)), args.jobs, None)
+    back, _ = estimator.back_fraction(scene, probe, np.arange(len(fp.texels)), args.jobs, None)
     t0 = time.perf_counter()
     estimator.run_passes(scene, len(fp.texels), gen, np.arange(len(fp.texels)), settings, args.jobs, None, back > 0)
     t_stage = time.perf_counter() - t0

@@ -63,8 +63,31 @@ def test_no_receiver_seeing_a_closed_back_face_is_left_out():
     probe = estimator.probe_net()
     back = estimator.back_fraction(
         scene, lambda chunk, reps: estimator.block_rays(points, normals, probe, estimator.INSIDE_SALT, chunk, reps),
-        np.arange(len(points)), 1, None)
+        np.arange(len(points)), 1, None)[0]
     maybe = inside.maybe_inside(scene, points, points)
     assert (back > 0).sum() > 100  # the test sees insides
     assert not (back[~maybe] > 0).any()
     assert (~maybe).sum() > 1000  # and it prunes
+
+
+def test_half_then_half_probe_decides_the_same_side_of_the_threshold():
+    """`estimator.back_fraction` with a threshold casts 8 rays, then 8 more only where the first 8 leave the
+    side open: for thresholds 0.1, 0.5 and 0.75 every receiver lands on the side the full 16-ray fraction
+    gives, with fewer rays."""
+    rng = np.random.default_rng(4)
+    scene, _, _ = _scene(rng)
+    points = rng.uniform(-11, 11, (3000, 3)).astype(np.float32)
+    normals = rng.normal(size=(3000, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    probe = estimator.probe_net()
+
+    def rays_for(chunk, reps):
+        return estimator.block_rays(points, normals, probe, estimator.INSIDE_SALT, chunk, reps)
+
+    idx = np.arange(len(points))
+    full, cast_full = estimator.back_fraction(scene, rays_for, idx, 1, None)
+    assert cast_full == 16 * len(points) and 0.05 < (full > 0.5).mean() < 0.95
+    for threshold in (0.1, 0.5, 0.75):
+        part, cast = estimator.back_fraction(scene, rays_for, idx, 2, None, threshold)
+        np.testing.assert_array_equal(part > threshold, full > threshold)
+        assert cast < cast_full

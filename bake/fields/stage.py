@@ -177,8 +177,8 @@ def visibility(scene: rays.RayScene, points: np.ndarray, s: Settings, key: np.ui
     probe_rays = 0
     if s.inside_threshold is not None and n:
         probe = rays_for(estimator.probe_net(), estimator.INSIDE_SALT)
-        inside = estimator.back_fraction(scene, probe, np.arange(n), jobs, progress) > s.inside_threshold
-        probe_rays = n * estimator.INSIDE_RAYS
+        fraction, probe_rays = estimator.back_fraction(scene, probe, np.arange(n), jobs, progress, s.inside_threshold)
+        inside = fraction > s.inside_threshold
     acc = estimator.run_passes(scene, n, rays_for(sampling.Sequence(s.net_size, s.seed), key),
                                np.flatnonzero(~inside), s, jobs, progress, moments=MOMENTS)
     means = acc.means()  # points without rays read 0 occlusion: the identity

@@ -48,7 +48,7 @@ def buried(vertices: np.ndarray, faces: np.ndarray, scene: rays.RayScene, seed: 
         def probe(chunk, reps, org=org, nrm=nrm):
             return estimator.block_rays(org, nrm, net, key, chunk, reps)
 
-        inside &= estimator.back_fraction(scene, probe, np.arange(len(faces)), jobs, None) > threshold
+        inside &= estimator.back_fraction(scene, probe, np.arange(len(faces)), jobs, None, threshold)[0] > threshold
     return inside
 
 
