@@ -2,7 +2,6 @@
 piece's box (against brute force), and never a receiver whose probe rays see a closed back face."""
 from __future__ import annotations
 
-import math
 
 import numpy as np
 
