@@ -199,3 +199,128 @@ void main() {
     visible[i] = nearest > double(behind) ? 0u : 1u;
 }
 """
+
+#: The G-buffer: world position relative to the scene's centre, unit normal (interpolated vertex normals),
+#: baked AO (the vertices' `_AO`) and object id + 1, behind a depth test.
+GBUFFER_VS = """
+#version 430
+in vec3 in_pos;
+in vec3 in_normal;
+in float in_ao;
+in uint in_id;
+uniform mat4 mvp;
+out vec3 v_pos;
+out vec3 v_normal;
+out float v_ao;
+flat out uint v_id;
+void main() {
+    v_pos = in_pos;
+    v_normal = in_normal;
+    v_ao = in_ao;
+    v_id = in_id;
+    gl_Position = mvp * vec4(in_pos, 1.0);
+}
+"""
+GBUFFER_FS = """
+#version 430
+in vec3 v_pos;
+in vec3 v_normal;
+in float v_ao;
+flat in uint v_id;
+layout(location = 0) out vec4 f_pos;
+layout(location = 1) out vec4 f_normal;
+layout(location = 2) out uint f_id;
+void main() {
+    f_pos = vec4(v_pos, v_ao);
+    f_normal = vec4(normalize(v_normal), 0.0);
+    f_id = v_id;
+}
+"""
+#: One AO field splatted through its box's back faces (so a camera inside the box still covers it, with no
+#: depth test): per pixel, the G-buffer's point in the field's grid, `bake.fields.sample`'s trilinear
+#: (x, then y, then z) over texelFetch'd nodes, rgb turned to the world; the identity outside the box
+#: and on the field's own object. Blended with the product (fixed-function: rgb = src.rgb dst.a +
+#: dst.rgb src.a, a = src.a dst.a, `bake.fields.compose(..., "fixed")`). `scale` maps this target's
+#: pixels to the G-buffer's (2: quarter resolution reads the top-left pixel of each 2 x 2).
+SPLAT_VS = """
+#version 430
+in vec3 in_pos;
+uniform mat4 mvp;
+void main() { gl_Position = mvp * vec4(in_pos, 1.0); }
+"""
+SPLAT_FS = """
+#version 430
+layout(binding = 0) uniform sampler2D gpos;
+layout(binding = 1) uniform usampler2D gid;
+layout(binding = 2) uniform sampler3D nodes;
+uniform mat4 to_grid;
+uniform mat3 turn;
+uniform ivec3 dims;
+uniform uint own;
+uniform int scale;
+layout(location = 0) out vec4 f_value;
+void main() {
+    ivec2 px = ivec2(gl_FragCoord.xy) * scale;
+    uint id = texelFetch(gid, px, 0).r;
+    f_value = vec4(0.0, 0.0, 0.0, 1.0);
+    if (id == 0u || id == own) return;
+    vec3 g = (to_grid * vec4(texelFetch(gpos, px, 0).xyz, 1.0)).xyz;
+    vec3 top = vec3(dims - 1);
+    if (any(lessThan(g, vec3(0.0))) || any(greaterThan(g, top))) return;
+    ivec3 i0 = min(ivec3(floor(g)), dims - 2);
+    vec3 f = g - vec3(i0);
+    vec4 c[8];
+    for (int k = 0; k < 8; k++) c[k] = texelFetch(nodes, i0 + ivec3(k & 1, (k >> 1) & 1, k >> 2), 0);
+    for (int k = 0; k < 4; k++) c[k] = c[2 * k] + f.x * (c[2 * k + 1] - c[2 * k]);
+    for (int k = 0; k < 2; k++) c[k] = c[2 * k] + f.y * (c[2 * k + 1] - c[2 * k]);
+    vec4 a = c[0] + f.z * (c[1] - c[0]);
+    f_value = vec4(turn * a.rgb, a.a);
+}
+"""
+#: The full-resolution composite: the field product upsampled from `scale` (bilinear weights of the 4
+#: nearest low-resolution samples times depth and normal agreement with this pixel: edge-aware), AO =
+#: a + (2/sqrt 3) rgb.n clamped, and that times the baked AO. Outputs (composite, field term, baked).
+COMPOSE_VS = CLEAR_VS
+COMPOSE_FS = """
+#version 430
+layout(binding = 0) uniform sampler2D gpos;
+layout(binding = 1) uniform sampler2D gnormal;
+layout(binding = 2) uniform usampler2D gid;
+layout(binding = 3) uniform sampler2D product;
+uniform int scale;
+uniform float depth_sigma;
+layout(location = 0) out vec4 f_out;
+void main() {
+    ivec2 px = ivec2(gl_FragCoord.xy);
+    uint id = texelFetch(gid, px, 0).r;
+    if (id == 0u) { f_out = vec4(1.0, 1.0, 1.0, 0.0); return; }
+    vec4 here = texelFetch(gpos, px, 0);
+    vec3 n = texelFetch(gnormal, px, 0).xyz;
+    vec4 a;
+    if (scale == 1) a = texelFetch(product, px, 0);
+    else {
+        ivec2 lo_size = textureSize(product, 0);
+        vec2 q = (vec2(px) + 0.5) / float(scale) - 0.5;
+        ivec2 q0 = ivec2(floor(q));
+        vec2 t = q - vec2(q0);
+        vec4 sum = vec4(0.0);
+        float wsum = 0.0;
+        for (int k = 0; k < 4; k++) {
+            ivec2 o = ivec2(k & 1, k >> 1);
+            ivec2 s = clamp(q0 + o, ivec2(0), lo_size - 1);
+            ivec2 at = s * scale;
+            float w = (o.x == 1 ? t.x : 1.0 - t.x) * (o.y == 1 ? t.y : 1.0 - t.y);
+            uint sid = texelFetch(gid, at, 0).r;
+            vec3 sp = texelFetch(gpos, at, 0).xyz;
+            vec3 sn = texelFetch(gnormal, at, 0).xyz;
+            float dz = length(sp - here.xyz) / depth_sigma;
+            w *= (sid == 0u ? 0.0 : 1.0) * exp(-dz * dz) * pow(max(dot(sn, n), 0.0), 8.0) + 1e-6 * w;
+            sum += w * texelFetch(product, s, 0);
+            wsum += w;
+        }
+        a = sum / max(wsum, 1e-20);
+    }
+    float field = clamp(a.a + (2.0 / sqrt(3.0)) * dot(a.rgb, n), 0.0, 1.0);
+    f_out = vec4(field * here.w, field, here.w, 1.0);
+}
+"""

@@ -1,0 +1,177 @@
+"""The AO composite of the previewer (Hill 2010's runtime): the level drawn into a G-buffer (position,
+normal, baked AO, object id), AO fields splatted as box proxies with the product blend at full or quarter
+resolution, upsampled edge-aware, evaluated per pixel with its normal (AO = a + (2/sqrt 3) rgb.n) and
+multiplied with the baked AO. The field term must equal `bake.fields.ao(..., product="fixed")` at the
+G-buffer's own points and normals (`tests/test_preview_composite.py`)."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .. import gltf
+from ..fields import field as field_mod
+from ..scene import load_level
+from . import shaders
+from .culling import _flip_y, _mat, _translate
+
+#: Depth scale (world units) of the upsample's depth agreement: samples this far from the pixel's point
+#: weigh e^-1 as much.
+DEPTH_SIGMA = 0.1
+
+
+@dataclass
+class Splat:
+    """One field instance to splat: its values (nz, ny, nx, 4), object-space box, object -> world
+    transform now, and the id (+1) of the object it belongs to (its own pixels are never darkened)."""
+
+    field: field_mod.Field
+    transform: np.ndarray
+    own: int
+
+
+def level_scene(out: Path) -> tuple[list, list[Splat]]:
+    """The baked level's objects (`bake.scene.load_level` of OUT/level.glb, each with its `_AO` per vertex,
+    1 where it has none) and the splats of OUT/fields (object id = index + 1 in that list)."""
+    out = Path(out)
+    level = load_level(out / "level.glb")
+    doc = gltf.read(out / "level.glb")
+    by_name = {}
+    for node in doc.json["nodes"]:
+        if "mesh" in node:
+            prims = doc.json["meshes"][node["mesh"]]["primitives"]
+            if all("_AO" in p["attributes"] for p in prims):
+                by_name[node.get("name")] = np.concatenate([gltf.accessor(doc, p["attributes"]["_AO"]) for p in prims])
+    objects = []
+    for obj in level.objects:
+        ao = by_name.get(obj.name)
+        objects.append((obj, ao if ao is not None and len(ao) == len(obj.vertices) else np.ones(len(obj.vertices))))
+    ids = {o.name: k + 1 for k, (o, _) in enumerate(objects)}
+    splats = []
+    for meta in sorted((out / "fields").glob("*.json")) if (out / "fields").is_dir() else []:
+        f = field_mod.load(meta)
+        splats.append(Splat(f, f.transform, ids.get(f.name, 0)))
+    return objects, splats
+
+
+class Compositor:
+    """G-buffer, splat and compose passes for one buffer size (width x height, >= 1 x 1); `scale` 1 splats
+    at full resolution, 2 at quarter (half each way)."""
+
+    def __init__(self, ctx, width: int, height: int, scale: int = 2):
+        if width < 1 or height < 1 or scale not in (1, 2):
+            raise ValueError(f"need a size of at least 1 x 1 and scale 1 or 2, got {width} x {height}, {scale}")
+        self.ctx, self.width, self.height, self.scale = ctx, width, height, scale
+        self.pos = ctx.texture((width, height), 4, dtype="f4")
+        self.normal = ctx.texture((width, height), 4, dtype="f4")
+        self.ids = ctx.texture((width, height), 1, dtype="u4")
+        for t in (self.pos, self.normal, self.ids):
+            t.filter = (ctx.NEAREST, ctx.NEAREST) if hasattr(ctx, "NEAREST") else t.filter
+        self.zbuf = ctx.depth_renderbuffer((width, height))
+        self.gbuffer = ctx.framebuffer([self.pos, self.normal, self.ids], self.zbuf)
+        lw, lh = -(-width // scale), -(-height // scale)
+        self.product = ctx.texture((lw, lh), 4, dtype="f4")
+        self.product_fbo = ctx.framebuffer([self.product])
+        self.result = ctx.texture((width, height), 4, dtype="f4")
+        self.result_fbo = ctx.framebuffer([self.result])
+        self.gprog = ctx.program(vertex_shader=shaders.GBUFFER_VS, fragment_shader=shaders.GBUFFER_FS)
+        self.splat = ctx.program(vertex_shader=shaders.SPLAT_VS, fragment_shader=shaders.SPLAT_FS)
+        self.compose = ctx.program(vertex_shader=shaders.COMPOSE_VS, fragment_shader=shaders.COMPOSE_FS)
+        self.fullscreen = ctx.vertex_array(self.compose, [])
+        self._level = None
+        self._boxes: list = []
+
+    def load(self, objects: list, splats: list[Splat]) -> None:
+        """Upload the level (objects with their per-vertex AO, `level_scene`) and the field splats."""
+        verts = np.concatenate([o.vertices for o, _ in objects]) if objects else np.zeros((0, 3))
+        self.centre = (verts.min(axis=0) + verts.max(axis=0)) / 2 if len(verts) else np.zeros(3)
+        starts = np.cumsum([0] + [len(o.vertices) for o, _ in objects])
+        data = np.zeros(len(verts), [("p", "f4", 3), ("n", "f4", 3), ("ao", "f4"), ("id", "u4")])
+        data["p"] = verts - self.centre
+        data["n"] = np.concatenate([o.normals for o, _ in objects]) if objects else np.zeros((0, 3))
+        data["ao"] = np.concatenate([ao for _, ao in objects]) if objects else np.zeros(0)
+        data["id"] = np.repeat(np.arange(1, len(objects) + 1), np.diff(starts))
+        faces = np.concatenate([o.faces + s for (o, _), s in zip(objects, starts)]) if objects else np.zeros((0, 3))
+        self.triangles = len(faces)
+        self.vbo = self.ctx.buffer(data.tobytes() or b"\0" * 32)
+        self.ibo = self.ctx.buffer(np.asarray(faces, np.uint32).tobytes() or b"\0" * 12)
+        self._level = self.ctx.vertex_array(self.gprog, [(self.vbo, "3f 3f 1f 1u", "in_pos", "in_normal", "in_ao",
+                                                           "in_id")], index_buffer=self.ibo, index_element_size=4)
+        self._boxes = [self._box(s) for s in splats]
+
+    def _box(self, s: Splat):
+        """A splat's GL objects: its box's 12 triangles (world, relative to the centre), nodes texture, and
+        uniforms (the pixel's point -> grid coordinates, the object's rotation)."""
+        f, m = s.field, np.asarray(s.transform, np.float64)
+        corners = np.array([[(f.lo, f.hi)[k & 1][0], (f.lo, f.hi)[(k >> 1) & 1][1], (f.lo, f.hi)[k >> 2][2]]
+                            for k in range(8)])
+        world = corners @ m[:3, :3].T + m[:3, 3] - self.centre
+        tri = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+                        [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])
+        vbo = self.ctx.buffer(world[tri.ravel()].astype(np.float32).tobytes())
+        vao = self.ctx.vertex_array(self.splat, [(vbo, "3f", "in_pos")])
+        nx, ny, nz = f.dims
+        tex = self.ctx.texture3d((nx, ny, nz), 4, np.ascontiguousarray(f.values, np.float32).tobytes(), dtype="f4")
+        top = np.array(f.dims, np.float64) - 1
+        # grid = ((M^-1 (p + centre)) - lo) / (hi - lo) * top, as one affine map of the G-buffer's point.
+        inv = np.linalg.inv(m)
+        scale = top / (f.hi - f.lo)
+        g = np.eye(4)
+        g[:3, :3] = scale[:, None] * inv[:3, :3]
+        g[:3, 3] = scale * (inv[:3, :3] @ self.centre + inv[:3, 3] - f.lo)
+        return vao, vbo, tex, g, field_mod.rotation(m[:3, :3]), s.own
+
+    def render(self, view: np.ndarray, proj: np.ndarray) -> dict[str, np.ndarray]:
+        """One frame from a glTF camera: images (H, W) row 0 on top: `ao` (composite), `field` (the
+        field term), `baked`, `position` (world, (H, W, 3), NaN where nothing), `normal`, `id` (0: none)."""
+        import moderngl
+
+        ctx = self.ctx
+        mv = np.asarray(view, np.float64) @ _translate(self.centre)
+        mvp = _mat(_flip_y(proj) @ mv)
+        ctx.disable(moderngl.BLEND | moderngl.CULL_FACE)
+        self.gbuffer.use()
+        ctx.viewport = (0, 0, self.width, self.height)
+        self.gbuffer.clear(depth=1.0)
+        self.ids.write(np.zeros(self.width * self.height, np.uint32).tobytes())  # integer target: no glClear
+        ctx.enable(moderngl.DEPTH_TEST)
+        ctx.depth_func = "<"
+        if self.triangles:
+            self.gprog["mvp"].write(mvp)
+            self._level.render()
+        ctx.disable(moderngl.DEPTH_TEST)
+        self.product_fbo.use()
+        ctx.viewport = (0, 0, self.product.width, self.product.height)
+        self.product_fbo.clear(0.0, 0.0, 0.0, 1.0)
+        ctx.enable(moderngl.BLEND | moderngl.CULL_FACE)
+        ctx.cull_face = "front"  # back faces only: each pixel of the box once, the camera inside it too
+        ctx.blend_func = moderngl.DST_ALPHA, moderngl.SRC_ALPHA, moderngl.DST_ALPHA, moderngl.ZERO
+        self.pos.use(0)
+        self.ids.use(1)
+        self.splat["mvp"].write(mvp)
+        self.splat["scale"].value = self.scale
+        for vao, _, tex, g, turn, own in self._boxes:
+            tex.use(2)
+            self.splat["to_grid"].write(g.T.astype(np.float32).tobytes())
+            self.splat["turn"].write(np.asarray(turn, np.float64).T.astype(np.float32).tobytes())
+            self.splat["dims"].value = tuple(int(d) for d in tex.size)
+            self.splat["own"].value = own
+            vao.render()
+        ctx.disable(moderngl.BLEND | moderngl.CULL_FACE)
+        self.result_fbo.use()
+        ctx.viewport = (0, 0, self.width, self.height)
+        self.pos.use(0)
+        self.normal.use(1)
+        self.ids.use(2)
+        self.product.use(3)
+        self.compose["scale"].value = self.scale
+        self.compose["depth_sigma"].value = DEPTH_SIGMA
+        self.fullscreen.render(moderngl.TRIANGLES, vertices=3)
+        res = np.frombuffer(self.result.read(), np.float32).reshape(self.height, self.width, 4)
+        pos = np.frombuffer(self.pos.read(), np.float32).reshape(self.height, self.width, 4)
+        nrm = np.frombuffer(self.normal.read(), np.float32).reshape(self.height, self.width, 4)
+        ids = np.frombuffer(self.ids.read(), np.uint32).reshape(self.height, self.width)
+        world = np.where((ids > 0)[..., None], pos[..., :3].astype(np.float64) + self.centre, np.nan)
+        return {"ao": res[..., 0].copy(), "field": res[..., 1].copy(), "baked": res[..., 2].copy(),
+                "position": world, "normal": nrm[..., :3].copy(), "id": ids.copy()}
