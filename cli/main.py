@@ -142,6 +142,45 @@ def validate(out: Path, json_path: Path | None, cameras: int, seed: int, min_pow
     sys.exit(1 if rep.errors else 0)
 
 
+def _camera(value: str) -> tuple:
+    parts = [float(x) for x in value.split(",")]
+    if len(parts) != 6:
+        raise click.BadParameter(f"expected eye,target as 6 numbers x,y,z,x,y,z, got {value!r}")
+    return parts[:3], parts[3:]
+
+
+@main.command()
+@click.argument("out", type=click.Path(file_okay=False, path_type=Path))
+@click.option("--headless", is_flag=True, help="Render off screen (EGL) and exit (the only mode so far).")
+@click.option("--camera", "given", multiple=True, metavar="X,Y,Z,TX,TY,TZ",
+              help="A camera's eye and target, world units (repeatable); default: --cameras seeded views.")
+@click.option("--cameras", "count", default=4, show_default=True, help="Seeded eye-height views.")
+@click.option("--seed", default=0, show_default=True)
+@click.option("--size", default="640x360", show_default=True, help="Frame size WxH.")
+@click.option("--full-res", is_flag=True, help="Splat the fields at full resolution, not quarter.")
+@click.option("--screenshot", "shots", type=click.Path(file_okay=False, path_type=Path),
+              help="Write each view's composite AO here (view_<k>.png).")
+@click.option("--stats", "stats_path", type=click.Path(dir_okay=False, path_type=Path),
+              help="Write per-view statistics (culling, false culls, GPU ms) as JSON.")
+@click.option("--device", type=int, default=None, help="EGL device index (default: a GPU if any, else llvmpipe).")
+def preview(out: Path, headless: bool, given, count: int, seed: int, size: str, full_res: bool, shots, stats_path,
+            device) -> None:
+    """Preview a baked directory: the AO composite and GPU HZB culling, headless."""
+    from bake.preview import headless as headless_mod
+
+    if not headless:
+        _fail("preview: the window front end is not built yet; use --headless")
+    try:
+        w, h = (int(x) for x in size.lower().split("x"))
+        cams = [_camera(c) for c in given]
+        stats = headless_mod.run(out, (w, h), count, seed, cams, shots, 1 if full_res else 2, device)
+    except (BakeError, click.BadParameter, ValueError) as e:
+        _fail(str(e))
+    if stats_path:
+        headless_mod.write_stats(stats_path, stats)
+    click.echo(", ".join(f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}" for k, v in stats["totals"].items()))
+
+
 @main.command()
 @click.argument("level", type=click.Path(path_type=Path))
 @click.argument("name")

@@ -1,0 +1,126 @@
+"""The previewer's AO composite (`bake.preview.composite`) on llvmpipe: the field term at every pixel equals
+`bake.fields.ao` at that pixel's read-back point and normal, under a table, from a camera inside the
+field's box, and with the field's own object left undarkened."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from bake import hzb
+from bake.fields import field as field_mod
+from bake.preview import composite, gl
+from cli.main import main
+from conftest import box, merge, write_level
+
+
+@pytest.fixture(scope="module")
+def baked_table(tmp_path_factory):
+    """A 4 x 4 m floor (structural) and a table (field: top 0.75 m up on four legs), baked."""
+    tmp = tmp_path_factory.mktemp("table")
+    top = box((-0.6, 0.7, -0.4), (0.6, 0.75, 0.4))
+    legs = [box((x - 0.03, 0.0, z - 0.03), (x + 0.03, 0.7, z + 0.03)) for x in (-0.55, 0.55) for z in (-0.35, 0.35)]
+    table_v, table_f = merge(top, *legs)
+    floor_v, floor_f = box((-2, -0.1, -2), (2, 0.0, 2))
+    level = write_level(tmp / "lvl.glb", [
+        {"name": "ground", "vertices": floor_v, "faces": floor_f, "tags": ["structural"]},
+        {"name": "table_0", "vertices": table_v, "faces": table_f, "tags": ["field"]}])
+    out = tmp / "out"
+    res = CliRunner().invoke(main, ["level", str(level), "-o", str(out), "-c", "pipeline.yaml", "--only", "ao_fields",
+                                    "--set", "ao_fields.samples=64"])
+    assert res.exit_code == 0, res.output
+    return out
+
+
+@pytest.fixture(scope="module")
+def ctx():
+    context = gl.context()
+    yield context
+    context.release()
+
+
+def _reference(img: dict, splats: list) -> tuple[np.ndarray, np.ndarray]:
+    """`bake.fields.ao` (fixed product) at the frame's points and normals, each field's own object left out."""
+    ok = img["id"] > 0
+    pts, nrm, ids = img["position"][ok], img["normal"][ok].astype(np.float64), img["id"][ok]
+    values = []
+    for s in splats:
+        v = field_mod.sample(s.field, pts, s.transform)
+        v[ids == s.own] = field_mod.IDENTITY
+        values.append(v)
+    return ok, field_mod.evaluate(field_mod.compose(np.stack(values), "fixed"), nrm)
+
+
+@pytest.mark.parametrize("eye, target", [((1.6, 1.2, 1.9), (0.0, 0.2, 0.0)),   # outside, looking under the table
+                                         ((0.3, 0.45, 0.2), (-1.5, 0.0, -1.0))])  # inside the field's box
+def test_field_term_equals_the_reference_at_the_pixels(ctx, baked_table, eye, target):
+    """Full resolution: RMS of (previewer - bake.fields.ao) over covered pixels <= 0.01 (the issue's bound;
+    float32 against float64 trilinear gives about 1e-7), the floor under the table darker than open floor by
+    what the field predicts, and the table's own pixels undarkened (own-object mask)."""
+    objects, splats = composite.level_scene(baked_table)
+    assert len(splats) == 1
+    w, h = 160, 120
+    comp = composite.Compositor(ctx, w, h, scale=1)
+    comp.load(objects, splats)
+    img = comp.render(hzb.look_at(eye, target), hzb.perspective(math.radians(70), w / h, 0.05))
+    ok, ref = _reference(img, splats)
+    got = img["field"][ok]
+    assert ok.sum() > 0.3 * w * h
+    assert math.sqrt(np.mean((got - ref) ** 2)) <= 0.01 and np.abs(got - ref).max() < 1e-4
+    assert ref.min() < 0.9  # the field darkens something in view: the comparison is not of identities
+    table = img["id"][ok] == splats[0].own
+    np.testing.assert_array_equal(got[table], 1.0)
+    np.testing.assert_allclose(img["ao"][ok], got * img["baked"][ok], rtol=1e-6)
+
+
+def test_quarter_resolution_error_is_measured_against_full(ctx, baked_table):
+    """Quarter resolution (half each way) and the edge-aware upsample: away from id edges the field term
+    is within the field's own variation over 2 pixels of the full-resolution one; the RMS over all pixels is
+    printed (the note's figure). Odd buffer sizes keep every pixel."""
+    objects, splats = composite.level_scene(baked_table)
+    view = hzb.look_at((1.6, 1.2, 1.9), (0.0, 0.2, 0.0))
+    frames = {}
+    for scale in (1, 2):
+        comp = composite.Compositor(ctx, 161, 121, scale=scale)
+        comp.load(objects, splats)
+        frames[scale] = comp.render(view, hzb.perspective(math.radians(70), 161 / 121, 0.05))
+    full, quarter = frames[1]["field"], frames[2]["field"]
+    ids = frames[1]["id"]
+    ok = ids > 0
+    interior = ok.copy()
+    for dy in (-2, -1, 0, 1, 2):  # pixels whose 5 x 5 neighbourhood is one object
+        for dx in (-2, -1, 0, 1, 2):
+            interior &= np.roll(np.roll(ids, dy, 0), dx, 1) == ids
+    variation = np.zeros_like(full)
+    for dy in (-2, -1, 0, 1, 2):
+        for dx in (-2, -1, 0, 1, 2):
+            variation = np.maximum(variation, np.abs(np.roll(np.roll(full, dy, 0), dx, 1) - full))
+    d = np.abs(quarter - full)
+    print(f"quarter resolution: RMS {math.sqrt(np.mean(d[ok] ** 2)):.4f}, interior RMS "
+          f"{math.sqrt(np.mean(d[interior] ** 2)):.4f}, max {d[ok].max():.3f}")
+    assert np.all(d[interior] <= variation[interior] + 1e-4)
+    with pytest.raises(ValueError):
+        composite.Compositor(ctx, 0, 5)
+
+
+def test_headless_cli_writes_screenshots_and_stats(baked_table, tmp_path):
+    """`bake preview OUT --headless --camera ... --screenshot DIR --stats FILE`: one PNG per camera whose
+    pixels are the composite (darker under the table than on open floor), the statistics file; without
+    --headless (no window front end yet) and on a non-baked folder: one error line, exit 2."""
+    shots, stats = tmp_path / "shots", tmp_path / "stats.json"
+    res = CliRunner().invoke(main, ["preview", str(baked_table), "--headless", "--camera", "0,3,0.01,0,0,0",
+                                    "--camera", "1.6,1.2,1.9,0,0.2,0", "--size", "96x64", "--full-res",
+                                    "--screenshot", str(shots), "--stats", str(stats)])
+    assert res.exit_code == 0, res.output
+    import json
+    from test_lightmaps import read_png16
+    data = json.loads(stats.read_text())
+    assert data["totals"]["views"] == 2 and sorted(p.name for p in shots.iterdir()) == ["view_0.png", "view_1.png"]
+    side = read_png16((shots / "view_1.png").read_bytes())  # the table and the floor under it
+    assert side.shape == (64, 96) and side.min() < 0.9 and side.max() == 1.0
+    res = CliRunner().invoke(main, ["preview", str(baked_table)])
+    assert res.exit_code == 2 and res.output.count("\n") == 1 and "--headless" in res.output
+    res = CliRunner().invoke(main, ["preview", str(tmp_path), "--headless"])
+    assert res.exit_code == 2 and "not a baked directory" in res.output
