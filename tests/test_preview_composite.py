@@ -59,11 +59,11 @@ def test_field_term_equals_the_reference_at_the_pixels(ctx, baked_table, eye, ta
     """Full resolution: RMS of (previewer - bake.fields.ao) over covered pixels <= 0.01 (the issue's bound;
     float32 against float64 trilinear gives about 1e-7), the floor under the table darker than open floor by
     what the field predicts, and the table's own pixels undarkened (own-object mask)."""
-    objects, splats = composite.level_scene(baked_table)
+    parts, splats, pages = composite.level_scene(baked_table)
     assert len(splats) == 1
     w, h = 160, 120
     comp = composite.Compositor(ctx, w, h, scale=1)
-    comp.load(objects, splats)
+    comp.load(parts, splats, pages)
     img = comp.render(hzb.look_at(eye, target), hzb.perspective(math.radians(70), w / h, 0.05))
     ok, ref = _reference(img, splats)
     got = img["field"][ok]
@@ -79,12 +79,12 @@ def test_quarter_resolution_error_is_measured_against_full(ctx, baked_table):
     """Quarter resolution (half each way) and the edge-aware upsample: away from id edges the field term
     is within the field's own variation over 2 pixels of the full-resolution one; the RMS over all pixels is
     printed (the note's figure). Odd buffer sizes keep every pixel."""
-    objects, splats = composite.level_scene(baked_table)
+    parts, splats, pages = composite.level_scene(baked_table)
     view = hzb.look_at((1.6, 1.2, 1.9), (0.0, 0.2, 0.0))
     frames = {}
     for scale in (1, 2):
         comp = composite.Compositor(ctx, 161, 121, scale=scale)
-        comp.load(objects, splats)
+        comp.load(parts, splats, pages)
         frames[scale] = comp.render(view, hzb.perspective(math.radians(70), 161 / 121, 0.05))
     full, quarter = frames[1]["field"], frames[2]["field"]
     ids = frames[1]["id"]

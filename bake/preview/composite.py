@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import gltf
+from .. import gltf, images
 from ..fields import field as field_mod
 from ..scene import load_level
 from . import shaders
@@ -31,28 +31,54 @@ class Splat:
     own: int
 
 
-def level_scene(out: Path) -> tuple[list, list[Splat]]:
-    """The baked level's objects (`bake.scene.load_level` of OUT/level.glb, each with its `_AO` per vertex,
-    1 where it has none) and the splats of OUT/fields (object id = index + 1 in that list)."""
+@dataclass
+class Part:
+    """What the G-buffer draws of one object: vertices (world), normals, faces, its baked AO per vertex
+    (`_AO`, 1 where none), and per lightmapped primitive (face range start, count, lightmap UVs of the
+    object's vertices (n, 2) or None, page index)."""
+
+    obj: object
+    ao: np.ndarray
+    uv: np.ndarray
+    maps: list
+
+
+def level_scene(out: Path) -> tuple[list[Part], list[Splat], dict[int, np.ndarray]]:
+    """The baked level's objects (`bake.scene.load_level` of OUT/level.glb: world space, skins posed) with
+    their `_AO` and lightmap primitives, the splats of OUT/fields (object id = index + 1 in that list),
+    and the lightmap pages (OUT/lightmaps/page_<k>.exr, Y) by index."""
     out = Path(out)
     level = load_level(out / "level.glb")
     doc = gltf.read(out / "level.glb")
-    by_name = {}
-    for node in doc.json["nodes"]:
-        if "mesh" in node:
-            prims = doc.json["meshes"][node["mesh"]]["primitives"]
-            if all("_AO" in p["attributes"] for p in prims):
-                by_name[node.get("name")] = np.concatenate([gltf.accessor(doc, p["attributes"]["_AO"]) for p in prims])
-    objects = []
+    pages: dict[int, np.ndarray] = {}
+    parts = []
     for obj in level.objects:
-        ao = by_name.get(obj.name)
-        objects.append((obj, ao if ao is not None and len(ao) == len(obj.vertices) else np.ones(len(obj.vertices))))
-    ids = {o.name: k + 1 for k, (o, _) in enumerate(objects)}
+        ao, uv, maps = np.ones(len(obj.vertices)), np.zeros((len(obj.vertices), 2)), []
+        face_start = 0
+        for p in obj.primitives:
+            prim = doc.json["meshes"][p.mesh]["primitives"][p.primitive]
+            attrs = prim["attributes"]
+            if "_AO" in attrs:
+                ao[p.start:p.start + p.count] = gltf.accessor(doc, attrs["_AO"])
+            faces_here = int(np.count_nonzero((obj.faces >= p.start) & (obj.faces < p.start + p.count)) // 3)
+            tex = doc.json.get("materials", [{}])[prim["material"]].get("occlusionTexture") \
+                if "material" in prim else None
+            if tex is not None and f"TEXCOORD_{tex.get('texCoord', 0)}" in attrs:
+                name = doc.json["images"][doc.json["textures"][tex["index"]]["source"]].get("name", "")
+                if name.startswith("lightmap_page_"):
+                    k = int(name.rsplit("_", 1)[1])
+                    if k not in pages:
+                        pages[k] = images.read_exr(out / "lightmaps" / f"page_{k}.exr")[0]["Y"].astype(np.float32)
+                    uv[p.start:p.start + p.count] = gltf.accessor(doc, attrs[f"TEXCOORD_{tex.get('texCoord', 0)}"])
+                    maps.append((face_start, faces_here, k))
+            face_start += faces_here
+        parts.append(Part(obj, ao, uv, maps))
+    ids = {part.obj.name: k + 1 for k, part in enumerate(parts)}
     splats = []
     for meta in sorted((out / "fields").glob("*.json")) if (out / "fields").is_dir() else []:
         f = field_mod.load(meta)
         splats.append(Splat(f, f.transform, ids.get(f.name, 0)))
-    return objects, splats
+    return parts, splats, pages
 
 
 class Compositor:
@@ -82,22 +108,44 @@ class Compositor:
         self._level = None
         self._boxes: list = []
 
-    def load(self, objects: list, splats: list[Splat]) -> None:
-        """Upload the level (objects with their per-vertex AO, `level_scene`) and the field splats."""
-        verts = np.concatenate([o.vertices for o, _ in objects]) if objects else np.zeros((0, 3))
+    def load(self, parts: list[Part], splats: list[Splat], pages: dict[int, np.ndarray] | None = None) -> None:
+        """Upload the level (`level_scene`'s parts and lightmap pages) and the field splats."""
+        objs = [p.obj for p in parts]
+        verts = np.concatenate([o.vertices for o in objs]) if objs else np.zeros((0, 3))
         self.centre = (verts.min(axis=0) + verts.max(axis=0)) / 2 if len(verts) else np.zeros(3)
-        starts = np.cumsum([0] + [len(o.vertices) for o, _ in objects])
-        data = np.zeros(len(verts), [("p", "f4", 3), ("n", "f4", 3), ("ao", "f4"), ("id", "u4")])
+        starts = np.cumsum([0] + [len(o.vertices) for o in objs])
+        data = np.zeros(len(verts), [("p", "f4", 3), ("n", "f4", 3), ("ao", "f4"), ("uv", "f4", 2), ("id", "u4")])
         data["p"] = verts - self.centre
-        data["n"] = np.concatenate([o.normals for o, _ in objects]) if objects else np.zeros((0, 3))
-        data["ao"] = np.concatenate([ao for _, ao in objects]) if objects else np.zeros(0)
-        data["id"] = np.repeat(np.arange(1, len(objects) + 1), np.diff(starts))
-        faces = np.concatenate([o.faces + s for (o, _), s in zip(objects, starts)]) if objects else np.zeros((0, 3))
+        if objs:
+            data["n"] = np.concatenate([o.normals for o in objs])
+            data["ao"] = np.concatenate([p.ao for p in parts])
+            data["uv"] = np.concatenate([p.uv for p in parts])
+        data["id"] = np.repeat(np.arange(1, len(objs) + 1), np.diff(starts))
+        faces = np.concatenate([o.faces + s for o, s in zip(objs, starts)]) if objs else np.zeros((0, 3))
         self.triangles = len(faces)
-        self.vbo = self.ctx.buffer(data.tobytes() or b"\0" * 32)
+        # Draw ranges (first face, faces, page or None): the lightmapped primitives apart.
+        face_starts = np.cumsum([0] + [len(o.faces) for o in objs])
+        self.ranges = []
+        for part, f0 in zip(parts, face_starts):
+            done = 0
+            for start, count, page in sorted(part.maps):
+                if start > done:
+                    self.ranges.append((f0 + done, start - done, None))
+                self.ranges.append((f0 + start, count, page))
+                done = start + count
+            if done < len(part.obj.faces):
+                self.ranges.append((f0 + done, len(part.obj.faces) - done, None))
+        self.pages = {}
+        for k, image in (pages or {}).items():
+            tex = self.ctx.texture(image.shape[::-1], 1, np.ascontiguousarray(image, np.float32).tobytes(), dtype="f4")
+            tex.repeat_x = tex.repeat_y = False
+            self.pages[k] = tex
+        self.blank = self.ctx.texture((1, 1), 1, np.ones(1, np.float32).tobytes(), dtype="f4")
+        self.vbo = self.ctx.buffer(data.tobytes() or b"\0" * 40)
         self.ibo = self.ctx.buffer(np.asarray(faces, np.uint32).tobytes() or b"\0" * 12)
-        self._level = self.ctx.vertex_array(self.gprog, [(self.vbo, "3f 3f 1f 1u", "in_pos", "in_normal", "in_ao",
-                                                           "in_id")], index_buffer=self.ibo, index_element_size=4)
+        self._level = self.ctx.vertex_array(self.gprog, [(self.vbo, "3f 3f 1f 2f 1u", "in_pos", "in_normal", "in_ao",
+                                                           "in_uv", "in_id")], index_buffer=self.ibo,
+                                            index_element_size=4)
         self._boxes = [self._box(s) for s in splats]
 
     def _box(self, s: Splat):
@@ -139,7 +187,10 @@ class Compositor:
         ctx.depth_func = "<"
         if self.triangles:
             self.gprog["mvp"].write(mvp)
-            self._level.render()
+            for first, count, page in self.ranges:
+                self.gprog["lightmapped"].value = page is not None
+                (self.blank if page is None else self.pages[page]).use(0)
+                self._level.render(vertices=3 * count, first=3 * first)
         ctx.disable(moderngl.DEPTH_TEST)
         self.product_fbo.use()
         ctx.viewport = (0, 0, self.product.width, self.product.height)

@@ -19,9 +19,8 @@ def cameras(objects: list, count: int, seed: int, given: list[tuple[np.ndarray, 
     """View matrices: `look_at` of each given (eye, target), else `count` seeded eye-height views."""
     if given:
         return [hzb.look_at(e, t) for e, t in given]
-    verts = np.concatenate([o.vertices for o, _ in objects])
-    return views.cameras(tasks.occluder_scene([o for o, _ in objects]), verts.min(axis=0), verts.max(axis=0),
-                         count, seed)
+    verts = np.concatenate([o.vertices for o in objects])
+    return views.cameras(tasks.occluder_scene(objects), verts.min(axis=0), verts.max(axis=0), count, seed)
 
 
 def _occluders(out: Path):
@@ -49,15 +48,16 @@ def run(out: Path, size: tuple[int, int] = (640, 360), count: int = 4, seed: int
     w, h = size
     if w < 1 or h < 1:
         raise BakeError(f"preview: size must be at least 1x1, got {w}x{h}")
-    objects, splats = composite.level_scene(out)
+    parts, splats, pages = composite.level_scene(out)
+    objects = [p.obj for p in parts]
     if not objects:
         raise BakeError(f"{out}: level.glb has no meshes to preview")
     ctx = gl.context(device)
     comp = composite.Compositor(ctx, w, h, scale)
-    comp.load(objects, splats)
+    comp.load(parts, splats, pages)
     occ = _occluders(out)
     proj = hzb.perspective(views.FOV, w / h, views.NEAR)
-    bounds = np.stack([[o.vertices.min(axis=0), o.vertices.max(axis=0)] for o, _ in objects])
+    bounds = np.stack([[o.vertices.min(axis=0), o.vertices.max(axis=0)] for o in objects])
     cull = culling.Culler(ctx, w, h) if occ else None
     occ_mesh = culling.Mesh(ctx, occ[0], occ[1]) if occ else None
     rows = []

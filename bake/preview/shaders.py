@@ -207,31 +207,40 @@ GBUFFER_VS = """
 in vec3 in_pos;
 in vec3 in_normal;
 in float in_ao;
+in vec2 in_uv;
 in uint in_id;
 uniform mat4 mvp;
 out vec3 v_pos;
 out vec3 v_normal;
 out float v_ao;
+out vec2 v_uv;
 flat out uint v_id;
 void main() {
     v_pos = in_pos;
     v_normal = in_normal;
     v_ao = in_ao;
+    v_uv = in_uv;
     v_id = in_id;
     gl_Position = mvp * vec4(in_pos, 1.0);
 }
 """
+#: Baked AO: the lightmap page (bilinear at the lightmap UV, glTF's top-left origin) where the primitive
+#: has one, else the vertices' `_AO`.
 GBUFFER_FS = """
 #version 430
 in vec3 v_pos;
 in vec3 v_normal;
 in float v_ao;
+in vec2 v_uv;
 flat in uint v_id;
+layout(binding = 0) uniform sampler2D page;
+uniform bool lightmapped;
 layout(location = 0) out vec4 f_pos;
 layout(location = 1) out vec4 f_normal;
 layout(location = 2) out uint f_id;
 void main() {
-    f_pos = vec4(v_pos, v_ao);
+    float baked = lightmapped ? texture(page, v_uv).r : v_ao;
+    f_pos = vec4(v_pos, baked);
     f_normal = vec4(normalize(v_normal), 0.0);
     f_id = v_id;
 }
