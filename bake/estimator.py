@@ -160,7 +160,7 @@ def back_fraction(scene: rays.RayScene, probe_rays: RaysFor, idx: np.ndarray, jo
         if threshold is None:
             return cast(org, dirs) / INSIDE_RAYS, org.shape[0] * INSIDE_RAYS
         back = cast(org[:, :half], dirs[:, :half])
-        open_ = ((back + half) / INSIDE_RAYS > threshold) & (back / INSIDE_RAYS <= threshold)
+        open_ = ((back + INSIDE_RAYS - half) / INSIDE_RAYS > threshold) & (back / INSIDE_RAYS <= threshold)
         back[open_] += cast(org[open_, half:], dirs[open_, half:])
         return back / INSIDE_RAYS, (len(chunk) + int(open_.sum())) * half
 

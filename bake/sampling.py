@@ -14,6 +14,7 @@ from __future__ import annotations
 import functools
 import hashlib
 import os
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -71,7 +72,7 @@ def _sobol(m: int, seed: int, dims: int) -> np.ndarray:
     if path is not None and path.is_file():
         try:
             out = np.load(path)
-        except (OSError, ValueError):
+        except (OSError, ValueError, EOFError):  # unreadable or cut short: computed again
             out = None
     if out is None or out.shape != (m, dims) or out.dtype != np.float64:
         from scipy.stats import qmc
@@ -80,10 +81,11 @@ def _sobol(m: int, seed: int, dims: int) -> np.ndarray:
         if path is not None:
             try:
                 path.parent.mkdir(parents=True, exist_ok=True)
-                tmp = path.with_suffix(f".{os.getpid()}.tmp")
+                # One temporary file per process and thread, renamed into place: a reader sees a whole file.
+                tmp = path.with_suffix(f".{os.getpid()}-{threading.get_ident()}.tmp")
                 with open(tmp, "wb") as f:
                     np.save(f, out)
-                os.replace(tmp, path)  # atomic: concurrent bakes never read half a file
+                os.replace(tmp, path)
             except OSError:
                 pass  # a read-only home: recompute next time
     out.flags.writeable = False  # shared by every caller
@@ -98,15 +100,15 @@ def _net_cache(m: int, seed: int, dims: int) -> Path | None:
 
 @functools.lru_cache(maxsize=1)
 def _net_folder() -> Path | None:
-    """$XDG_CACHE_HOME (or ~/.cache)/conviction-bake/sobol/scipy-<version>: scipy's generator defines the
-    points; None without a home."""
+    """$XDG_CACHE_HOME (or ~/.cache)/conviction-bake/sobol/scipy-<version>-numpy-<version>: scipy's generator
+    and numpy's random stream (the scramble's seed) define the points; None without a home."""
     import scipy  # the package alone: 0.03 s
 
     try:
         root = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
     except RuntimeError:
         return None
-    return root / "conviction-bake" / "sobol" / f"scipy-{scipy.__version__}"
+    return root / "conviction-bake" / "sobol" / f"scipy-{scipy.__version__}-numpy-{np.__version__}"
 
 
 @dataclass(frozen=True)

@@ -113,43 +113,42 @@ def _gpu_frames(occ: tuple, objs: list, sources: list, views: list, proj: np.nda
 
     w, h = SIZE
     ctx = gl.context()
-    cull = culling.Culler(ctx, w, h)
-    occ_mesh = culling.Mesh(ctx, *occ)
-    ids = np.concatenate([np.full(len(o.vertices), k + 1) for k, o in enumerate(objs)])
-    offsets = np.cumsum([0] + [len(o.vertices) for o in objs])
-    visual = culling.Mesh(ctx, np.concatenate([o.vertices for o in objs]),
-                          np.concatenate([o.faces + off for o, off in zip(objs, offsets)]), ids)
-    src_offsets = np.cumsum([0] + [len(o.vertices) for o in sources])
-    source_mesh = culling.Mesh(ctx, np.concatenate([o.vertices for o in sources] or [np.zeros((0, 3))]),
-                               np.concatenate([o.faces + off for o, off in zip(sources, src_offsets)]
-                                              or [np.zeros((0, 3), np.int64)]))
-    totals = {"depth": 0.0, "pyramid": 0.0, "tests": 0.0, "ids": 0.0}
-    mismatches = 0
-    for k, view in enumerate(views):
-        cull.depth(source_mesh, view, proj)
-        cull.pyramid()
-        reference = cull.test(view, proj, bounds, NEAR, margin=margin)
-        cull.depth(occ_mesh, view, proj)
-        cull.pyramid()
-        visible = cull.test(view, proj, bounds, NEAR, margin=margin)
-        for name in totals:
-            totals[name] += getattr(cull.timings, name)
-        cpu = hzb.test_aabbs(hzb.build_pyramid(cull.read_depth()), view, proj, bounds, NEAR, margin=margin)
-        differ = np.flatnonzero(cpu != visible)
-        for b in differ:
-            rep.add("error", "GPU_MISMATCH", f"{objs[b].name}: camera {k}: the GPU test says "
-                    f"{'visible' if visible[b] else 'culled'}, bake.hzb on the same depth the opposite")
-        mismatches += len(differ)
-        seen_ids = np.unique(cull.ids(visual, view, proj))
-        seen = np.zeros(len(objs), bool)
-        seen[seen_ids[seen_ids > 0].astype(np.int64) - 1] = True
-        yield seen, visible, reference
-    rep.figures.update({"gpu": gl.renderer(ctx), "gpu_mismatches": mismatches,
-                        **{f"gpu_ms_{name}": t / max(len(views), 1) for name, t in totals.items()}})
-    for m in (occ_mesh, visual, source_mesh):
-        m.release()
-    cull.release()
-    ctx.release()
+    try:
+        cull = culling.Culler(ctx, w, h)
+        occ_mesh = culling.Mesh(ctx, *occ)
+        ids = np.concatenate([np.full(len(o.vertices), k + 1) for k, o in enumerate(objs)])
+        offsets = np.cumsum([0] + [len(o.vertices) for o in objs])
+        visual = culling.Mesh(ctx, np.concatenate([o.vertices for o in objs]),
+                              np.concatenate([o.faces + off for o, off in zip(objs, offsets)]), ids)
+        src_offsets = np.cumsum([0] + [len(o.vertices) for o in sources])
+        source_mesh = culling.Mesh(ctx, np.concatenate([o.vertices for o in sources] or [np.zeros((0, 3))]),
+                                   np.concatenate([o.faces + off for o, off in zip(sources, src_offsets)]
+                                                  or [np.zeros((0, 3), np.int64)]))
+        totals = {"depth": 0.0, "pyramid": 0.0, "tests": 0.0, "ids": 0.0}
+        mismatches = 0
+        for k, view in enumerate(views):
+            cull.depth(source_mesh, view, proj)
+            cull.pyramid()
+            reference = cull.test(view, proj, bounds, NEAR, margin=margin)
+            cull.depth(occ_mesh, view, proj)
+            cull.pyramid()
+            visible = cull.test(view, proj, bounds, NEAR, margin=margin)
+            cpu = hzb.test_aabbs(hzb.build_pyramid(cull.read_depth()), view, proj, bounds, NEAR, margin=margin)
+            differ = np.flatnonzero(cpu != visible)
+            for b in differ:
+                rep.add("error", "GPU_MISMATCH", f"{objs[b].name}: camera {k}: the GPU test says "
+                        f"{'visible' if visible[b] else 'culled'}, bake.hzb on the same depth the opposite")
+            mismatches += len(differ)
+            seen_ids = np.unique(cull.ids(visual, view, proj))
+            for name in totals:  # after the id pass: its time is this view's
+                totals[name] += getattr(cull.timings, name)
+            seen = np.zeros(len(objs), bool)
+            seen[seen_ids[seen_ids > 0].astype(np.int64) - 1] = True
+            yield seen, visible, reference
+        rep.figures.update({"gpu": gl.renderer(ctx), "gpu_mismatches": mismatches,
+                            **{f"gpu_ms_{name}": t / max(len(views), 1) for name, t in totals.items()}})
+    finally:
+        ctx.release()  # with every object made in it
 
 
 def check_visibility(out: Path, level_path: Path, rep: Report, count: int, seed: int, gpu: bool = False) -> None:

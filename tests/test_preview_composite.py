@@ -71,6 +71,7 @@ def test_field_term_equals_the_reference_at_the_pixels(ctx, baked_table, eye, ta
     assert math.sqrt(np.mean((got - ref) ** 2)) <= 0.01 and np.abs(got - ref).max() < 1e-4
     assert ref.min() < 0.9  # the field darkens something in view: the comparison is not of identities
     table = img["id"][ok] == splats[0].own
+    assert table.any()
     np.testing.assert_array_equal(got[table], 1.0)
     np.testing.assert_allclose(img["ao"][ok], got * img["baked"][ok], rtol=1e-6)
 
@@ -89,14 +90,15 @@ def test_quarter_resolution_error_is_measured_against_full(ctx, baked_table):
     full, quarter = frames[1]["field"], frames[2]["field"]
     ids = frames[1]["id"]
     ok = ids > 0
-    interior = ok.copy()
-    for dy in (-2, -1, 0, 1, 2):  # pixels whose 5 x 5 neighbourhood is one object
-        for dx in (-2, -1, 0, 1, 2):
-            interior &= np.roll(np.roll(ids, dy, 0), dx, 1) == ids
-    variation = np.zeros_like(full)
-    for dy in (-2, -1, 0, 1, 2):
-        for dx in (-2, -1, 0, 1, 2):
-            variation = np.maximum(variation, np.abs(np.roll(np.roll(full, dy, 0), dx, 1) - full))
+    h, w = ids.shape
+    pad_ids = np.pad(ids.astype(np.int64), 2, constant_values=-1)  # the border counts as another object
+    pad_full = np.pad(full, 2, mode="edge")
+    interior, variation = ok.copy(), np.zeros_like(full)
+    for dy in range(5):  # pixels whose 5 x 5 neighbourhood is one object, and the field's spread there
+        for dx in range(5):
+            interior &= pad_ids[dy:dy + h, dx:dx + w] == ids
+            variation = np.maximum(variation, np.abs(pad_full[dy:dy + h, dx:dx + w] - full))
+    assert interior[-3:].any() and interior[:, -3:].any()  # the odd last row and column are compared too
     d = np.abs(quarter - full)
     print(f"quarter resolution: RMS {math.sqrt(np.mean(d[ok] ** 2)):.4f}, interior RMS "
           f"{math.sqrt(np.mean(d[interior] ** 2)):.4f}, max {d[ok].max():.3f}")

@@ -154,9 +154,14 @@ def test_gpu_id_buffer_sees_what_embree_sees(ctx):
     embree_ids = np.where(prim >= 0, prim // 2 + 1, 0)
     # Pixels next to an id change: where an edge crosses (4-neighbour differences in Embree's image).
     edges = np.zeros((h, w), bool)
-    edges[:, 1:] |= embree_ids[:, 1:] != embree_ids[:, :-1]
-    edges[1:] |= embree_ids[1:] != embree_ids[:-1]
-    assert np.count_nonzero(gpu_ids != embree_ids) <= np.count_nonzero(edges)
+    step_x, step_y = embree_ids[:, 1:] != embree_ids[:, :-1], embree_ids[1:] != embree_ids[:-1]
+    edges[:, 1:] |= step_x
+    edges[:, :-1] |= step_x
+    edges[1:] |= step_y
+    edges[:-1] |= step_y
+    differ = gpu_ids != embree_ids
+    assert not (differ & ~edges).any()  # every difference on an edge pixel
+    assert np.count_nonzero(differ) <= np.count_nonzero(edges) // 2
     counts = np.bincount(embree_ids.ravel(), minlength=32)
     assert set(np.flatnonzero(counts >= 4)) <= set(np.unique(gpu_ids)) <= set(np.unique(embree_ids))
     cull.release()

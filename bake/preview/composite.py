@@ -157,6 +157,8 @@ class Compositor:
         world = corners @ m[:3, :3].T + m[:3, 3] - self.centre
         tri = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
                         [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])
+        if np.linalg.det(m[:3, :3]) < 0:  # a mirrored object turns the winding: its back faces stay back
+            tri = tri[:, ::-1]
         vbo = self.ctx.buffer(world[tri.ravel()].astype(np.float32).tobytes())
         vao = self.ctx.vertex_array(self.splat, [(vbo, "3f", "in_pos")])
         nx, ny, nz = f.dims

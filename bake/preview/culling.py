@@ -71,10 +71,12 @@ class Mesh:
         self.vbo = ctx.buffer((vertices - self.centre).astype(np.float32).tobytes() or b"\0" * 12)
         self.ids = ctx.buffer(ids.tobytes() or b"\0" * 4)
         self.ibo = ctx.buffer(np.asarray(faces, np.uint32).tobytes() or b"\0" * 12)
+        self.arrays: dict = {}  # vertex arrays by program, made on first draw
 
     def release(self) -> None:
-        for b in (self.vbo, self.ids, self.ibo):
-            b.release()
+        for obj in (*self.arrays.values(), self.vbo, self.ids, self.ibo):
+            obj.release()
+        self.arrays.clear()
 
 
 class Culler:
@@ -105,7 +107,6 @@ class Culler:
         table = np.array([[o, w, h, 0] for o, (h, w) in zip(self.offsets[:-1], self.shapes)], np.int32)
         self.levels = ctx.buffer(table.tobytes())
         self.timings = Timings()
-        self._arrays: dict = {}
 
     def _draw(self, prog, mesh: Mesh, view: np.ndarray, proj: np.ndarray) -> None:
         if not mesh.triangles:
@@ -114,11 +115,10 @@ class Culler:
         if "mv" in prog:  # the id pass has no use for depth: its compiler drops the uniform
             prog["mv"].write(_mat(mv))
         prog["mvp"].write(_mat(_flip_y(proj) @ mv))
-        key = (id(prog), id(mesh))
-        if key not in self._arrays:
+        if prog.glo not in mesh.arrays:  # kept on the mesh: they go with it
             attrs = [(mesh.vbo, "3f", "in_pos")] + ([(mesh.ids, "u", "in_id")] if "in_id" in prog else [])
-            self._arrays[key] = self.ctx.vertex_array(prog, attrs, index_buffer=mesh.ibo, index_element_size=4)
-        self._arrays[key].render()
+            mesh.arrays[prog.glo] = self.ctx.vertex_array(prog, attrs, index_buffer=mesh.ibo, index_element_size=4)
+        mesh.arrays[prog.glo].render()
 
     def _pass(self, fbo, clear, prog, mesh: Mesh, view: np.ndarray, proj: np.ndarray) -> float:
         """Clear `fbo` by drawing (far depth, the clear value), then draw `mesh` with a LESS depth test, no
@@ -177,7 +177,8 @@ class Culler:
                 self.reduce["dst_offset"].value = int(self.offsets[k])
                 self.reduce["dst_size"].value = (dw, dh)
                 self.reduce.run(math.ceil(dw / _TILE), math.ceil(dh / _TILE))
-            self.ctx.memory_barrier(moderngl.SHADER_STORAGE_BARRIER_BIT)
+            # The tests read it as storage, `read_pyramid` through glGetBufferSubData.
+            self.ctx.memory_barrier(moderngl.SHADER_STORAGE_BARRIER_BIT | moderngl.BUFFER_UPDATE_BARRIER_BIT)
         self.timings.pyramid = query.elapsed / 1e6
 
     def read_pyramid(self) -> list[np.ndarray]:
@@ -226,8 +227,6 @@ class Culler:
         return visible
 
     def release(self) -> None:
-        for vao in self._arrays.values():
-            vao.release()
         for obj in (self.depth_fbo, self.id_fbo, self.depth_tex, self.id_tex, self.zbuf, self.flat, self.levels,
                     self.depth_prog, self.id_prog, self.clear_depth, self.clear_id, self.copy, self.reduce,
                     self.tester):

@@ -53,45 +53,47 @@ def run(out: Path, size: tuple[int, int] = (640, 360), count: int = 4, seed: int
     if not objects:
         raise BakeError(f"{out}: level.glb has no meshes to preview")
     ctx = gl.context(device)
-    comp = composite.Compositor(ctx, w, h, scale)
-    comp.load(parts, splats, pages)
-    occ = _occluders(out)
-    proj = hzb.perspective(views.FOV, w / h, views.NEAR)
-    bounds = np.stack([[o.vertices.min(axis=0), o.vertices.max(axis=0)] for o in objects])
-    cull = culling.Culler(ctx, w, h) if occ else None
-    occ_mesh = culling.Mesh(ctx, occ[0], occ[1]) if occ else None
-    rows = []
-    for k, view in enumerate(cameras(objects, count, seed, list(given))):
-        start = time.perf_counter()
-        frame = comp.render(view, proj)
-        row = {"view": k, "composite_ms": (time.perf_counter() - start) * 1e3,
-               "covered": float((frame["id"] > 0).mean()), "mean_ao": float(frame["ao"][frame["id"] > 0].mean())
-               if (frame["id"] > 0).any() else 1.0}
+    try:
+        comp = composite.Compositor(ctx, w, h, scale)
+        comp.load(parts, splats, pages)
+        occ = _occluders(out)
+        proj = hzb.perspective(views.FOV, w / h, views.NEAR)
+        bounds = np.stack([[o.vertices.min(axis=0), o.vertices.max(axis=0)] for o in objects])
+        cull = culling.Culler(ctx, w, h) if occ else None
+        occ_mesh = culling.Mesh(ctx, occ[0], occ[1]) if occ else None
+        rows = []
+        for k, view in enumerate(cameras(objects, count, seed, list(given))):
+            start = time.perf_counter()
+            frame = comp.render(view, proj)
+            row = {"view": k, "composite_ms": (time.perf_counter() - start) * 1e3,
+                   "covered": float((frame["id"] > 0).mean()), "mean_ao": float(frame["ao"][frame["id"] > 0].mean())
+                   if (frame["id"] > 0).any() else 1.0}
+            if cull is not None:
+                cull.depth(occ_mesh, view, proj)
+                cull.pyramid()
+                visible = cull.test(view, proj, bounds, views.NEAR, margin=occ[2])
+                seen = np.zeros(len(objects), bool)
+                ids = np.unique(frame["id"])
+                seen[ids[ids > 0].astype(np.int64) - 1] = True
+                reference = hzb.test_aabbs(hzb.build_pyramid(cull.read_depth()), view, proj, bounds, views.NEAR,
+                                           margin=occ[2])
+                t = cull.timings
+                row.update({"culled": int((~visible).sum()), "hidden": int((~seen).sum()),
+                            "false_culls": int((seen & ~visible).sum()), "mismatches": int((reference != visible).sum()),
+                            "gpu_ms": {"depth": t.depth, "pyramid": t.pyramid, "tests": t.tests}})
+            if screenshots is not None:
+                atomic_write(Path(screenshots) / f"view_{k}.png", images.png16_bytes(frame["ao"]))
+            rows.append(row)
+        totals = {"views": len(rows), "objects": len(objects), "fields": len(splats), "renderer": gl.renderer(ctx),
+                  "size": [w, h], "scale": scale}
         if cull is not None:
-            cull.depth(occ_mesh, view, proj)
-            cull.pyramid()
-            visible = cull.test(view, proj, bounds, views.NEAR, margin=occ[2])
-            seen = np.zeros(len(objects), bool)
-            ids = np.unique(frame["id"])
-            seen[ids[ids > 0].astype(np.int64) - 1] = True
-            reference = hzb.test_aabbs(hzb.build_pyramid(cull.read_depth()), view, proj, bounds, views.NEAR,
-                                       margin=occ[2])
-            t = cull.timings
-            row.update({"culled": int((~visible).sum()), "hidden": int((~seen).sum()),
-                        "false_culls": int((seen & ~visible).sum()), "mismatches": int((reference != visible).sum()),
-                        "gpu_ms": {"depth": t.depth, "pyramid": t.pyramid, "tests": t.tests}})
-        if screenshots is not None:
-            atomic_write(Path(screenshots) / f"view_{k}.png", images.png16_bytes(frame["ao"]))
-        rows.append(row)
-    totals = {"views": len(rows), "objects": len(objects), "fields": len(splats), "renderer": gl.renderer(ctx),
-              "size": [w, h], "scale": scale}
-    if cull is not None:
-        culled, hidden = sum(r["culled"] for r in rows), sum(r["hidden"] for r in rows)
-        totals.update({"false_culls": sum(r["false_culls"] for r in rows),
-                       "mismatches": sum(r["mismatches"] for r in rows),
-                       "cull_rate": culled / hidden if hidden else 0.0})
-    ctx.release()
-    return {"totals": totals, "views": rows}
+            culled, hidden = sum(r["culled"] for r in rows), sum(r["hidden"] for r in rows)
+            totals.update({"false_culls": sum(r["false_culls"] for r in rows),
+                           "mismatches": sum(r["mismatches"] for r in rows),
+                           "cull_rate": culled / hidden if hidden else 0.0})
+        return {"totals": totals, "views": rows}
+    finally:
+        ctx.release()  # with every object made in it
 
 
 def write_stats(path: Path, stats: dict) -> None:

@@ -323,7 +323,7 @@ void main() {
             vec3 sp = texelFetch(gpos, at, 0).xyz;
             vec3 sn = texelFetch(gnormal, at, 0).xyz;
             float dz = length(sp - here.xyz) / depth_sigma;
-            w *= (sid == 0u ? 0.0 : 1.0) * exp(-dz * dz) * pow(max(dot(sn, n), 0.0), 8.0) + 1e-6 * w;
+            w = w * (sid == 0u ? 0.0 : 1.0) * exp(-dz * dz) * pow(max(dot(sn, n), 0.0), 8.0) + 1e-6 * w;
             sum += w * texelFetch(product, s, 0);
             wsum += w;
         }
