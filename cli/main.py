@@ -163,19 +163,48 @@ def _camera(value: str) -> tuple:
 @click.option("--stats", "stats_path", type=click.Path(dir_okay=False, path_type=Path),
               help="Write per-view statistics (culling, false culls, GPU ms) as JSON.")
 @click.option("--device", type=int, default=None, help="EGL device index (default: a GPU if any, else llvmpipe).")
+@click.option("--watch", "watch_level", type=click.Path(dir_okay=False, path_type=Path),
+              help="Watch this level file: each save re-bakes into OUT (only what changed) and renders again.")
+@click.option("-c", "--config", "config_path", type=click.Path(dir_okay=False, path_type=Path),
+              help="With --watch: the pipeline file (default: ./pipeline.yaml if present).")
+@click.option("--set", "sets", multiple=True, metavar="STAGE.KEY=VALUE", help="With --watch: an override.")
+@click.option("--reloads", type=int, default=None, help="With --watch: stop after this many round trips.")
+@click.option("--jobs", default=os.cpu_count() or 1, show_default=True, help="With --watch: bake threads.")
 def preview(out: Path, headless: bool, given, count: int, seed: int, size: str, full_res: bool, shots, stats_path,
-            device) -> None:
-    """Preview a baked directory: the AO composite and GPU HZB culling, headless."""
-    from bake.preview import headless as headless_mod
+            device, watch_level, config_path, sets, reloads, jobs) -> None:
+    """Preview a baked directory: the AO composite and GPU HZB culling, headless; with --watch, the
+    artist's loop (save the level, see its new AO)."""
+    from bake.preview import headless as headless_mod, watch as watch_mod
 
     if not headless:
         _fail("preview: the window front end is not built yet; use --headless")
     try:
         w, h = (int(x) for x in size.lower().split("x"))
         cams = [_camera(c) for c in given]
-        stats = headless_mod.run(out, (w, h), count, seed, cams, shots, 1 if full_res else 2, device)
+        preview_ = headless_mod.Previewer(out, (w, h), 1 if full_res else 2, device)
     except (BakeError, click.BadParameter, ValueError) as e:
         _fail(str(e))
+    try:
+        preview_.load()
+        views_ = headless_mod.cameras(preview_.objects, count, seed, cams)
+        stats = preview_.frames(views_, shots)
+        if watch_level is not None:
+            _, cfg = _load(watch_level, config_path, sets)
+
+            def again() -> dict:
+                preview_.load()
+                return preview_.frames(views_, shots)["totals"]
+
+            def said(trip: dict) -> None:
+                click.echo(f"reloaded in {trip['seconds']:.2f} s" + (f": error: {trip['error']}" if "error" in trip
+                           else f" (bake {trip['bake_seconds']:.2f} s, baked {trip['baked']})"))
+
+            click.echo(f"watching {watch_level}")
+            stats["reloads"] = watch_mod.watch(watch_level, out, cfg, again, reloads, jobs, said)
+    except BakeError as e:
+        _fail(str(e))
+    finally:
+        preview_.close()
     if stats_path:
         headless_mod.write_stats(stats_path, stats)
     click.echo(", ".join(f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}" for k, v in stats["totals"].items()))

@@ -37,63 +37,88 @@ def _occluders(out: Path):
             gltf.accessor(doc, prim["indices"]).astype(np.int64).reshape(-1, 3), float(meta["conservative_tolerance"]))
 
 
-def run(out: Path, size: tuple[int, int] = (640, 360), count: int = 4, seed: int = 0,
-        given: list[tuple[np.ndarray, np.ndarray]] = (), screenshots: Path | None = None,
-        scale: int = 2, device: int | None = None) -> dict:
-    """Render the frames (module docstring); writes `screenshots/view_<k>.png` (the composite AO, 16-bit
-    gray) when given. Returns the statistics (per view and totals)."""
-    out = Path(out)
-    if not (out / "level.glb").is_file():
-        raise BakeError(f"{out}: no level.glb (not a baked directory)")
-    w, h = size
-    if w < 1 or h < 1:
-        raise BakeError(f"preview: size must be at least 1x1, got {w}x{h}")
-    parts, splats, pages = composite.level_scene(out)
-    objects = [p.obj for p in parts]
-    if not objects:
-        raise BakeError(f"{out}: level.glb has no meshes to preview")
-    ctx = gl.context(device)
-    try:
-        comp = composite.Compositor(ctx, w, h, scale)
-        comp.load(parts, splats, pages)
-        occ = _occluders(out)
-        proj = hzb.perspective(views.FOV, w / h, views.NEAR)
-        bounds = np.stack([[o.vertices.min(axis=0), o.vertices.max(axis=0)] for o in objects])
-        cull = culling.Culler(ctx, w, h) if occ else None
-        occ_mesh = culling.Mesh(ctx, occ[0], occ[1]) if occ else None
+class Previewer:
+    """A baked directory on the GPU: the compositor and the culler for one frame size, reloadable."""
+
+    def __init__(self, out: Path, size: tuple[int, int] = (640, 360), scale: int = 2, device: int | None = None):
+        self.out, (self.w, self.h), self.scale = Path(out), size, scale
+        if not (self.out / "level.glb").is_file():
+            raise BakeError(f"{self.out}: no level.glb (not a baked directory)")
+        if self.w < 1 or self.h < 1:
+            raise BakeError(f"preview: size must be at least 1x1, got {self.w}x{self.h}")
+        self.ctx = gl.context(device)
+        self.ctx.gc_mode = "auto"  # a reload's GL objects go with their Python wrappers
+        self.comp = self.cull = None
+        self.proj = hzb.perspective(views.FOV, self.w / self.h, views.NEAR)
+
+    def load(self) -> None:
+        """(Re)read OUT: level, fields, lightmap pages and occluders (after a re-bake)."""
+        parts, self.splats, pages = composite.level_scene(self.out)
+        self.objects = [p.obj for p in parts]
+        if not self.objects:
+            raise BakeError(f"{self.out}: level.glb has no meshes to preview")
+        self.comp = composite.Compositor(self.ctx, self.w, self.h, self.scale)
+        self.comp.load(parts, self.splats, pages)
+        self.occ = _occluders(self.out)
+        self.bounds = np.stack([[o.vertices.min(axis=0), o.vertices.max(axis=0)] for o in self.objects])
+        self.cull = culling.Culler(self.ctx, self.w, self.h) if self.occ else None
+        self.occ_mesh = culling.Mesh(self.ctx, self.occ[0], self.occ[1]) if self.occ else None
+
+    def frames(self, views_: list[np.ndarray], screenshots: Path | None = None) -> dict:
+        """Render every view (module docstring); `screenshots/view_<k>.png` (16-bit gray composite AO) when
+        given. Returns the statistics (per view and totals)."""
         rows = []
-        for k, view in enumerate(cameras(objects, count, seed, list(given))):
+        for k, view in enumerate(views_):
             start = time.perf_counter()
-            frame = comp.render(view, proj)
-            row = {"view": k, "composite_ms": (time.perf_counter() - start) * 1e3,
-                   "covered": float((frame["id"] > 0).mean()), "mean_ao": float(frame["ao"][frame["id"] > 0].mean())
-                   if (frame["id"] > 0).any() else 1.0}
-            if cull is not None:
-                cull.depth(occ_mesh, view, proj)
-                cull.pyramid()
-                visible = cull.test(view, proj, bounds, views.NEAR, margin=occ[2])
-                seen = np.zeros(len(objects), bool)
-                ids = np.unique(frame["id"])
-                seen[ids[ids > 0].astype(np.int64) - 1] = True
-                reference = hzb.test_aabbs(hzb.build_pyramid(cull.read_depth()), view, proj, bounds, views.NEAR,
-                                           margin=occ[2])
-                t = cull.timings
-                row.update({"culled": int((~visible).sum()), "hidden": int((~seen).sum()),
-                            "false_culls": int((seen & ~visible).sum()), "mismatches": int((reference != visible).sum()),
-                            "gpu_ms": {"depth": t.depth, "pyramid": t.pyramid, "tests": t.tests}})
+            frame = self.comp.render(view, self.proj)
+            covered = frame["id"] > 0
+            row = {"view": k, "composite_ms": (time.perf_counter() - start) * 1e3, "covered": float(covered.mean()),
+                   "mean_ao": float(frame["ao"][covered].mean()) if covered.any() else 1.0}
+            if self.cull is not None:
+                row.update(self._cull(view, frame["id"]))
             if screenshots is not None:
                 atomic_write(Path(screenshots) / f"view_{k}.png", images.png16_bytes(frame["ao"]))
             rows.append(row)
-        totals = {"views": len(rows), "objects": len(objects), "fields": len(splats), "renderer": gl.renderer(ctx),
-                  "size": [w, h], "scale": scale}
-        if cull is not None:
+        totals = {"views": len(rows), "objects": len(self.objects), "fields": len(self.splats),
+                  "renderer": gl.renderer(self.ctx), "size": [self.w, self.h], "scale": self.scale}
+        if self.cull is not None:
             culled, hidden = sum(r["culled"] for r in rows), sum(r["hidden"] for r in rows)
             totals.update({"false_culls": sum(r["false_culls"] for r in rows),
                            "mismatches": sum(r["mismatches"] for r in rows),
                            "cull_rate": culled / hidden if hidden else 0.0})
         return {"totals": totals, "views": rows}
+
+    def _cull(self, view: np.ndarray, ids: np.ndarray) -> dict:
+        """The GPU HZB of every object's bounds against the occluders; false culls against the frame's ids,
+        mismatches against `bake.hzb` on the same depth."""
+        margin = self.occ[2]
+        self.cull.depth(self.occ_mesh, view, self.proj)
+        self.cull.pyramid()
+        visible = self.cull.test(view, self.proj, self.bounds, views.NEAR, margin=margin)
+        seen = np.zeros(len(self.objects), bool)
+        shown = np.unique(ids)
+        seen[shown[shown > 0].astype(np.int64) - 1] = True
+        reference = hzb.test_aabbs(hzb.build_pyramid(self.cull.read_depth()), view, self.proj, self.bounds,
+                                   views.NEAR, margin=margin)
+        t = self.cull.timings
+        return {"culled": int((~visible).sum()), "hidden": int((~seen).sum()),
+                "false_culls": int((seen & ~visible).sum()), "mismatches": int((reference != visible).sum()),
+                "gpu_ms": {"depth": t.depth, "pyramid": t.pyramid, "tests": t.tests}}
+
+    def close(self) -> None:
+        self.ctx.release()  # with every object made in it
+
+
+def run(out: Path, size: tuple[int, int] = (640, 360), count: int = 4, seed: int = 0,
+        given: list[tuple[np.ndarray, np.ndarray]] = (), screenshots: Path | None = None,
+        scale: int = 2, device: int | None = None) -> dict:
+    """Render the frames of OUT once (`Previewer`). Returns the statistics."""
+    preview = Previewer(out, size, scale, device)
+    try:
+        preview.load()
+        return preview.frames(cameras(preview.objects, count, seed, list(given)), screenshots)
     finally:
-        ctx.release()  # with every object made in it
+        preview.close()
 
 
 def write_stats(path: Path, stats: dict) -> None:
