@@ -31,6 +31,21 @@ def _normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
     return np.repeat(n / np.linalg.norm(n, axis=1, keepdims=True), 3, axis=0)
 
 
+def _probed(seed: int, n: int):
+    """`_scene`, n random points with random unit normals, and their probe rays (`estimator.probe_net`)."""
+    rng = np.random.default_rng(seed)
+    scene, _, _ = _scene(rng)
+    points = rng.uniform(-11, 11, (n, 3)).astype(np.float32)
+    normals = rng.normal(size=(n, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    probe = estimator.probe_net()
+
+    def rays_for(chunk, reps):
+        return estimator.block_rays(points, normals, probe, estimator.INSIDE_SALT, chunk, reps)
+
+    return scene, points, rays_for
+
+
 def test_grid_finds_exactly_the_overlapping_piece_boxes():
     """Receiver boxes of every size (points included) against 60 closed pieces' boxes: the grid's answer
     equals a brute-force overlap test with the same slack, and the open ground has no box."""
@@ -54,15 +69,8 @@ def test_no_receiver_seeing_a_closed_back_face_is_left_out():
     """Random points (inside boxes, between them, in front of the ground): every one whose 16 probe rays
     meet a closed back face first is within a closed piece's box, so leaving the others unprobed changes
     no back fraction."""
-    rng = np.random.default_rng(2)
-    scene, _, _ = _scene(rng)
-    points = rng.uniform(-11, 11, (4000, 3)).astype(np.float32)
-    normals = rng.normal(size=(4000, 3))
-    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
-    probe = estimator.probe_net()
-    back = estimator.back_fraction(
-        scene, lambda chunk, reps: estimator.block_rays(points, normals, probe, estimator.INSIDE_SALT, chunk, reps),
-        np.arange(len(points)), 1, None)[0]
+    scene, points, rays_for = _probed(2, 4000)
+    back = estimator.back_fraction(scene, rays_for, np.arange(len(points)), 1, None)[0]
     maybe = inside.maybe_inside(scene, points, points)
     assert (back > 0).sum() > 100  # the test sees insides
     assert not (back[~maybe] > 0).any()
@@ -73,16 +81,7 @@ def test_half_then_half_probe_decides_the_same_side_of_the_threshold():
     """`estimator.back_fraction` with a threshold casts 8 rays, then 8 more only where the first 8 leave the
     side open: for thresholds 0.1, 0.5 and 0.75 every receiver lands on the side the full 16-ray fraction
     gives, with fewer rays."""
-    rng = np.random.default_rng(4)
-    scene, _, _ = _scene(rng)
-    points = rng.uniform(-11, 11, (3000, 3)).astype(np.float32)
-    normals = rng.normal(size=(3000, 3))
-    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
-    probe = estimator.probe_net()
-
-    def rays_for(chunk, reps):
-        return estimator.block_rays(points, normals, probe, estimator.INSIDE_SALT, chunk, reps)
-
+    scene, points, rays_for = _probed(4, 3000)
     idx = np.arange(len(points))
     full, cast_full = estimator.back_fraction(scene, rays_for, idx, 1, None)
     assert cast_full == 16 * len(points) and 0.05 < (full > 0.5).mean() < 0.95
