@@ -1,6 +1,7 @@
 """report.json and report.html: per stage and object, time, rays, rays/s, error (mean and p95), skips."""
 from __future__ import annotations
 
+import base64
 import html
 import math
 
@@ -121,8 +122,9 @@ def _flatten(row: dict) -> dict:
     return out
 
 
-def html_bytes(report: dict) -> str:
-    """A self-contained HTML page of the report: the summary, then one table per stage."""
+def html_bytes(report: dict, pictures: list[tuple[str, bytes]] = ()) -> str:
+    """A self-contained HTML page of the report: the summary, one table per stage, then `pictures`
+    (caption, PNG bytes) embedded as data URIs (`bake preview --report`: views, lightmap pages, fields)."""
     esc = html.escape
     parts = [f"<!doctype html><meta charset=utf-8><title>bake report: {esc(report['level'])}</title>",
              "<style>body{font:14px sans-serif}table{border-collapse:collapse;margin:1em 0}"
@@ -149,4 +151,10 @@ def html_bytes(report: dict) -> str:
         if st.get("pages"):
             keys = ["file", "width", "height", "covered_texels", "filled_texels"]
             parts.append("<h3>pages</h3>" + table([keys] + [[p[k] for k in keys] for p in st["pages"]]))
+    if pictures:
+        parts.append("<h2>pictures</h2>")
+    for caption, png in pictures:
+        data = base64.b64encode(png).decode()
+        parts.append(f"<figure style='display:inline-block'><img src='data:image/png;base64,{data}'>"
+                     f"<figcaption>{esc(caption)}</figcaption></figure>")
     return "\n".join(parts) + "\n"

@@ -169,9 +169,11 @@ def _camera(value: str) -> tuple:
               help="With --watch: the pipeline file (default: ./pipeline.yaml if present).")
 @click.option("--set", "sets", multiple=True, metavar="STAGE.KEY=VALUE", help="With --watch: an override.")
 @click.option("--reloads", type=int, default=None, help="With --watch: stop after this many round trips.")
+@click.option("--report", "with_report", is_flag=True,
+              help="Rewrite OUT/report.html with pictures: the views, each lightmap page, a few fields.")
 @click.option("--jobs", default=os.cpu_count() or 1, show_default=True, help="With --watch: bake threads.")
 def preview(out: Path, headless: bool, given, count: int, seed: int, size: str, full_res: bool, shots, stats_path,
-            device, watch_level, config_path, sets, reloads, jobs) -> None:
+            device, watch_level, config_path, sets, reloads, jobs, with_report) -> None:
     """Preview a baked directory: the AO composite and GPU HZB culling, headless; with --watch, the
     artist's loop (save the level, see its new AO)."""
     from bake.preview import headless as headless_mod, watch as watch_mod
@@ -188,6 +190,8 @@ def preview(out: Path, headless: bool, given, count: int, seed: int, size: str, 
         preview_.load()
         views_ = headless_mod.cameras(preview_.objects, count, seed, cams)
         stats = preview_.frames(views_, shots)
+        if with_report:
+            headless_mod.write_report(out, headless_mod.pictures(preview_, views_))
         if watch_level is not None:
             _, cfg = _load(watch_level, config_path, sets)
 

@@ -108,14 +108,23 @@ def test_quarter_resolution_error_is_measured_against_full(ctx, baked_table):
 
 
 def test_headless_cli_writes_screenshots_and_stats(baked_table, tmp_path):
-    """`bake preview OUT --headless --camera ... --screenshot DIR --stats FILE`: one PNG per camera whose
-    pixels are the composite (darker under the table than on open floor), the statistics file; without
+    """`bake preview OUT --headless --camera ... --screenshot DIR --stats FILE --report`: one PNG per camera
+    whose pixels are the composite (darker under the table than on open floor), the statistics file,
+    report.html with the views and the field as pictures; without
     --headless (no window front end yet) and on a non-baked folder: one error line, exit 2."""
     shots, stats = tmp_path / "shots", tmp_path / "stats.json"
     res = CliRunner().invoke(main, ["preview", str(baked_table), "--headless", "--camera", "0,3,0.01,0,0,0",
                                     "--camera", "1.6,1.2,1.9,0,0.2,0", "--size", "96x64", "--full-res",
-                                    "--screenshot", str(shots), "--stats", str(stats)])
+                                    "--screenshot", str(shots), "--stats", str(stats), "--report"])
     assert res.exit_code == 0, res.output
+    import base64
+    import re
+    page = (baked_table / "report.html").read_text()
+    captions = re.findall(r"<figcaption>(.*?)</figcaption>", page)
+    assert captions == ["view 0: composite AO", "view 1: composite AO",
+                        "field table_0: nodes at its base, upward normal"]
+    field_png = base64.b64decode(re.findall(r"base64,([^']+)'", page)[2])
+    assert field_png.startswith(b"\x89PNG")
     import json
     from test_lightmaps import read_png16
     data = json.loads(stats.read_text())

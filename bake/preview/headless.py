@@ -4,13 +4,14 @@ against the frame's own id buffer (false culls) and `bake.hzb` on the same depth
 times per pass. Cameras: given (eye, target) pairs or seeded eye-height views (`bake.views.cameras`)."""
 from __future__ import annotations
 
+import hashlib
 import json
 import time
 from pathlib import Path
 
 import numpy as np
 
-from .. import gltf, hzb, images, tasks, views
+from .. import gltf, hzb, images, report, tasks, views
 from ..files import BakeError, atomic_write, canonical_json
 from . import composite, culling, gl
 
@@ -53,12 +54,12 @@ class Previewer:
 
     def load(self) -> None:
         """(Re)read OUT: level, fields, lightmap pages and occluders (after a re-bake)."""
-        parts, self.splats, pages = composite.level_scene(self.out)
+        parts, self.splats, self.pages = composite.level_scene(self.out)
         self.objects = [p.obj for p in parts]
         if not self.objects:
             raise BakeError(f"{self.out}: level.glb has no meshes to preview")
         self.comp = composite.Compositor(self.ctx, self.w, self.h, self.scale)
-        self.comp.load(parts, self.splats, pages)
+        self.comp.load(parts, self.splats, self.pages)
         self.occ = _occluders(self.out)
         self.bounds = np.stack([[o.vertices.min(axis=0), o.vertices.max(axis=0)] for o in self.objects])
         self.cull = culling.Culler(self.ctx, self.w, self.h) if self.occ else None
@@ -119,6 +120,41 @@ def run(out: Path, size: tuple[int, int] = (640, 360), count: int = 4, seed: int
         return preview.frames(cameras(preview.objects, count, seed, list(given)), screenshots)
     finally:
         preview.close()
+
+
+def _gray(values: np.ndarray, most: int = 512) -> bytes:
+    """An 8-bit gray PNG of values in [0, 1] (h, w), every k-th pixel so its longer side is at most `most`."""
+    step = max(1, -(-max(values.shape) // most))
+    v = np.clip(np.nan_to_num(values[::step, ::step], nan=1.0), 0.0, 1.0)
+    return images.png_rgb_bytes(np.repeat((v * 255).round().astype(np.uint8)[..., None], 3, axis=2))
+
+
+def pictures(preview: "Previewer", views_: list[np.ndarray], fields: int = 4) -> list[tuple[str, bytes]]:
+    """What report.html shows (people look at AO, they do not read it): the composite AO of each view, each
+    lightmap page, and for up to `fields` fields the slice of nodes at their object's base (the floor it
+    stands on), evaluated for an upward normal (object frame), 0.25 m wide pixels at most 8 x enlarged."""
+    out = [(f"view {k}: composite AO", _gray(preview.comp.render(v, preview.proj)["ao"])) for k, v in enumerate(views_)]
+    for k, image in sorted(preview.pages.items()):
+        out.append((f"lightmap page {k} ({image.shape[1]}x{image.shape[0]})", _gray(image)))
+    distinct = {}
+    for s in preview.splats:  # instances share their values: one picture per field
+        distinct.setdefault(hashlib.sha256(s.field.values.tobytes()).hexdigest(), s.field)
+    for f in list(distinct.values())[:fields]:
+        ny = f.values.shape[1]
+        base = f.lo[1] + f.distance  # the box is the object's grown by D on every side
+        row = int(np.clip(round((base - f.lo[1]) / (f.hi[1] - f.lo[1]) * (ny - 1)), 0, ny - 1))
+        a = f.values[:, row].astype(np.float64)  # (nz, nx, 4)
+        ao = np.clip(a[..., 3] + (2.0 / np.sqrt(3.0)) * a[..., 1], 0.0, 1.0)
+        zoom = max(1, min(8, 256 // max(ao.shape)))
+        out.append((f"field {f.name}: nodes at its base, upward normal", _gray(np.kron(ao, np.ones((zoom, zoom))))))
+    return out
+
+
+def write_report(out: Path, pics: list[tuple[str, bytes]]) -> None:
+    """OUT/report.html again from OUT/report.json, with the pictures (the reports are not in the manifest:
+    `bake validate` does not check them)."""
+    rep = json.loads((Path(out) / "report.json").read_text())
+    atomic_write(Path(out) / "report.html", report.html_bytes(rep, pics).encode())
 
 
 def write_stats(path: Path, stats: dict) -> None:
