@@ -196,30 +196,52 @@ def _patches(face: np.ndarray, sub: np.ndarray, obj: SceneObject, lay: Layout, c
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The `Patches` fields of sub-triangles `sub` (S, 3, 2) UV of faces `face` (S,): their corners'
     barycentrics in the face mapped to world points and normals (`_on_surface`, compiled), then lifted."""
-    src = lay.vmap[lay.faces[face]]
     world = np.empty((len(face), 3, 3))
     front = np.empty((len(face), 3))
     normals = np.empty((len(face), 3, 3), np.float32)
     flat = np.empty(len(face), bool)
-    _on_surface(np.ascontiguousarray(sub, np.float64), lay.uv[lay.faces[face]], obj.vertices[src] - centre,
-                obj.normals[src], world, front, normals, flat)
-    lift = front * rays.offset_step(np.abs(world).max(axis=(1, 2)))[:, None]
-    corners = np.stack([world[:, 0] + lift, world[:, 1] - world[:, 0], world[:, 2] - world[:, 0]], axis=1)
-    return corners.astype(np.float32), normals, flat, normals[:, 0].copy()
+    reach = np.empty(len(face))
+    _on_surface(np.ascontiguousarray(sub, np.float64), np.ascontiguousarray(face, np.int64), lay.faces, lay.vmap,
+                lay.uv, obj.vertices, obj.normals, np.asarray(centre, np.float64), world, front, normals, flat, reach)
+    corners = np.empty((len(face), 3, 3), np.float32)
+    _lift(world, front, rays.offset_step(reach), corners)
+    return corners, normals, flat, normals[:, 0].copy()
 
 
 @compiled
-def _on_surface(sub, tri, verts, vnormals, world, front, normals, flat):  # pragma: no cover
-    """Per sub-triangle: barycentrics of its UV corners in its face's UV triangle (Cramer's rule, clipped to
-    the face and renormalised), the world corners and unit interpolated normals there, the face's front
-    (the direction of the sum of its vertex normals), and whether the three normals are equal."""
+def _lift(world, front, step, corners):  # pragma: no cover
+    """Per sub-triangle: its first corner lifted along the front by `step`, and its two edge vectors, float32."""
+    for s in range(len(world)):
+        for d in range(3):
+            corners[s, 0, d] = world[s, 0, d] + front[s, d] * np.float64(step[s])
+            corners[s, 1, d] = world[s, 1, d] - world[s, 0, d]
+            corners[s, 2, d] = world[s, 2, d] - world[s, 0, d]
+
+
+@compiled
+def _on_surface(sub, face, lay_faces, vmap, uv, vertices, vertex_normals, centre, world, front, normals, flat,
+                reach):  # pragma: no cover
+    """Per sub-triangle (of layout face `face`): barycentrics of its UV corners in its face's UV triangle
+    (Cramer's rule, clipped to the face and renormalised), the world corners (relative to `centre`) and unit
+    interpolated normals there, the face's front (the direction of the sum of its vertex normals), whether
+    the three normals are equal, and the largest |coordinate| of its corners (`reach`, for the lift)."""
     bary, n = np.empty(3), np.empty(3)
+    tri = np.empty((3, 2))
+    verts = np.empty((3, 3))
+    vnormals = np.empty((3, 3))
     for s in range(len(sub)):
-        e1x, e1y = tri[s, 1, 0] - tri[s, 0, 0], tri[s, 1, 1] - tri[s, 0, 1]
-        e2x, e2y = tri[s, 2, 0] - tri[s, 0, 0], tri[s, 2, 1] - tri[s, 0, 1]
+        for c in range(3):  # the face's corners, gathered here rather than as (S, 3, 3) numpy arrays
+            lv = lay_faces[face[s], c]
+            v = vmap[lv]
+            tri[c, 0], tri[c, 1] = uv[lv, 0], uv[lv, 1]
+            for d in range(3):
+                verts[c, d] = vertices[v, d] - centre[d]
+                vnormals[c, d] = vertex_normals[v, d]
+        e1x, e1y = tri[1, 0] - tri[0, 0], tri[1, 1] - tri[0, 1]
+        e2x, e2y = tri[2, 0] - tri[0, 0], tri[2, 1] - tri[0, 1]
         det = e1x * e2y - e1y * e2x  # nonzero: rasterize left out faces without area
         for c in range(3):
-            dx, dy = sub[s, c, 0] - tri[s, 0, 0], sub[s, c, 1] - tri[s, 0, 1]
+            dx, dy = sub[s, c, 0] - tri[0, 0], sub[s, c, 1] - tri[0, 1]
             b1 = min(max((dx * e2y - dy * e2x) / det, 0.0), 1.0)
             b2 = min(max((e1x * dy - e1y * dx) / det, 0.0), 1.0)
             b0 = min(max(1.0 - (dx * e2y - dy * e2x) / det - (e1x * dy - e1y * dx) / det, 0.0), 1.0)
@@ -227,19 +249,24 @@ def _on_surface(sub, tri, verts, vnormals, world, front, normals, flat):  # prag
             bary[0], bary[1], bary[2] = b0 / total, b1 / total, b2 / total
             length = 0.0
             for d in range(3):
-                world[s, c, d] = bary[0] * verts[s, 0, d] + bary[1] * verts[s, 1, d] + bary[2] * verts[s, 2, d]
-                n[d] = bary[0] * vnormals[s, 0, d] + bary[1] * vnormals[s, 1, d] + bary[2] * vnormals[s, 2, d]
+                world[s, c, d] = bary[0] * verts[0, d] + bary[1] * verts[1, d] + bary[2] * verts[2, d]
+                n[d] = bary[0] * vnormals[0, d] + bary[1] * vnormals[1, d] + bary[2] * vnormals[2, d]
                 length += n[d] * n[d]
             length = max(np.sqrt(length), 1e-300)
             for d in range(3):
                 normals[s, c, d] = n[d] / length
         length = 0.0
         for d in range(3):
-            front[s, d] = vnormals[s, 0, d] + vnormals[s, 1, d] + vnormals[s, 2, d]
+            front[s, d] = vnormals[0, d] + vnormals[1, d] + vnormals[2, d]
             length += front[s, d] * front[s, d]
         length = max(np.sqrt(length), 1e-300)
         for d in range(3):
             front[s, d] /= length
+        big = 0.0
+        for c in range(3):
+            for d in range(3):
+                big = max(big, abs(world[s, c, d]))
+        reach[s] = big
         flat[s] = True
         for c in range(1, 3):
             for d in range(3):
