@@ -135,3 +135,40 @@ def test_headless_cli_writes_screenshots_and_stats(baked_table, tmp_path):
     assert res.exit_code == 2 and res.output.count("\n") == 1 and "--headless" in res.output
     res = CliRunner().invoke(main, ["preview", str(tmp_path), "--headless"])
     assert res.exit_code == 2 and "not a baked directory" in res.output
+
+
+@pytest.mark.parametrize("mapping", ["cone", "unit_sphere"])
+def test_character_ellipsoids_equal_the_reference_at_the_pixels(ctx, tmp_path, mapping):
+    """An unskinned character (one ellipsoid: a 0.4 x 1.8 x 0.3 box) standing on a floor: the previewer's
+    field term equals `bake.fields.evaluate` of `bake.characters.field_values` (the stage's mapping) at the
+    read-back points within the splat's reach, RMS <= 0.01 (float32 closed-form eigenvalues against
+    numpy's eigh: about 0.002), the character's own pixels undarkened, and the floor at its feet darkened."""
+    from bake.characters import occlusion
+    body_v, body_f = box((-0.2, 0.0, -0.15), (0.2, 1.8, 0.15))
+    floor_v, floor_f = box((-3, -0.1, -3), (3, 0.0, 3))
+    level = write_level(tmp_path / "lvl.glb", [
+        {"name": "ground", "vertices": floor_v, "faces": floor_f, "tags": ["structural"]},
+        {"name": "hero", "vertices": body_v, "faces": body_f, "tags": ["character"]}])
+    out = tmp_path / "out"
+    res = CliRunner().invoke(main, ["level", str(level), "-o", str(out), "-c", "pipeline.yaml", "--only",
+                                    "character_ao", "--set", f"character_ao.mapping={mapping}"])
+    assert res.exit_code == 0, res.output
+    parts, splats, pages = composite.level_scene(out)
+    ids = {p.obj.name: k + 1 for k, p in enumerate(parts)}
+    chars = composite.characters(out, ids)
+    assert [len(c.ellipsoids) for c in chars] == [1] and chars[0].mapping == mapping
+    w, h = 160, 120
+    comp = composite.Compositor(ctx, w, h, scale=1)
+    comp.load(parts, splats, pages)
+    comp.load_characters(chars)
+    img = comp.render(hzb.look_at((1.8, 1.6, 2.2), (0.0, 0.4, 0.0)), hzb.perspective(math.radians(70), w / h, 0.05))
+    ok = img["id"] > 0
+    pts, nrm, pid = img["position"][ok], img["normal"][ok].astype(np.float64), img["id"][ok]
+    e, ch = chars[0].ellipsoids[0], chars[0]
+    values = occlusion.field_values(e, ch.table, pts, mapping)
+    half = np.abs(e.rotation) @ e.radii + composite.ELLIPSOID_REACH * e.radii.max()
+    values[np.any(np.abs(pts - e.centre) > half, axis=1) | (pid == ch.own)] = field_mod.IDENTITY
+    ref = field_mod.evaluate(values, nrm)
+    got = img["field"][ok]
+    assert math.sqrt(np.mean((got - ref) ** 2)) <= 0.01
+    assert ref.min() < 0.8 and np.all(got[pid == ch.own] == 1.0) and (pid == ch.own).any()

@@ -5,6 +5,7 @@ multiplied with the baked AO. The field term must equal `bake.fields.ao(..., pro
 G-buffer's own points and normals (`tests/test_preview_composite.py`)."""
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -16,6 +17,9 @@ from ..scene import load_level
 from . import shaders
 from .culling import _flip_y, _mat, _translate
 
+#: Largest radii beyond which a character's ellipsoid is not splatted: there it occludes less than 0.005
+#: (a + b of the 2-band table at x = 1/144 <= 3 x / 4).
+ELLIPSOID_REACH = 12.0
 #: Depth scale (world units) of the upsample's depth agreement: samples this far from the pixel's point
 #: weigh e^-1 as much.
 DEPTH_SIGMA = 0.1
@@ -41,6 +45,29 @@ class Part:
     ao: np.ndarray
     uv: np.ndarray
     maps: list
+
+
+@dataclass
+class Character:
+    """One character's ellipsoids (world, the level's pose), its 2-band table (N, 2), mapping, and the id
+    (+1) of its object (never darkened by its own ellipsoids: the character_ao stage's self AO is apart)."""
+
+    ellipsoids: list
+    table: np.ndarray
+    mapping: str
+    own: int
+
+
+def characters(out: Path, ids: dict[str, int]) -> list[Character]:
+    """The characters of OUT/characters (`bake.characters.stage.load`)."""
+    from ..characters import stage as character_stage
+
+    folder = Path(out) / "characters"
+    found = []
+    for meta in sorted(folder.glob("*.json")) if folder.is_dir() else []:
+        ells, tab, mapping = character_stage.load(meta)
+        found.append(Character(ells, tab, mapping, ids.get(json.loads(meta.read_text())["object"], 0)))
+    return found
 
 
 def level_scene(out: Path) -> tuple[list[Part], list[Splat], dict[int, np.ndarray]]:
@@ -81,6 +108,11 @@ def level_scene(out: Path) -> tuple[list[Part], list[Splat], dict[int, np.ndarra
     return parts, splats, pages
 
 
+#: A box's 12 triangles over its corners k = (x: k & 1, y: k >> 1 & 1, z: k >> 2).
+_BOX = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+                 [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])
+
+
 class Compositor:
     """G-buffer, splat and compose passes for one buffer size (width x height, >= 1 x 1); `scale` 1 splats
     at full resolution, 2 at quarter (half each way)."""
@@ -104,6 +136,8 @@ class Compositor:
         self.gprog = ctx.program(vertex_shader=shaders.GBUFFER_VS, fragment_shader=shaders.GBUFFER_FS)
         self.splat = ctx.program(vertex_shader=shaders.SPLAT_VS, fragment_shader=shaders.SPLAT_FS)
         self.compose = ctx.program(vertex_shader=shaders.COMPOSE_VS, fragment_shader=shaders.COMPOSE_FS)
+        self.ellipsoid = ctx.program(vertex_shader=shaders.SPLAT_VS, fragment_shader=shaders.ELLIPSOID_FS)
+        self._ellipsoids: list = []
         self.fullscreen = ctx.vertex_array(self.compose, [])
         self._level = None
         self._boxes: list = []
@@ -148,6 +182,29 @@ class Compositor:
                                             index_element_size=4)
         self._boxes = [self._box(s) for s in splats]
 
+    def load_characters(self, chars: list[Character]) -> None:
+        """Upload the characters' ellipsoids (after `load`): each a box proxy of its bounds grown by
+        ELLIPSOID_REACH of its largest radius."""
+        from ..characters.occlusion import _PSI, _PSI_W
+
+        prog = self.ellipsoid
+        prog["psi_c2"].write(np.cos(_PSI).astype(np.float32) ** 2)
+        prog["psi_s2"].write(np.sin(_PSI).astype(np.float32) ** 2)
+        prog["psi_w"].write(_PSI_W.astype(np.float32))
+        self._ellipsoids = []
+        for ch in chars:
+            if len(ch.table) > 256:
+                raise ValueError(f"character table of {len(ch.table)} texels: the previewer reads at most 256")
+            for e in ch.ellipsoids:
+                big = float(e.radii.max())
+                half = np.abs(e.rotation) @ e.radii + ELLIPSOID_REACH * big
+                lo, hi = e.centre - half - self.centre, e.centre + half - self.centre
+                corners = np.array([[(lo, hi)[k & 1][0], (lo, hi)[(k >> 1) & 1][1], (lo, hi)[k >> 2][2]]
+                                    for k in range(8)])
+                vbo = self.ctx.buffer(corners[_BOX.ravel()].astype(np.float32).tobytes())
+                vao = self.ctx.vertex_array(prog, [(vbo, "3f", "in_pos")])
+                self._ellipsoids.append((vao, vbo, e, big, ch))
+
     def _box(self, s: Splat):
         """A splat's GL objects: its box's 12 triangles (world, relative to the centre), nodes texture, and
         uniforms (the pixel's point -> grid coordinates, the object's rotation)."""
@@ -155,8 +212,7 @@ class Compositor:
         corners = np.array([[(f.lo, f.hi)[k & 1][0], (f.lo, f.hi)[(k >> 1) & 1][1], (f.lo, f.hi)[k >> 2][2]]
                             for k in range(8)])
         world = corners @ m[:3, :3].T + m[:3, 3] - self.centre
-        tri = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
-                        [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])
+        tri = _BOX
         if np.linalg.det(m[:3, :3]) < 0:  # a mirrored object turns the winding: its back faces stay back
             tri = tri[:, ::-1]
         vbo = self.ctx.buffer(world[tri.ravel()].astype(np.float32).tobytes())
@@ -210,6 +266,24 @@ class Compositor:
             self.splat["turn"].write(np.asarray(turn, np.float64).T.astype(np.float32).tobytes())
             self.splat["dims"].value = tuple(int(d) for d in tex.size)
             self.splat["own"].value = own
+            vao.render()
+        prog = self.ellipsoid
+        if self._ellipsoids:
+            prog["mvp"].write(mvp)
+            prog["scale_px"].value = self.scale
+        for vao, _, e, big, ch in self._ellipsoids:
+            prog["centre"].value = tuple(float(v) for v in e.centre - self.centre)
+            prog["rotation"].write(np.asarray(e.rotation, np.float64).T.astype(np.float32).tobytes())
+            prog["radii"].value = tuple(float(r) for r in e.radii)
+            prog["scale"].value = big
+            quadric = (e.rotation * (e.radii / big) ** 2) @ e.rotation.T
+            prog["quadric"].write(quadric.T.astype(np.float32).tobytes())
+            prog["mapping"].value = 0 if ch.mapping == "unit_sphere" else 1
+            prog["own"].value = ch.own
+            prog["table_size"].value = len(ch.table)
+            table = np.zeros((256, 2), np.float32)
+            table[:len(ch.table)] = ch.table
+            prog["table"].write(table.tobytes())
             vao.render()
         ctx.disable(moderngl.BLEND | moderngl.CULL_FACE)
         self.result_fbo.use()

@@ -60,6 +60,8 @@ class Previewer:
             raise BakeError(f"{self.out}: level.glb has no meshes to preview")
         self.comp = composite.Compositor(self.ctx, self.w, self.h, self.scale)
         self.comp.load(parts, self.splats, self.pages)
+        self.characters = composite.characters(self.out, {o.name: k + 1 for k, o in enumerate(self.objects)})
+        self.comp.load_characters(self.characters)
         self.occ = _occluders(self.out)
         self.bounds = np.stack([[o.vertices.min(axis=0), o.vertices.max(axis=0)] for o in self.objects])
         self.cull = culling.Culler(self.ctx, self.w, self.h) if self.occ else None

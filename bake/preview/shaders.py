@@ -333,3 +333,97 @@ void main() {
     f_out = vec4(field * here.w, field, here.w, 1.0);
 }
 """
+
+#: One character ellipsoid splatted like a field (`bake.characters.field_values`): per pixel, A =
+#: (-(sqrt 3 / 2) b s, 1 - a) from the 2-band table at x, and A = 0 inside. "cone" (mapping 1): the
+#: tangent cone from the pixel's point, the dual quadric Q* = e e^T - B (units of the largest radius)
+#: diagonalised in closed form (Smith 1961), its solid angle by `occlusion._cone_solid_angle`'s quadrature,
+#: x = 1 - cos^2 of the cap of that solid angle, s its axis; "unit_sphere" (mapping 0): the talk's map
+#: into the ellipsoid's unit sphere.
+ELLIPSOID_FS = """
+#version 430
+layout(binding = 0) uniform sampler2D gpos;
+layout(binding = 1) uniform usampler2D gid;
+uniform vec3 centre;      // relative to the scene's centre
+uniform mat3 rotation;    // columns: the axes
+uniform vec3 radii;
+uniform float scale;      // the largest radius
+uniform mat3 quadric;     // B = R diag(r^2) R^T / scale^2
+uniform int mapping;
+uniform uint own;
+uniform int scale_px;
+uniform int table_size;
+uniform vec2 table[256];
+uniform float psi_c2[48];
+uniform float psi_s2[48];
+uniform float psi_w[48];
+layout(location = 0) out vec4 f_value;
+
+vec2 lookup(float x) {
+    float g = clamp(x, 0.0, 1.0) * float(table_size - 1);
+    int i = min(int(floor(g)), table_size - 2);
+    float t = g - float(i);
+    return table[i] + t * (table[i + 1] - table[i]);
+}
+
+float solid_angle(float tw, float tn) {
+    float rho = tw > 0.0 ? sqrt(tn * (1.0 + tw) / (tw * (1.0 + tn))) : 1.0;
+    float total = 0.0;
+    for (int k = 0; k < 48; k++) {
+        float den = psi_c2[k] + rho * rho * psi_s2[k];
+        float jac = rho / den;
+        float t2 = tw * tn / max(tn * (psi_c2[k] / den) + tw * (rho * rho * psi_s2[k] / den), 1e-30);
+        total += t2 / (1.0 + t2 + sqrt(1.0 + t2)) * jac * psi_w[k];
+    }
+    return 4.0 * total;
+}
+
+void main() {
+    ivec2 px = ivec2(gl_FragCoord.xy) * scale_px;
+    uint id = texelFetch(gid, px, 0).r;
+    f_value = vec4(0.0, 0.0, 0.0, 1.0);
+    if (id == 0u || id == own) return;
+    vec3 rel = texelFetch(gpos, px, 0).xyz - centre;
+    float x;
+    vec3 s;
+    bool inside;
+    if (mapping == 0) {
+        vec3 q = (transpose(rotation) * rel) / radii;
+        float d2 = dot(q, q);
+        vec3 sl = -q / sqrt(max(d2, 1e-30));
+        s = normalize(rotation * (sl * radii));
+        x = 1.0 / max(d2, 1.0);
+        inside = d2 < 1.0;
+    } else {
+        vec3 e = rel / scale;
+        mat3 a = outerProduct(e, e) - quadric;
+        float p1 = a[0][1] * a[0][1] + a[0][2] * a[0][2] + a[1][2] * a[1][2];
+        float q = (a[0][0] + a[1][1] + a[2][2]) / 3.0;
+        float p2 = (a[0][0] - q) * (a[0][0] - q) + (a[1][1] - q) * (a[1][1] - q) + (a[2][2] - q) * (a[2][2] - q) + 2.0 * p1;
+        float p = sqrt(max(p2 / 6.0, 1e-30));
+        mat3 b = (a - q * mat3(1.0)) / p;
+        float r = clamp(determinant(b) / 2.0, -1.0, 1.0);
+        float phi = acos(r) / 3.0;
+        float top = q + 2.0 * p * cos(phi);
+        float low = q + 2.0 * p * cos(phi + 2.0943951023931953);
+        float mid = 3.0 * q - top - low;
+        float tol = 1e-6 * (1.0 + dot(e, e));
+        inside = top < -tol;
+        float safe = max(top, tol);
+        float tw = max(-low / safe, 0.0), tn = max(-mid / safe, 0.0);
+        // The axis: the top eigenvector, the longest cross product of two rows of A - top I.
+        mat3 m = a - top * mat3(1.0);
+        vec3 c0 = cross(m[0], m[1]), c1 = cross(m[0], m[2]), c2 = cross(m[1], m[2]);
+        vec3 axis = dot(c0, c0) > dot(c1, c1) ? c0 : c1;
+        axis = dot(axis, axis) > dot(c2, c2) ? axis : c2;
+        axis = normalize(axis);
+        s = dot(axis, rel) > 0.0 ? -axis : axis;
+        float omega = solid_angle(tw, tn);
+        float cos_a = clamp(1.0 - omega / 6.283185307179586, -1.0, 1.0);
+        x = clamp(1.0 - cos_a * cos_a, 0.0, 1.0);
+    }
+    if (inside) { f_value = vec4(0.0); return; }
+    vec2 ab = lookup(x);
+    f_value = vec4(-0.8660254037844386 * ab.y * s, 1.0 - ab.x);
+}
+"""
