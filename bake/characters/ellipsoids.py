@@ -21,7 +21,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import spatial
 
 from .. import sampling
 from ..geometry import face_areas
@@ -73,6 +72,8 @@ def fit(vertices: np.ndarray, faces: np.ndarray, coverage: float) -> tuple[np.nd
     """(centre, rotation, radii) of the ellipsoid of a part's triangles (world vertices, faces (m >= 1, 3))
     by the fitting rule above: the enclosing ellipsoid is that of the corners of the triangles whose
     samples are kept (they bound those samples), on the corners' convex hull."""
+    from scipy import spatial  # imported where a hull is needed
+
     points, w = surface_samples(vertices, faces)
     w = w / w.sum() if w.sum() > 0 else np.full(len(points), 1.0 / len(points))
     centre = w @ points

@@ -14,7 +14,6 @@ Both are exact at the ends: x = 0 (infinitely far) gives 0, 0; x = 1 (touching) 
 from __future__ import annotations
 
 import numpy as np
-from scipy import optimize
 
 from .. import analytic
 
@@ -49,6 +48,8 @@ def exact(x: np.ndarray, theta: np.ndarray) -> np.ndarray:
 def fit(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(a, b) per x minimising the sin-weighted squared error of clamp(a + b cos theta, 0, 1) against the
     exact form factor over theta in [0, pi]."""
+    from scipy import optimize  # 0.3 s to import: only a table fit pays it
+
     theta = np.linspace(0.0, np.pi, THETAS)
     w = np.sqrt(np.sin(theta) + 1e-3)  # uniform normals; a little weight at the poles keeps them defined
     a0, b0 = zh(x)

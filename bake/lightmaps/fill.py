@@ -8,7 +8,6 @@ from its nearest filled texel (what mips average in).
 from __future__ import annotations
 
 import numpy as np
-from scipy import ndimage
 
 from ..tasks import fill_from_neighbours
 
@@ -45,6 +44,8 @@ _RING[1, 1] = 0.0
 
 def _neighbour_mean(image: np.ndarray, known: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per pixel, the mean of its known 8-neighbours (h, w) and how many there are."""
+    from scipy import ndimage  # 0.2-0.3 s to import: a bake without lightmaps never pays it
+
     total = ndimage.correlate(np.where(known, image, 0.0), _RING, mode="constant")
     count = ndimage.correlate(known.astype(np.float64), _RING, mode="constant")
     return total / np.maximum(count, 1.0), count
@@ -67,6 +68,8 @@ def dilate(image: np.ndarray, known: np.ndarray, rings: int) -> tuple[np.ndarray
 def fill_nearest(image: np.ndarray, known: np.ndarray, empty: float = 1.0) -> np.ndarray:
     """Every unknown pixel takes its nearest known pixel's value (Euclidean, ties to the lower index);
     an image with none known reads `empty`."""
+    from scipy import ndimage
+
     if not known.any():
         return np.full(image.shape, empty)
     _, (iy, ix) = ndimage.distance_transform_edt(~known, return_indices=True)

@@ -6,7 +6,6 @@ from __future__ import annotations
 import numpy as np
 from scipy import sparse
 from scipy.sparse import csgraph
-from scipy.spatial import cKDTree
 
 from .. import estimator, rays, sampling
 from ..geometry import face_areas, face_normals
@@ -16,6 +15,8 @@ def weld(vertices: np.ndarray, faces: np.ndarray, tolerance: float) -> tuple[np.
     """Merge vertices closer than `tolerance` (world units; chains merge transitively) into the first of
     their cluster, then drop triangles with a repeated corner and repeated triangles (any corner order or
     winding). Returns (vertices (k, 3), faces (m', 3))."""
+    from scipy.spatial import cKDTree  # scipy.spatial: 0.25 s to import, only the occluders need it
+
     n = len(vertices)
     pairs = cKDTree(vertices).query_pairs(tolerance, output_type="ndarray") if tolerance > 0 else np.zeros((0, 2), int)
     graph = sparse.coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
