@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import types
 import typing
@@ -47,6 +48,13 @@ def _coerce(value: Any, kind: Any, key: str) -> Any:
     return value
 
 
+@functools.lru_cache(maxsize=None)
+def _hints(cls: type) -> dict:
+    """A settings class's resolved field types (typing.get_type_hints: 1 ms a call, and a level asks for
+    every object and stage)."""
+    return typing.get_type_hints(cls)
+
+
 def parse(cls: type[S], values: dict, where: str) -> S:
     """Build settings dataclass `cls` from a dict; unknown keys, wrong types and bad ranges raise BakeError.
 
@@ -54,7 +62,7 @@ def parse(cls: type[S], values: dict, where: str) -> S:
     """
     if not isinstance(values, dict):
         raise BakeError(f"{where}: settings must be a mapping, got {values!r}")
-    hints = typing.get_type_hints(cls)
+    hints = _hints(cls)
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(values) - names)
     if unknown:

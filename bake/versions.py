@@ -13,7 +13,10 @@ import ast
 import functools
 import hashlib
 import importlib.util
+import json
+import os
 import sys
+import threading
 from importlib import metadata
 from pathlib import Path
 
@@ -48,8 +51,39 @@ def _strip_docstrings(tree: ast.AST) -> ast.AST:
 
 @functools.lru_cache(maxsize=None)
 def _parse(source: bytes, package: str) -> tuple[str, frozenset[str], frozenset[str]]:
-    """(the normalised syntax tree of a source file of `package`, the absolute names it imports, and for
-    each `from X import a, b` the names X.a and X.b, which may be submodules). Cached by content."""
+    """(the hash of the normalised syntax tree of a source file of `package`, the absolute names it imports,
+    and for each `from X import a, b` the names X.a and X.b, which may be submodules). Cached by content,
+    in memory and on disk (`_memo`: parsing and dumping the trees of a stage's closure took 1-2 s a run)."""
+    memo = _memo(hashlib.sha256(source + b"\0" + package.encode()).hexdigest())
+    if memo is not None and memo.is_file():
+        try:
+            tree_hash, names, members = json.loads(memo.read_text())
+            return tree_hash, frozenset(names), frozenset(members)
+        except (OSError, ValueError):
+            pass
+    result = _parse_source(source, package)
+    if memo is not None:
+        try:
+            memo.parent.mkdir(parents=True, exist_ok=True)
+            tmp = memo.with_suffix(f".{os.getpid()}-{threading.get_ident()}.tmp")
+            tmp.write_text(json.dumps([result[0], sorted(result[1]), sorted(result[2])]))
+            os.replace(tmp, memo)
+        except OSError:
+            pass  # a read-only home: parsed again next time
+    return result
+
+
+def _memo(key: str) -> Path | None:
+    """Where `_parse`'s result for a source (by its hash, and the Python version, whose `ast` it is) is
+    kept: $XDG_CACHE_HOME (or ~/.cache)/conviction-bake/versions; None without a home."""
+    try:
+        root = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    except RuntimeError:
+        return None
+    return root / "conviction-bake" / "versions" / f"py{sys.version_info.major}.{sys.version_info.minor}-{key}.json"
+
+
+def _parse_source(source: bytes, package: str) -> tuple[str, frozenset[str], frozenset[str]]:
     tree = ast.parse(source)
     names, members = set(), set()
     for node in ast.walk(tree):
@@ -62,7 +96,7 @@ def _parse(source: bytes, package: str) -> tuple[str, frozenset[str], frozenset[
                 base = ".".join(anchor + ([base] if base else []))
             names.add(base)
             members.update(f"{base}.{alias.name}" for alias in node.names)
-    return ast.dump(_strip_docstrings(tree)), frozenset(names), frozenset(members)
+    return hashlib.sha256(ast.dump(_strip_docstrings(tree)).encode()).hexdigest(), frozenset(names), frozenset(members)
 
 
 def _source(module: str, root: Path) -> tuple[str, frozenset[str], frozenset[str]] | None:
@@ -107,6 +141,18 @@ def _distributions() -> dict[str, list[str]]:
     return metadata.packages_distributions()
 
 
+@functools.lru_cache(maxsize=None)
+def _providers(top: str) -> tuple[str, ...]:
+    """The distributions providing import name `top`: the distribution of that name when there is one
+    (numpy, scipy, embreex...: no scan of every installed distribution, 0.7 s), else those
+    `packages_distributions` maps it to (yaml: PyYAML), else `top` itself."""
+    try:
+        metadata.distribution(top)
+        return (top,)
+    except metadata.PackageNotFoundError:
+        return tuple(sorted(_distributions().get(top, [top])))
+
+
 def code_version(module: str, root: Path = PACKAGE) -> str:
     """The code version of `module` (a dotted `bake` name): 16 hex digits of the hash of its import
     closure's normalised sources, the Python version, and the installed versions of the distributions
@@ -115,7 +161,7 @@ def code_version(module: str, root: Path = PACKAGE) -> str:
     h = hashlib.sha256(f"python {sys.version_info.major}.{sys.version_info.minor}\0".encode())
     for name in modules:
         h.update(f"{name}\0{_source(name, root)[0]}\0".encode())
-    for dist in sorted({d for top in external for d in _distributions().get(top, [top])}):
+    for dist in sorted({d for top in external for d in _providers(top)}):
         try:
             h.update(f"{dist}=={metadata.version(dist)}\0".encode())
         except metadata.PackageNotFoundError:
