@@ -111,7 +111,14 @@ def project_boxes(view: np.ndarray, proj: np.ndarray, aabbs: np.ndarray, near: f
     """Screen rectangles of world AABBs (N, 2, 3) (min and max corners) for a width x height buffer. The
     projection's w row must give the view depth (glTF's: w = -z_view), so x_ndc = clip.x / d."""
     aabbs = np.asarray(aabbs, np.float64).reshape(-1, 2, 3)
-    nan = ~np.isfinite(aabbs.reshape(-1, 6).sum(axis=1))  # a NaN or an infinity anywhere
+    # A NaN or an infinity anywhere, or coordinates so large that their sum overflows (the box arithmetic
+    # below would): summed left to right, as the GPU test does (`bake.preview.shaders.TEST_CS`).
+    flat = aabbs.reshape(-1, 6)
+    total = flat[:, 0].copy()
+    with np.errstate(over="ignore", invalid="ignore"):
+        for k in range(1, 6):
+            total += flat[:, k]
+    nan = ~np.isfinite(total)
     boxes = np.where(nan[:, None, None], 0.0, aabbs)
     # Columns as contiguous arrays: the sums below are plain elementwise numpy (tiny matmuls are slow).
     c = [np.ascontiguousarray(boxes[:, 0, i] + boxes[:, 1, i]) * 0.5 for i in range(3)]

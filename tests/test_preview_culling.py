@@ -38,6 +38,8 @@ def _random_boxes(rng: np.random.Generator, n: int, scale: float = 20.0) -> np.n
     boxes = np.stack([centre - half, centre + half], axis=1)
     boxes[rng.random(n) < 0.01, 0, 0] = np.nan
     boxes[rng.random(n) < 0.01, 1, 2] = np.inf
+    huge = rng.random(n) < 0.005  # finite, but the six coordinates' sum overflows
+    boxes[huge] = [[-1e308, 9e307, 9e307], [1e308, 1e308, 1e308]]
     return boxes
 
 

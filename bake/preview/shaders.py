@@ -129,7 +129,7 @@ void main() {
     double a[6];
     for (int k = 0; k < 6; k++) a[k] = box[6 * i + k];
     precise double total = a[0];
-    for (int k = 1; k < 6; k++) total = total + a[k];
+    for (int k = 1; k < 6; k++) total = total + a[k];  // left to right, as bake.hzb.project_boxes
     bool nan_ = isnan(total) || isinf(total);
     if (nan_) for (int k = 0; k < 6; k++) a[k] = 0.0lf;
     dvec3 lo = dvec3(a[0], a[1], a[2]), hi = dvec3(a[3], a[4], a[5]);
