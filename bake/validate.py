@@ -85,12 +85,12 @@ def check_gltf(out: Path, manifest: dict, rep: Report) -> None:
 
 
 def _embree_frames(occ: tuple, objs: list, sources: list, views: list, proj: np.ndarray, bounds: np.ndarray,
-                   margin: float, rep: Report):
-    """Per view (seen, visible, reference visible): Embree renders (one ray per pixel centre) and the numpy
-    HZB (`bake.hzb`)."""
+                   margin: float, rep: Report, visual: rays.RayScene):
+    """Per view (seen, visible, reference visible): Embree renders (one ray per pixel centre) of the
+    occluders, the visual scene `visual` and the sources, and the numpy HZB (`bake.hzb`)."""
     w, h = SIZE
     occ_scene = rays.build_scene([(occ[0], occ[1], vertex_normals(*occ))])
-    visual, source_scene = tasks.occluder_scene(objs), tasks.occluder_scene(sources)
+    source_scene = tasks.occluder_scene(sources)
     face_start = np.cumsum([0] + [len(o.faces) for o in objs])
     for view in views:
         depth, _ = hzb.render(occ_scene, view, proj, w, h, NEAR)
@@ -105,10 +105,11 @@ def _embree_frames(occ: tuple, objs: list, sources: list, views: list, proj: np.
 
 
 def _gpu_frames(occ: tuple, objs: list, sources: list, views: list, proj: np.ndarray, bounds: np.ndarray,
-                margin: float, rep: Report):
+                margin: float, rep: Report, visual: rays.RayScene):
     """Per view (seen, visible, reference visible) on the GPU (`bake.preview.culling`): rasterized occluder
     depth, the compute pyramid and box tests, the visual scene's id buffer; each view's GPU decisions are
-    also checked against `bake.hzb.test_aabbs` on the same depth buffer (a difference is an error)."""
+    also checked against `bake.hzb.test_aabbs` on the same depth buffer (a difference is an error).
+    `visual` (the Embree scene of the level) is not needed here: the GPU draws the objects themselves."""
     from .preview import culling, gl
 
     w, h = SIZE
@@ -118,7 +119,7 @@ def _gpu_frames(occ: tuple, objs: list, sources: list, views: list, proj: np.nda
         occ_mesh = culling.Mesh(ctx, *occ)
         ids = np.concatenate([np.full(len(o.vertices), k + 1) for k, o in enumerate(objs)])
         offsets = np.cumsum([0] + [len(o.vertices) for o in objs])
-        visual = culling.Mesh(ctx, np.concatenate([o.vertices for o in objs]),
+        visual_mesh = culling.Mesh(ctx, np.concatenate([o.vertices for o in objs]),
                               np.concatenate([o.faces + off for o, off in zip(objs, offsets)]), ids)
         src_offsets = np.cumsum([0] + [len(o.vertices) for o in sources])
         source_mesh = culling.Mesh(ctx, np.concatenate([o.vertices for o in sources] or [np.zeros((0, 3))]),
@@ -139,7 +140,7 @@ def _gpu_frames(occ: tuple, objs: list, sources: list, views: list, proj: np.nda
                 rep.add("error", "GPU_MISMATCH", f"{objs[b].name}: camera {k}: the GPU test says "
                         f"{'visible' if visible[b] else 'culled'}, bake.hzb on the same depth the opposite")
             mismatches += len(differ)
-            seen_ids = np.unique(cull.ids(visual, view, proj))
+            seen_ids = np.unique(cull.ids(visual_mesh, view, proj))
             for name in totals:  # after the id pass: its time is this view's
                 totals[name] += getattr(cull.timings, name)
             seen = np.zeros(len(objs), bool)
@@ -168,7 +169,8 @@ def check_visibility(out: Path, level_path: Path, rep: Report, count: int, seed:
     objs = level.objects
     bounds = np.stack([[o.vertices.min(axis=0), o.vertices.max(axis=0)] for o in objs])
     lo, hi = bounds[:, 0].min(axis=0), bounds[:, 1].max(axis=0)
-    views = cameras(tasks.occluder_scene(objs), lo, hi, count, seed)
+    visual = tasks.occluder_scene(objs)
+    views = cameras(visual, lo, hi, count, seed)
     if len(views) < count:
         rep.add("warning", "FEW_CAMERAS", f"only {len(views)} of {count} camera positions found over the ground")
     w, h = SIZE
@@ -176,7 +178,8 @@ def check_visibility(out: Path, level_path: Path, rep: Report, count: int, seed:
     sources = [o for o in objs if o.name in set(meta["sources"])]
     false_culls, culled_total, hidden_total, ahead_culled, ahead_hidden, source_culled = 0, 0, 0, 0, 0, 0
     margin = float(meta["conservative_tolerance"])
-    frames = (_gpu_frames if gpu else _embree_frames)((ov, of), objs, sources, views, proj, bounds, margin, rep)
+    frames = (_gpu_frames if gpu else _embree_frames)((ov, of), objs, sources, views, proj, bounds, margin, rep,
+                                                      visual)
     for k, (seen, visible, reference) in enumerate(frames):  # to its end: the GPU's figures come last
         view = views[k]
         # The reference: the occluder sources' own visual mesh as the occluder (what the HZB could cull).
