@@ -66,6 +66,25 @@ def atomic_write(path: Path, data: bytes) -> None:
         raise
 
 
+def memo_path(*parts: str) -> Path | None:
+    """A file of the user's memo cache: $XDG_CACHE_HOME (or ~/.cache)/conviction-bake/<parts>, for results
+    that depend only on what their name says (scipy's Sobol points, parsed sources); None without a home."""
+    try:
+        root = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    except RuntimeError:
+        return None
+    return root.joinpath("conviction-bake", *parts)
+
+
+def write_memo(path: Path | None, data: bytes) -> None:
+    """`atomic_write` a memo file; a read-only or missing home only means computing it again next time."""
+    if path is not None:
+        try:
+            atomic_write(path, data)
+        except OSError:
+            pass
+
+
 def npy_bundle(meta: dict, arrays: list) -> bytes:
     """Cache bytes of a task result: `meta` as JSON text, then each array, all as consecutive .npy records
     (no pickles, so a cache file can never run code)."""

@@ -64,20 +64,23 @@ class RayScene:
     its vertex normals point to (so a mesh whose winding disagrees with its normals is still judged by its
     normals, and a grazing ray on a smooth-shaded box, whose corner normals lean 55 degrees off a face, is
     judged by the face's own plane); a query's triangle index indexes it.
-    closed: (triangles,) whether the triangle's piece is a closed surface (`closed_triangles`):
-    only a closed surface has an inside, so only its back faces say a point is inside geometry.
-    piece: (triangles,) the closed piece of each triangle (numbered over the scene, -1 where open) and
-    piece_bounds: (pieces, 2, 3) float32 each closed piece's box in the scene's frame: a point outside every
-    box is outside every closed surface (`estimator.maybe_inside`).
+    piece: (triangles,) the closed piece of each triangle (`closed_pieces`, numbered over the scene, -1
+    where open): only a closed surface has an inside, so only its back faces say a point is inside
+    geometry. piece_bounds: (pieces, 2, 3) float32 each closed piece's box in the scene's frame: a point
+    outside every box is outside every closed surface (`inside.maybe_inside`).
     """
 
     engine: Engine
     centre: np.ndarray
     triangles: int
     front: np.ndarray
-    closed: np.ndarray
     piece: np.ndarray
     piece_bounds: np.ndarray
+
+    @property
+    def closed(self) -> np.ndarray:
+        """(triangles,) whether each triangle's piece is a closed surface."""
+        return self.piece >= 0
 
     def to_local(self, points: np.ndarray) -> np.ndarray:
         """World points (n, 3) float64 -> this scene's float32 frame."""
@@ -109,7 +112,7 @@ def build_scene(parts: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]], back
     np.minimum.at(bounds[:, 0], corner_piece, corners)
     np.maximum.at(bounds[:, 1], corner_piece, corners)
     engine = BACKENDS[backend](local, faces.astype(np.int32))
-    return RayScene(engine, centre, len(faces), front, closed, piece, bounds)
+    return RayScene(engine, centre, len(faces), front, piece, bounds)
 
 
 def _front(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray) -> np.ndarray:
@@ -193,7 +196,7 @@ def back_faces(scene: RayScene, dirs: np.ndarray, prim: np.ndarray) -> np.ndarra
     (dir . front > 0) of a closed triangle."""
     hit = prim >= 0
     back = np.zeros(prim.shape, bool)
-    back[hit] = (np.einsum("ij,ij->i", dirs[hit], scene.front[prim[hit]]) > 0) & scene.closed[prim[hit]]
+    back[hit] = (np.einsum("ij,ij->i", dirs[hit], scene.front[prim[hit]]) > 0) & (scene.piece[prim[hit]] >= 0)
     return back
 
 

@@ -13,12 +13,12 @@ from __future__ import annotations
 
 import functools
 import hashlib
-import os
-import threading
+import io
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
+
+from .files import memo_path, write_memo
 
 #: Replicates per pass by default (`estimator.RaySettings.replicates`): 8 gives the standard error estimate
 #: 7 degrees of freedom (about 27% spread); with blocks of one sequence (`Sequence`) the replicate count
@@ -65,9 +65,12 @@ def sobol_net(m: int, seed: int, dims: int = 2) -> np.ndarray:
 
 @functools.lru_cache(maxsize=64)
 def _sobol(m: int, seed: int, dims: int) -> np.ndarray:
-    """scipy's scrambled Sobol points, memoized on disk (`_net_cache`): importing scipy.stats costs 0.4-1.8 s
-    per process, more than a small bake's rays, and the points depend only on (m, seed, dims) and scipy."""
-    path = _net_cache(m, seed, dims)
+    """scipy's scrambled Sobol points, memoized on disk (`files.memo_path`, named by scipy's and numpy's
+    versions: scipy's generator and numpy's random stream for the scramble define them): importing
+    scipy.stats costs 0.4-1.8 s per process, more than a small bake's rays."""
+    import scipy  # the package alone: 0.03 s
+
+    path = memo_path("sobol", f"scipy-{scipy.__version__}-numpy-{np.__version__}", f"m{m}-s{seed}-d{dims}.npy")
     out = None
     if path is not None and path.is_file():
         try:
@@ -78,37 +81,11 @@ def _sobol(m: int, seed: int, dims: int) -> np.ndarray:
         from scipy.stats import qmc
 
         out = qmc.Sobol(d=dims, scramble=True, seed=np.random.default_rng(seed)).random(m)
-        if path is not None:
-            try:
-                path.parent.mkdir(parents=True, exist_ok=True)
-                # One temporary file per process and thread, renamed into place: a reader sees a whole file.
-                tmp = path.with_suffix(f".{os.getpid()}-{threading.get_ident()}.tmp")
-                with open(tmp, "wb") as f:
-                    np.save(f, out)
-                os.replace(tmp, path)
-            except OSError:
-                pass  # a read-only home: recompute next time
+        buffer = io.BytesIO()
+        np.save(buffer, out)
+        write_memo(path, buffer.getvalue())
     out.flags.writeable = False  # shared by every caller
     return out
-
-
-def _net_cache(m: int, seed: int, dims: int) -> Path | None:
-    """Where the points of `_sobol(m, seed, dims)` are kept (`_net_folder`)."""
-    folder = _net_folder()
-    return None if folder is None else folder / f"m{m}-s{seed}-d{dims}.npy"
-
-
-@functools.lru_cache(maxsize=1)
-def _net_folder() -> Path | None:
-    """$XDG_CACHE_HOME (or ~/.cache)/conviction-bake/sobol/scipy-<version>-numpy-<version>: scipy's generator
-    and numpy's random stream (the scramble's seed) define the points; None without a home."""
-    import scipy  # the package alone: 0.03 s
-
-    try:
-        root = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
-    except RuntimeError:
-        return None
-    return root / "conviction-bake" / "sobol" / f"scipy-{scipy.__version__}-numpy-{np.__version__}"
 
 
 @dataclass(frozen=True)

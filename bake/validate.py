@@ -117,34 +117,23 @@ def _gpu_frames(occ: tuple, objs: list, sources: list, views: list, proj: np.nda
     try:
         cull = culling.Culler(ctx, w, h)
         occ_mesh = culling.Mesh(ctx, *occ)
-        ids = np.concatenate([np.full(len(o.vertices), k + 1) for k, o in enumerate(objs)])
-        offsets = np.cumsum([0] + [len(o.vertices) for o in objs])
-        visual_mesh = culling.Mesh(ctx, np.concatenate([o.vertices for o in objs]),
-                              np.concatenate([o.faces + off for o, off in zip(objs, offsets)]), ids)
-        src_offsets = np.cumsum([0] + [len(o.vertices) for o in sources])
-        source_mesh = culling.Mesh(ctx, np.concatenate([o.vertices for o in sources] or [np.zeros((0, 3))]),
-                                   np.concatenate([o.faces + off for o, off in zip(sources, src_offsets)]
-                                                  or [np.zeros((0, 3), np.int64)]))
+        visual_mesh = culling.objects_mesh(ctx, objs)
+        source_mesh = culling.objects_mesh(ctx, sources)
         totals = {"depth": 0.0, "pyramid": 0.0, "tests": 0.0, "ids": 0.0}
         mismatches = 0
         for k, view in enumerate(views):
             cull.depth(source_mesh, view, proj)
             cull.pyramid()
             reference = cull.test(view, proj, bounds, NEAR, margin=margin)
-            cull.depth(occ_mesh, view, proj)
-            cull.pyramid()
-            visible = cull.test(view, proj, bounds, NEAR, margin=margin)
-            cpu = hzb.test_aabbs(hzb.build_pyramid(cull.read_depth()), view, proj, bounds, NEAR, margin=margin)
+            visible, cpu = cull.judge(occ_mesh, view, proj, bounds, NEAR, margin)
             differ = np.flatnonzero(cpu != visible)
             for b in differ:
                 rep.add("error", "GPU_MISMATCH", f"{objs[b].name}: camera {k}: the GPU test says "
                         f"{'visible' if visible[b] else 'culled'}, bake.hzb on the same depth the opposite")
             mismatches += len(differ)
-            seen_ids = np.unique(cull.ids(visual_mesh, view, proj))
+            seen = culling.seen(cull.ids(visual_mesh, view, proj), len(objs))
             for name in totals:  # after the id pass: its time is this view's
                 totals[name] += getattr(cull.timings, name)
-            seen = np.zeros(len(objs), bool)
-            seen[seen_ids[seen_ids > 0].astype(np.int64) - 1] = True
             yield seen, visible, reference
         rep.figures.update({"gpu": gl.renderer(ctx), "gpu_mismatches": mismatches,
                             **{f"gpu_ms_{name}": t / max(len(views), 1) for name, t in totals.items()}})
@@ -152,19 +141,29 @@ def _gpu_frames(occ: tuple, objs: list, sources: list, views: list, proj: np.nda
         ctx.release()  # with every object made in it
 
 
-def check_visibility(out: Path, level_path: Path, rep: Report, count: int, seed: int, gpu: bool = False) -> None:
-    meta_path = out / "occluders" / "occluders.json"
+def read_occluders(out: Path) -> tuple[dict | None, np.ndarray | None, np.ndarray | None]:
+    """OUT's occluders: (occluders.json, vertices (n, 3) float64, faces (m, 3)); (None, None, None) when none
+    were baked, (meta, None, None) when the set is empty."""
+    meta_path = Path(out) / "occluders" / "occluders.json"
     if not meta_path.is_file():
-        rep.add("info", "NO_OCCLUDERS", "no occluders were baked: visibility not checked")
-        return
+        return None, None, None
     meta = json.loads(meta_path.read_text())
     if not meta["chunks"]:
+        return meta, None, None
+    doc = gltf.read(Path(out) / "occluders" / "occluders.glb")
+    prim = doc.json["meshes"][0]["primitives"][0]
+    return (meta, gltf.accessor(doc, prim["attributes"]["POSITION"]).astype(np.float64),
+            gltf.accessor(doc, prim["indices"]).astype(np.int64).reshape(-1, 3))
+
+
+def check_visibility(out: Path, level_path: Path, rep: Report, count: int, seed: int, gpu: bool = False) -> None:
+    meta, ov, of = read_occluders(out)
+    if meta is None:
+        rep.add("info", "NO_OCCLUDERS", "no occluders were baked: visibility not checked")
+        return
+    if ov is None:
         rep.add("info", "NO_OCCLUDERS", f"the occluder set is empty ({meta.get('empty')}): visibility not checked")
         return
-    doc = gltf.read(out / "occluders" / "occluders.glb")
-    prim = doc.json["meshes"][0]["primitives"][0]
-    ov = gltf.accessor(doc, prim["attributes"]["POSITION"]).astype(np.float64)
-    of = gltf.accessor(doc, prim["indices"]).astype(np.int64).reshape(-1, 3)
     level = load_level(level_path)
     objs = level.objects
     bounds = np.stack([[o.vertices.min(axis=0), o.vertices.max(axis=0)] for o in objs])

@@ -14,11 +14,11 @@ import functools
 import hashlib
 import importlib.util
 import json
-import os
 import sys
-import threading
 from importlib import metadata
 from pathlib import Path
+
+from .files import memo_path, write_memo
 
 #: The folder of the `bake` package, whose modules are hashed.
 PACKAGE = Path(__file__).resolve().parent
@@ -53,8 +53,10 @@ def _strip_docstrings(tree: ast.AST) -> ast.AST:
 def _parse(source: bytes, package: str) -> tuple[str, frozenset[str], frozenset[str]]:
     """(the hash of the normalised syntax tree of a source file of `package`, the absolute names it imports,
     and for each `from X import a, b` the names X.a and X.b, which may be submodules). Cached by content,
-    in memory and on disk (`_memo`: parsing and dumping the trees of a stage's closure took 1-2 s a run)."""
-    memo = _memo(hashlib.sha256(source + b"\0" + package.encode()).hexdigest())
+    in memory and on disk (`files.memo_path`: parsing and dumping the trees of a stage's closure took 1-2 s a run)."""
+    key = hashlib.sha256(source + b"\0" + package.encode()).hexdigest()
+    # Keyed by the source and the Python version, whose `ast` the trees are.
+    memo = memo_path("versions", f"py{sys.version_info.major}.{sys.version_info.minor}-{key}.json")
     if memo is not None and memo.is_file():
         try:
             tree_hash, names, members = json.loads(memo.read_text())
@@ -62,25 +64,8 @@ def _parse(source: bytes, package: str) -> tuple[str, frozenset[str], frozenset[
         except (OSError, ValueError):
             pass
     result = _parse_source(source, package)
-    if memo is not None:
-        try:
-            memo.parent.mkdir(parents=True, exist_ok=True)
-            tmp = memo.with_suffix(f".{os.getpid()}-{threading.get_ident()}.tmp")
-            tmp.write_text(json.dumps([result[0], sorted(result[1]), sorted(result[2])]))
-            os.replace(tmp, memo)
-        except OSError:
-            pass  # a read-only home: parsed again next time
+    write_memo(memo, json.dumps([result[0], sorted(result[1]), sorted(result[2])]).encode())
     return result
-
-
-def _memo(key: str) -> Path | None:
-    """Where `_parse`'s result for a source (by its hash, and the Python version, whose `ast` it is) is
-    kept: $XDG_CACHE_HOME (or ~/.cache)/conviction-bake/versions; None without a home."""
-    try:
-        root = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
-    except RuntimeError:
-        return None
-    return root / "conviction-bake" / "versions" / f"py{sys.version_info.major}.{sys.version_info.minor}-{key}.json"
 
 
 def _parse_source(source: bytes, package: str) -> tuple[str, frozenset[str], frozenset[str]]:

@@ -187,7 +187,7 @@ def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = Non
     back = np.zeros(n)
     probe_cast = 0
     if n and s.distance > 0 and s.inside_threshold is not None:
-        # Only texels that could be inside another closed piece are probed (`bake.inside`): the rest read 0.
+        # Only texels that could be inside a closed piece are probed (`bake.inside`): the rest read 0.
         probe = np.flatnonzero(inside.maybe_inside(scene, *raster.footprint_boxes(fp, pt)))
         # Every texel's whole probe: besides the threshold, any back face says its AO rays need the long test.
         back[probe], probe_cast = estimator.back_fraction(scene, probe_rays(fp, pt, s, key), probe, jobs, progress)

@@ -124,8 +124,6 @@ class Compositor:
         self.pos = ctx.texture((width, height), 4, dtype="f4")
         self.normal = ctx.texture((width, height), 4, dtype="f4")
         self.ids = ctx.texture((width, height), 1, dtype="u4")
-        for t in (self.pos, self.normal, self.ids):
-            t.filter = (ctx.NEAREST, ctx.NEAREST) if hasattr(ctx, "NEAREST") else t.filter
         self.zbuf = ctx.depth_renderbuffer((width, height))
         self.gbuffer = ctx.framebuffer([self.pos, self.normal, self.ids], self.zbuf)
         lw, lh = -(-width // scale), -(-height // scale)

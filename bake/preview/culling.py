@@ -79,6 +79,22 @@ class Mesh:
         self.arrays.clear()
 
 
+def objects_mesh(ctx, objects: list) -> Mesh:
+    """Scene objects (world vertices, faces) as one `Mesh`, object k's vertices with id k + 1."""
+    offsets = np.cumsum([0] + [len(o.vertices) for o in objects])
+    return Mesh(ctx, np.concatenate([o.vertices for o in objects] or [np.zeros((0, 3))]),
+                np.concatenate([o.faces + off for o, off in zip(objects, offsets)] or [np.zeros((0, 3), np.int64)]),
+                np.repeat(np.arange(1, len(objects) + 1), np.diff(offsets)))
+
+
+def seen(ids: np.ndarray, count: int) -> np.ndarray:
+    """Which of `count` objects have a pixel in an id image (id k + 1 is object k, 0 none), bool (count,)."""
+    shown = np.unique(ids)
+    out = np.zeros(count, bool)
+    out[shown[shown > 0].astype(np.int64) - 1] = True
+    return out
+
+
 class Culler:
     """The GPU HZB for one buffer size (width x height pixels, any size >= 1 x 1): `depth` renders
     occluders, `pyramid` builds the levels, `test` the boxes; `ids` renders a visual scene's object ids."""
@@ -225,6 +241,16 @@ class Culler:
         boxes.release()
         out.release()
         return visible
+
+    def judge(self, occluders: Mesh, view: np.ndarray, proj: np.ndarray, aabbs: np.ndarray, near: float,
+              margin: float) -> tuple[np.ndarray, np.ndarray]:
+        """`depth`, `pyramid` and `test` of the boxes: (the GPU's visible mask, `bake.hzb.test_aabbs`' on the
+        GPU's own depth buffer), which must be equal."""
+        self.depth(occluders, view, proj)
+        self.pyramid()
+        visible = self.test(view, proj, aabbs, near, margin=margin)
+        reference = hzb.test_aabbs(hzb.build_pyramid(self.read_depth()), view, proj, aabbs, near, margin=margin)
+        return visible, reference
 
     def release(self) -> None:
         for obj in (self.depth_fbo, self.id_fbo, self.depth_tex, self.id_tex, self.zbuf, self.flat, self.levels,

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import gltf, hzb, images, report, tasks, views
+from .. import hzb, images, report, tasks, validate, views
 from ..files import BakeError, atomic_write, canonical_json
 from . import composite, culling, gl
 
@@ -22,20 +22,6 @@ def cameras(objects: list, count: int, seed: int, given: list[tuple[np.ndarray, 
         return [hzb.look_at(e, t) for e, t in given]
     verts = np.concatenate([o.vertices for o in objects])
     return views.cameras(tasks.occluder_scene(objects), verts.min(axis=0), verts.max(axis=0), count, seed)
-
-
-def _occluders(out: Path):
-    """The baked occluder mesh (vertices, faces) and its conservative tolerance, or None."""
-    meta_path = out / "occluders" / "occluders.json"
-    if not meta_path.is_file():
-        return None
-    meta = json.loads(meta_path.read_text())
-    if not meta["chunks"]:
-        return None
-    doc = gltf.read(out / "occluders" / "occluders.glb")
-    prim = doc.json["meshes"][0]["primitives"][0]
-    return (gltf.accessor(doc, prim["attributes"]["POSITION"]).astype(np.float64),
-            gltf.accessor(doc, prim["indices"]).astype(np.int64).reshape(-1, 3), float(meta["conservative_tolerance"]))
 
 
 class Previewer:
@@ -62,10 +48,11 @@ class Previewer:
         self.comp.load(parts, self.splats, self.pages)
         self.characters = composite.characters(self.out, {o.name: k + 1 for k, o in enumerate(self.objects)})
         self.comp.load_characters(self.characters)
-        self.occ = _occluders(self.out)
+        meta, occ_v, occ_f = validate.read_occluders(self.out)
         self.bounds = np.stack([[o.vertices.min(axis=0), o.vertices.max(axis=0)] for o in self.objects])
-        self.cull = culling.Culler(self.ctx, self.w, self.h) if self.occ else None
-        self.occ_mesh = culling.Mesh(self.ctx, self.occ[0], self.occ[1]) if self.occ else None
+        self.cull = culling.Culler(self.ctx, self.w, self.h) if occ_v is not None else None
+        self.occ_mesh = culling.Mesh(self.ctx, occ_v, occ_f) if occ_v is not None else None
+        self.margin = float(meta["conservative_tolerance"]) if occ_v is not None else 0.0
 
     def frames(self, views_: list[np.ndarray], screenshots: Path | None = None) -> dict:
         """Render every view (module docstring); `screenshots/view_<k>.png` (16-bit gray composite AO) when
@@ -94,15 +81,8 @@ class Previewer:
     def _cull(self, view: np.ndarray, ids: np.ndarray) -> dict:
         """The GPU HZB of every object's bounds against the occluders; false culls against the frame's ids,
         mismatches against `bake.hzb` on the same depth."""
-        margin = self.occ[2]
-        self.cull.depth(self.occ_mesh, view, self.proj)
-        self.cull.pyramid()
-        visible = self.cull.test(view, self.proj, self.bounds, views.NEAR, margin=margin)
-        seen = np.zeros(len(self.objects), bool)
-        shown = np.unique(ids)
-        seen[shown[shown > 0].astype(np.int64) - 1] = True
-        reference = hzb.test_aabbs(hzb.build_pyramid(self.cull.read_depth()), view, self.proj, self.bounds,
-                                   views.NEAR, margin=margin)
+        visible, reference = self.cull.judge(self.occ_mesh, view, self.proj, self.bounds, views.NEAR, self.margin)
+        seen = culling.seen(ids, len(self.objects))
         t = self.cull.timings
         return {"culled": int((~visible).sum()), "hidden": int((~seen).sum()),
                 "false_culls": int((seen & ~visible).sum()), "mismatches": int((reference != visible).sum()),
