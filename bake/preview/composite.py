@@ -17,8 +17,8 @@ from ..scene import load_level
 from . import shaders
 from .culling import _flip_y, _mat, _translate
 
-#: Largest radii beyond which a character's ellipsoid is not splatted: there it occludes less than 0.005
-#: (a + b of the 2-band table at x = 1/144 <= 3 x / 4).
+#: Largest radii beyond which a character's ellipsoid is not splatted: there it occludes at most a + |b| of
+#: the 2-band table at x = 1/144 (measured: 0.0052 with the zh table, 0.0069 with the fit).
 ELLIPSOID_REACH = 12.0
 #: Depth scale (world units) of the upsample's depth agreement: samples this far from the pixel's point
 #: weigh e^-1 as much.
