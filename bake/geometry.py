@@ -20,6 +20,13 @@ def positions(vertices: np.ndarray) -> np.ndarray:
     return pos
 
 
+def ranks(counts: np.ndarray) -> np.ndarray:
+    """For groups of `counts` (k,) consecutive items, each item's rank in its group: (sum(counts),)
+    0, 1, ..., counts[0] - 1, 0, 1, ... (CSR lists expanded without a Python loop)."""
+    counts = np.asarray(counts, np.int64)
+    return np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
+
+
 def face_cross(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Per face (m, 3): (v1 - v0) x (v2 - v0), the geometric normal scaled by twice the area (winding order)."""
     tri = vertices[faces]

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .geometry import ranks
 from .rays import RayScene
 
 #: Grid cells per axis: about 2 per cube root of the pieces, at most 64.
@@ -45,7 +46,7 @@ def maybe_inside(scene: RayScene, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
         c = _cell(centre[b:b + _BLOCK], glo, size, cells)
         first, count = start[c], start[c + 1] - start[c]
         owner = np.repeat(np.arange(len(c)), count)
-        piece = items[np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count) + np.repeat(first, count)]
+        piece = items[ranks(count) + np.repeat(first, count)]
         r = owner + b
         ok = ((lo[r] - eps <= bounds[piece, 1]) & (hi[r] + eps >= bounds[piece, 0])).all(axis=1)
         out[r[ok]] = True
@@ -65,7 +66,7 @@ def _grid(boxes: np.ndarray, glo: np.ndarray, size: np.ndarray, cells: int) -> t
     span = i1 - i0 + 1
     count = span.prod(axis=1)
     box = np.repeat(np.arange(len(boxes)), count)
-    k = np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count)  # the item's rank in its box
+    k = ranks(count)  # the item's rank among its box's cells
     sx, sy = span[box, 0], span[box, 1]
     x, y, z = i0[box, 0] + k % sx, i0[box, 1] + (k // sx) % sy, i0[box, 2] + k // (sx * sy)
     cell = (z * cells + y) * cells + x

@@ -15,7 +15,7 @@ import numpy as np
 
 from . import gltf
 from .files import BakeError, sha256_bytes
-from .geometry import face_cross, positions
+from .geometry import face_cross, positions, ranks
 
 #: Tags an object may carry (README, "Tags and settings").
 KNOWN_TAGS = frozenset({"structural", "rigid", "field", "character", "occluder", "no_occluder"})
@@ -263,7 +263,7 @@ def welded_normals(vertices: np.ndarray, faces: np.ndarray, crease: float = CREA
     count = start[corner_p + 1] - start[corner_p]
     count[count > MAX_CREASE_FACES] = 0
     k = np.repeat(np.arange(len(corner_v)), count)  # corner of each (corner, candidate face) pair
-    within = np.arange(len(k)) - np.repeat(np.cumsum(count) - count, count)
+    within = ranks(count)
     g = at[start[corner_p[k]] + within, 1]
     # Faces exactly at the crease (a hexagonal prism's 60 degrees) are smooth whatever the rounding of cos.
     keep = np.einsum("ij,ij->i", unit[corner_f[k]], unit[g]) >= np.cos(crease) - 1e-9

@@ -16,6 +16,7 @@ import numpy as np
 from scipy import sparse
 from scipy.sparse import linalg
 
+from ..geometry import ranks
 from ..tasks import unique_vertices
 from ..scene import SceneObject
 from .charts import Layout
@@ -73,7 +74,7 @@ def find(obj: SceneObject, lay: Layout) -> Seams:
     length = np.maximum(np.linalg.norm(ua[:, 1] - ua[:, 0], axis=1), np.linalg.norm(ub[:, 1] - ub[:, 0], axis=1))
     n = np.maximum(2, np.ceil(2 * length).astype(np.int64))
     edge = np.repeat(np.arange(len(a)), n)
-    t = ((np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)) + 0.5) / n[edge]
+    t = (ranks(n) + 0.5) / n[edge]
     pa = ua[edge, 0] + t[:, None] * (ua[edge, 1] - ua[edge, 0])
     pb = ub[edge, 0] + t[:, None] * (ub[edge, 1] - ub[edge, 0])
     ia, wa = _taps(pa, lay.width, lay.height)
