@@ -151,7 +151,10 @@ def _camera(value: str) -> tuple:
 
 @main.command()
 @click.argument("out", type=click.Path(file_okay=False, path_type=Path))
-@click.option("--headless", is_flag=True, help="Render off screen (EGL) and exit (the only mode so far).")
+@click.option("--headless", is_flag=True, help="Render off screen (EGL) and exit; default: a window.")
+@click.option("--window", "window_backend", default=None, metavar="BACKEND",
+              help="The window's moderngl-window backend: pyglet (default), glfw, sdl2, headless.")
+@click.option("--frames", type=int, default=None, help="Window: close after this many frames.")
 @click.option("--camera", "given", multiple=True, metavar="X,Y,Z,TX,TY,TZ",
               help="A camera's eye and target, world units (repeatable); default: --cameras seeded views.")
 @click.option("--cameras", "count", default=4, show_default=True, help="Seeded eye-height views.")
@@ -172,17 +175,24 @@ def _camera(value: str) -> tuple:
 @click.option("--report", "with_report", is_flag=True,
               help="Rewrite OUT/report.html with pictures: the views, each lightmap page, a few fields.")
 @click.option("--jobs", default=os.cpu_count() or 1, show_default=True, help="With --watch: bake threads.")
-def preview(out: Path, headless: bool, given, count: int, seed: int, size: str, full_res: bool, shots, stats_path,
-            device, watch_level, config_path, sets, reloads, jobs, with_report) -> None:
-    """Preview a baked directory: the AO composite and GPU HZB culling, headless; with --watch, the
-    artist's loop (save the level, see its new AO)."""
+def preview(out: Path, headless: bool, window_backend, frames, given, count: int, seed: int, size: str,
+            full_res: bool, shots, stats_path, device, watch_level, config_path, sets, reloads, jobs,
+            with_report) -> None:
+    """Preview a baked directory: the AO composite and GPU HZB culling, in a window (WASD QE to fly, drag
+    to look; 1 baked AO, 2 fields, 3 characters, F freeze culling, O occluders, C culled boxes, T timings,
+    Esc) or --headless; with --watch, the artist's loop (save the level, see its new AO)."""
     from bake.preview import headless as headless_mod, watch as watch_mod
 
-    if not headless:
-        _fail("preview: the window front end is not built yet; use --headless")
     try:
         w, h = (int(x) for x in size.lower().split("x"))
         cams = [_camera(c) for c in given]
+        if not headless:
+            from bake.preview import window
+
+            last = window.open_window(out, (w, h), 1 if full_res else 2, window_backend, frames, seed,
+                                      cams[0] if cams else None)
+            click.echo(last.summary())
+            return
         preview_ = headless_mod.Previewer(out, (w, h), 1 if full_res else 2, device)
     except (BakeError, click.BadParameter, ValueError) as e:
         _fail(str(e))

@@ -155,18 +155,18 @@ class Compositor:
         data["id"] = np.repeat(np.arange(1, len(objs) + 1), np.diff(starts))
         faces = np.concatenate([o.faces + s for o, s in zip(objs, starts)]) if objs else np.zeros((0, 3))
         self.triangles = len(faces)
-        # Draw ranges (first face, faces, page or None): the lightmapped primitives apart.
+        # Draw ranges (first face, faces, page or None, object): the lightmapped primitives apart.
         face_starts = np.cumsum([0] + [len(o.faces) for o in objs])
         self.ranges = []
-        for part, f0 in zip(parts, face_starts):
+        for k, (part, f0) in enumerate(zip(parts, face_starts)):
             done = 0
             for start, count, page in sorted(part.maps):
                 if start > done:
-                    self.ranges.append((f0 + done, start - done, None))
-                self.ranges.append((f0 + start, count, page))
+                    self.ranges.append((f0 + done, start - done, None, k))
+                self.ranges.append((f0 + start, count, page, k))
                 done = start + count
             if done < len(part.obj.faces):
-                self.ranges.append((f0 + done, len(part.obj.faces) - done, None))
+                self.ranges.append((f0 + done, len(part.obj.faces) - done, None, k))
         self.pages = {}
         for k, image in (pages or {}).items():
             tex = self.ctx.texture(image.shape[::-1], 1, np.ascontiguousarray(image, np.float32).tobytes(), dtype="f4")
@@ -229,6 +229,14 @@ class Compositor:
     def render(self, view: np.ndarray, proj: np.ndarray) -> dict[str, np.ndarray]:
         """One frame from a glTF camera: images (H, W) row 0 on top: `ao` (composite), `field` (the
         field term), `baked`, `position` (world, (H, W, 3), NaN where nothing), `normal`, `id` (0: none)."""
+        self.draw(view, proj)
+        return self.read()
+
+    def draw(self, view: np.ndarray, proj: np.ndarray, fields: bool = True, characters: bool = True,
+             drawn: np.ndarray | None = None) -> None:
+        """The passes of one frame into `result` (R composite AO, G field term, B baked, A coverage), on
+        the GPU: without `fields` no field is splatted, without `characters` no ellipsoid; `drawn` (bool per
+        object, default all) leaves the others out of the G-buffer, as a runtime leaves out culled objects."""
         import moderngl
 
         ctx = self.ctx
@@ -243,7 +251,9 @@ class Compositor:
         ctx.depth_func = "<"
         if self.triangles:
             self.gprog["mvp"].write(mvp)
-            for first, count, page in self.ranges:
+            for first, count, page, k in self.ranges:
+                if drawn is not None and not drawn[k]:
+                    continue
                 self.gprog["lightmapped"].value = page is not None
                 (self.blank if page is None else self.pages[page]).use(0)
                 self._level.render(vertices=3 * count, first=3 * first)
@@ -258,7 +268,7 @@ class Compositor:
         self.ids.use(1)
         self.splat["mvp"].write(mvp)
         self.splat["scale"].value = self.scale
-        for vao, _, tex, g, turn, own in self._boxes:
+        for vao, _, tex, g, turn, own in self._boxes if fields else ():
             tex.use(2)
             self.splat["to_grid"].write(g.T.astype(np.float32).tobytes())
             self.splat["turn"].write(np.asarray(turn, np.float64).T.astype(np.float32).tobytes())
@@ -266,10 +276,10 @@ class Compositor:
             self.splat["own"].value = own
             vao.render()
         prog = self.ellipsoid
-        if self._ellipsoids:
+        if self._ellipsoids and characters:
             prog["mvp"].write(mvp)
             prog["scale_px"].value = self.scale
-        for vao, _, e, big, ch in self._ellipsoids:
+        for vao, _, e, big, ch in self._ellipsoids if characters else ():
             prog["centre"].value = tuple(float(v) for v in e.centre - self.centre)
             prog["rotation"].write(np.asarray(e.rotation, np.float64).T.astype(np.float32).tobytes())
             prog["radii"].value = tuple(float(r) for r in e.radii)
@@ -293,6 +303,9 @@ class Compositor:
         self.compose["scale"].value = self.scale
         self.compose["depth_sigma"].value = DEPTH_SIGMA
         self.fullscreen.render(moderngl.TRIANGLES, vertices=3)
+
+    def read(self) -> dict[str, np.ndarray]:
+        """The last `draw`'s images, as `render` returns them."""
         res = np.frombuffer(self.result.read(), np.float32).reshape(self.height, self.width, 4)
         pos = np.frombuffer(self.pos.read(), np.float32).reshape(self.height, self.width, 4)
         nrm = np.frombuffer(self.normal.read(), np.float32).reshape(self.height, self.width, 4)

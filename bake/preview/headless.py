@@ -27,13 +27,17 @@ def cameras(objects: list, count: int, seed: int, given: list[tuple[np.ndarray, 
 class Previewer:
     """A baked directory on the GPU: the compositor and the culler for one frame size, reloadable."""
 
-    def __init__(self, out: Path, size: tuple[int, int] = (640, 360), scale: int = 2, device: int | None = None):
+    def __init__(self, out: Path, size: tuple[int, int] = (640, 360), scale: int = 2, device: int | None = None,
+                 ctx=None):
+        """ctx: a window's context to draw in (`bake.preview.window`; closed with its window), else a
+        headless one on EGL `device` (`gl.context`)."""
         self.out, (self.w, self.h), self.scale = Path(out), size, scale
         if not (self.out / "level.glb").is_file():
             raise BakeError(f"{self.out}: no level.glb (not a baked directory)")
         if self.w < 1 or self.h < 1:
             raise BakeError(f"preview: size must be at least 1x1, got {self.w}x{self.h}")
-        self.ctx = gl.context(device)
+        self.owned = ctx is None
+        self.ctx = gl.context(device) if ctx is None else ctx
         self.ctx.gc_mode = "auto"  # a reload's GL objects go with their Python wrappers
         self.comp = self.cull = None
         self.proj = hzb.perspective(views.FOV, self.w / self.h, views.NEAR)
@@ -89,7 +93,8 @@ class Previewer:
                 "gpu_ms": {"depth": t.depth, "pyramid": t.pyramid, "tests": t.tests}}
 
     def close(self) -> None:
-        self.ctx.release()  # with every object made in it
+        if self.owned:
+            self.ctx.release()  # with every object made in it
 
 
 def run(out: Path, size: tuple[int, int] = (640, 360), count: int = 4, seed: int = 0,

@@ -427,3 +427,33 @@ void main() {
     f_value = vec4(-0.8660254037844386 * ab.y * s, 1.0 - ab.x);
 }
 """
+
+#: The window's picture (`bake.preview.window`): one channel of the compositor's result (0 composite AO,
+#: 1 field term alone), gray, with the image's top row (the result's row 0) at the window's top.
+DISPLAY_FS = """
+#version 430
+layout(binding = 0) uniform sampler2D result;
+uniform int channel;
+layout(location = 0) out vec4 f_out;
+void main() {
+    ivec2 size = textureSize(result, 0);
+    ivec2 px = ivec2(gl_FragCoord.xy);
+    vec4 r = texelFetch(result, ivec2(px.x, size.y - 1 - px.y), 0);
+    float v = r.a > 0.0 ? r[channel] : 1.0;
+    f_out = vec4(v, v, v, 1.0);
+}
+"""
+
+#: Overlays drawn over the window's picture without a depth test (x-ray): occluder triangles, culled boxes.
+OVERLAY_VS = """
+#version 430
+in vec3 in_pos;
+uniform mat4 mvp;
+void main() { gl_Position = mvp * vec4(in_pos, 1.0); }
+"""
+OVERLAY_FS = """
+#version 430
+uniform vec4 colour;
+layout(location = 0) out vec4 f_out;
+void main() { f_out = colour; }
+"""

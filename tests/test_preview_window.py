@@ -1,0 +1,153 @@
+"""The previewer's window (`bake.preview.window`) through moderngl-window's headless backend on llvmpipe: the
+picture is the composite of what the GPU HZB kept, the toggles change what they name, frozen culling keeps
+the frozen view's decisions, the overlays draw, and the fly camera moves as its keys say."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from bake import hzb, views
+from bake.preview import window as window_mod
+from bake.preview.headless import Previewer
+from cli.main import main
+from conftest import write_level
+from test_validate import _objects
+
+W, H = 160, 96
+#: In front of the building: the box behind it (object 3) is hidden; the crate (a field) in view.
+FRONT = ((1.5, 1.5, 6.0), (1.0, 0.4, -3.0))
+#: Inside the building (the box "behind" it stands inside it): the box is seen.
+INSIDE = ((0.0, 1.5, -2.4), (0.0, 0.25, -4.5))
+
+
+@pytest.fixture(scope="module")
+def baked(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("window")
+    level = write_level(tmp / "lvl.glb", _objects())
+    out = tmp / "out"
+    res = CliRunner().invoke(main, ["level", str(level), "-o", str(out), "-c", "pipeline.yaml", "--only", "occluders",
+                                    "--only", "ao_fields", "--set", "ao_fields.samples=16"])
+    assert res.exit_code == 0, res.output
+    return out
+
+
+@pytest.fixture(scope="module")
+def session(baked):
+    import moderngl_window as mglw
+
+    win = mglw.get_local_window_cls("headless")(size=(W, H), gl_version=(4, 3), backend="egl")
+    mglw.activate_context(window=win)
+    preview = Previewer(baked, (W, H), 2, ctx=win.ctx)
+    preview.load()
+    s = window_mod.Session(preview, window_mod.FlyCamera.from_view(hzb.look_at(*FRONT), 1.0))
+    yield s, win
+    preview.close()
+    win.destroy()
+
+
+def _show(s, win, toggles: dict | None = None, camera=FRONT) -> np.ndarray:
+    """One frame with the given toggles (the rest on, timings off, culling live) as (H, W, 3) uint8, top row
+    first."""
+    s.toggles.update({k: k in ("baked", "fields", "characters") for k in s.toggles})
+    s.toggles.update(toggles or {})
+    s.frozen = None
+    s.camera = window_mod.FlyCamera.from_view(hzb.look_at(*camera), 1.0)
+    s.frame(win.fbo)
+    return np.frombuffer(win.fbo.read(components=3), np.uint8).reshape(H, W, 3)[::-1]
+
+
+def test_picture_is_the_composite_of_the_objects_culling_kept(session):
+    """The window's gray equals the compositor's AO at every pixel (to 8-bit rounding), the box behind the
+    building is culled (as `bake.hzb.test_aabbs` decides on the same depth) and not drawn."""
+    s, win = session
+    rgb = _show(s, win)
+    frame = s.preview.comp.read()
+    expected = np.where(frame["id"] > 0, frame["ao"], 1.0)
+    assert np.abs(rgb[..., 0] / 255.0 - expected).max() <= 0.5 / 255 + 1e-6
+    assert (rgb[..., 0] == rgb[..., 2]).all()  # gray: no overlay
+    p = s.preview
+    visible, reference = p.cull.judge(p.occ_mesh, s.camera.view(), p.proj, p.bounds, views.NEAR, p.margin)
+    np.testing.assert_array_equal(s.visible, reference)
+    names = [o.name for o in p.objects]
+    hidden = names.index("box_behind")
+    assert not s.visible[hidden] and s.visible.sum() == len(names) - 1
+    assert (hidden + 1) not in frame["id"]
+    assert expected[frame["id"] > 0].min() < 0.9  # the crate's field darkens the ground in view
+
+
+def test_toggles_change_what_they_name(session):
+    """Fields off: every covered pixel reads the baked AO (1 here: only fields and occluders were baked);
+    baked off: the field term alone (equal to the composite when the baked AO is 1)."""
+    s, win = session
+    both = _show(s, win)
+    assert both.min() < 230
+    no_fields = _show(s, win, {"fields": False})
+    assert (no_fields == 255).all()
+    no_baked = _show(s, win, {"baked": False})
+    np.testing.assert_array_equal(no_baked, both)
+    assert s.key("2") == "fields" and not s.toggles["fields"] and s.key("x") is None
+
+
+def test_frozen_culling_keeps_the_frozen_views_decisions(session):
+    """Frozen in front of the building, moved inside it: the box there stays culled and undrawn; unfrozen
+    there, it is drawn."""
+    s, win = session
+    names = [o.name for o in s.preview.objects]
+    hidden = names.index("box_behind")
+    _show(s, win)
+    s.key("f")
+    assert s.frozen is not None
+    s.camera = window_mod.FlyCamera.from_view(hzb.look_at(*INSIDE), 1.0)
+    s.frame(win.fbo)
+    assert not s.visible[hidden] and (hidden + 1) not in s.preview.comp.read()["id"]
+    assert "FROZEN" in s.caption()
+    s.key("f")
+    assert s.frozen is None
+    s.frame(win.fbo)
+    assert s.visible[hidden] and (hidden + 1) in s.preview.comp.read()["id"]
+
+
+def test_overlays_draw_occluders_and_culled_boxes(session):
+    """Occluders on: pixels tinted blue; culled boxes on (the box behind the building culled): red edges;
+    the timings text changes the top-left corner."""
+    s, win = session
+    plain = _show(s, win).astype(int)
+    occ = _show(s, win, {"occluders": True}).astype(int)
+    building = s.preview.comp.read()["id"] == 1 + [o.name for o in s.preview.objects].index("building")
+    tinted = (occ[..., 2] - occ[..., 0]) > 20
+    assert building.sum() > 200 and tinted[building].mean() > 0.95
+    culled = _show(s, win, {"culled": True}).astype(int)
+    red = (culled[..., 0] - culled[..., 1]) > 100
+    assert red.sum() > 10 and not ((plain[..., 0] - plain[..., 1]) > 100).any()
+    text = _show(s, win, {"timings": True}).astype(int)
+    assert (text[:24, :W // 2] != plain[:24, :W // 2]).any() and "culled 1/4" in s.caption()
+
+
+def test_fly_camera():
+    """from_view inverts look_at; W moves `speed` per second ahead, diagonals at the same speed, Q/E along
+    world y; a drag right turns right; pitch stops short of straight up."""
+    eye, target = np.array([1.0, 2.0, 3.0]), np.array([4.0, 1.0, -2.0])
+    cam = window_mod.FlyCamera.from_view(hzb.look_at(eye, target), 2.0)
+    np.testing.assert_allclose(cam.view(), hzb.look_at(eye, target), atol=1e-12)
+    ahead = (target - eye) / np.linalg.norm(target - eye)
+    np.testing.assert_allclose(cam.moved({"w"}, 0.5).eye, eye + ahead, atol=1e-12)
+    np.testing.assert_allclose(np.linalg.norm(cam.moved({"w", "d"}, 1.0).eye - eye), 2.0, atol=1e-12)
+    np.testing.assert_allclose(cam.moved({"e"}, 1.0).eye, eye + [0, 2, 0], atol=1e-12)
+    assert np.dot(cam.turned(50, 0).forward() - cam.forward(), cam.right()) > 0
+    assert cam.turned(0, -1e6).pitch == pytest.approx(math.radians(89.4))
+
+
+def test_cli_window(baked, monkeypatch):
+    """`bake preview OUT --window headless --frames 2` shows two frames and prints the last one's figures;
+    with no display, the default window is one error line, exit 2."""
+    res = CliRunner().invoke(main, ["preview", str(baked), "--window", "headless", "--frames", "2", "--size", "96x64"])
+    assert res.exit_code == 0, res.output
+    assert "culled" in res.output and "frame" in res.output
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    res = CliRunner().invoke(main, ["preview", str(baked), "--frames", "1"])
+    assert res.exit_code == 2
+    assert res.output.count("\n") == 1 and "--headless" in res.output, res.output
