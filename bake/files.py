@@ -8,7 +8,7 @@ import os
 import re
 import tempfile
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -83,6 +83,25 @@ def write_memo(path: Path | None, data: bytes) -> None:
             atomic_write(path, data)
         except OSError:
             pass
+
+
+def memo_array(parts: tuple[str, ...], compute: Callable[[], np.ndarray], shape: tuple[int, ...]) -> np.ndarray:
+    """A float64 array of `shape` memoized on disk (`memo_path(*parts)`, the parts naming everything it
+    depends on): read back when the file is there and whole, else computed and written. Read-only."""
+    path = memo_path(*parts)
+    out = None
+    if path is not None and path.is_file():
+        try:
+            out = np.load(path)
+        except (OSError, ValueError, EOFError):  # unreadable or cut short: computed again
+            out = None
+    if out is None or out.shape != tuple(shape) or out.dtype != np.float64:
+        out = np.asarray(compute(), np.float64)
+        buffer = io.BytesIO()
+        np.save(buffer, out)
+        write_memo(path, buffer.getvalue())
+    out.flags.writeable = False  # shared by every caller
+    return out
 
 
 def npy_bundle(meta: dict, arrays: list) -> bytes:

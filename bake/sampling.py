@@ -13,12 +13,11 @@ from __future__ import annotations
 
 import functools
 import hashlib
-import io
 from dataclasses import dataclass
 
 import numpy as np
 
-from .files import memo_path, write_memo
+from .files import memo_array
 
 #: Replicates per pass by default (`estimator.RaySettings.replicates`): 8 gives the standard error estimate
 #: 7 degrees of freedom (about 27% spread); with blocks of one sequence (`Sequence`) the replicate count
@@ -65,27 +64,18 @@ def sobol_net(m: int, seed: int, dims: int = 2) -> np.ndarray:
 
 @functools.lru_cache(maxsize=64)
 def _sobol(m: int, seed: int, dims: int) -> np.ndarray:
-    """scipy's scrambled Sobol points, memoized on disk (`files.memo_path`, named by scipy's and numpy's
+    """scipy's scrambled Sobol points, memoized on disk (`files.memo_array`, named by scipy's and numpy's
     versions: scipy's generator and numpy's random stream for the scramble define them): importing
     scipy.stats costs 0.4-1.8 s per process, more than a small bake's rays."""
     import scipy  # the package alone: 0.03 s
 
-    path = memo_path("sobol", f"scipy-{scipy.__version__}-numpy-{np.__version__}", f"m{m}-s{seed}-d{dims}.npy")
-    out = None
-    if path is not None and path.is_file():
-        try:
-            out = np.load(path)
-        except (OSError, ValueError, EOFError):  # unreadable or cut short: computed again
-            out = None
-    if out is None or out.shape != (m, dims) or out.dtype != np.float64:
+    def compute() -> np.ndarray:
         from scipy.stats import qmc
 
-        out = qmc.Sobol(d=dims, scramble=True, seed=np.random.default_rng(seed)).random(m)
-        buffer = io.BytesIO()
-        np.save(buffer, out)
-        write_memo(path, buffer.getvalue())
-    out.flags.writeable = False  # shared by every caller
-    return out
+        return qmc.Sobol(d=dims, scramble=True, seed=np.random.default_rng(seed)).random(m)
+
+    return memo_array(("sobol", f"scipy-{scipy.__version__}-numpy-{np.__version__}", f"m{m}-s{seed}-d{dims}.npy"),
+                      compute, (m, dims))
 
 
 @dataclass(frozen=True)

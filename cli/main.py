@@ -213,8 +213,8 @@ def preview(out: Path, headless: bool, window_backend, frames, given, count: int
                 click.echo(f"reloaded in {trip['seconds']:.2f} s" + (f": error: {trip['error']}" if "error" in trip
                            else f" (bake {trip['bake_seconds']:.2f} s, baked {trip['baked']})"))
 
-            click.echo(f"watching {watch_level}")
-            stats["reloads"] = watch_mod.watch(watch_level, out, cfg, again, reloads, jobs, said)
+            stats["reloads"] = watch_mod.watch(watch_level, out, cfg, again, reloads, jobs, said,
+                                               on_ready=lambda: click.echo(f"watching {watch_level}"))
     except BakeError as e:
         _fail(str(e))
     finally:

@@ -48,10 +48,10 @@ def test_a_save_rebakes_what_changed_and_the_frame_follows(tmp_path):
             preview.load()
             return preview.frames(views, shots)["totals"]
 
-        # The save comes from another thread while the watch runs here, on the GL context's thread.
-        saver = threading.Timer(0.5, lambda: write_level(tmp_path / "lvl.glb", _objects(0.7)))
-        saver.start()
-        trips.extend(watch.watch(level, out, cfg, again, 1, 2, timeout=60))
+        # The save comes from another thread once the watch is ready, while it runs here (the GL context's
+        # thread).
+        saver = threading.Timer(0.2, lambda: write_level(tmp_path / "lvl.glb", _objects(0.7)))
+        trips.extend(watch.watch(level, out, cfg, again, 1, 2, timeout=60, on_ready=saver.start))
         saver.join()
     finally:
         preview.close()

@@ -13,9 +13,13 @@ Both are exact at the ends: x = 0 (infinitely far) gives 0, 0; x = 1 (touching) 
 """
 from __future__ import annotations
 
+import hashlib
+from pathlib import Path
+
 import numpy as np
 
 from .. import analytic
+from ..files import memo_array
 
 VARIANTS = ("zh", "fit")
 #: Normals (angles theta to the centre direction) the fit and the error figures integrate over.
@@ -71,7 +75,15 @@ def build(n: int, variant: str) -> np.ndarray:
     if variant not in VARIANTS:
         raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
     x = texel_x(n)
-    return np.stack(zh(x) if variant == "zh" else fit(x), axis=1)
+    if variant == "zh":
+        return np.stack(zh(x), axis=1)
+    # 255 least-squares fits take 1-2 s, on every bake with characters: memoized on disk, named by this
+    # module's source and scipy's version (what the fit depends on).
+    import scipy
+
+    source = hashlib.sha256(Path(__file__).read_bytes()).hexdigest()[:16]
+    return memo_array(("characters", f"fit-{source}-scipy-{scipy.__version__}", f"n{n}.npy"),
+                      lambda: np.stack(fit(x), axis=1), (n, 2))
 
 
 def lookup(table: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
