@@ -25,9 +25,13 @@ def load(path: Path | None, known_stages: set[str]) -> Config:
         return Config()
     path = Path(path)
     try:
-        data = yaml.safe_load(path.read_text()) or {}
+        data = yaml.safe_load(path.read_bytes().decode("utf-8")) or {}
     except (OSError, yaml.YAMLError) as e:
         raise BakeError(f"{path}: cannot read pipeline file ({str(e).splitlines()[0]})") from None
+    except UnicodeDecodeError as e:
+        raise BakeError(f"{path}: a pipeline file is UTF-8 text; byte {e.start} is not ({e.reason})") from None
+    except RecursionError:
+        raise BakeError(f"{path}: pipeline file nested deeper than the YAML parser allows") from None
     if not isinstance(data, dict) or set(data) - {"tags", "stages"}:
         raise BakeError(f"{path}: a pipeline file has only 'tags:' and 'stages:' at the top level")
     tags = data.get("tags") or {}

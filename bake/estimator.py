@@ -90,6 +90,8 @@ class RaySettings:
             raise ValueError(f"'falloff' must be a finite number >= 0, got {self.falloff}")
         if self.inside_threshold is not None and not 0 < self.inside_threshold <= 1:
             raise ValueError(f"'inside_threshold' must be in (0, 1] or null, got {self.inside_threshold}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed < 1 << 63:
+            raise ValueError(f"'seed' must be an integer in [0, 2^63), got {self.seed!r}")
         if not 2 <= self.replicates <= 64:
             raise ValueError(f"'replicates' must be in [2, 64], got {self.replicates}")
         for name in ("target_error", "target_rms_error"):

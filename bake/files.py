@@ -123,15 +123,28 @@ def read_npy_bundle(data: bytes, count: int, what: str) -> tuple[dict, list]:
         raise BakeError(f"{what} is unreadable; delete OUT/cache and re-bake") from None
 
 
+#: Windows device names, reserved in any case and with any extension ("con.json" is the console there).
+_RESERVED = re.compile(r"(con|prn|aux|nul|com[0-9]|lpt[0-9])(\..*)?", re.IGNORECASE)
+#: Longest stem kept whole: with a suffix and the '_k' of a collision it stays far under the 255 bytes of
+#: a file name (and Windows' 260-character paths need short names).
+MAX_STEM = 96
+
+
 def file_stems(names: list[str]) -> dict[str, str]:
-    """A safe, distinct file name stem for each object name: characters other than letters, digits, '.',
-    '_' and '-' become '_', leading dots go (no hidden files, no '..'), and names that then collide, even
-    only in case (case-insensitive file systems), get '_2', '_3', ... in order. A node name never picks a
-    path outside its folder."""
+    """A safe, distinct, portable file name stem for each object name: characters other than letters,
+    digits, '.', '_' and '-' become '_', leading and trailing dots go (no hidden files, no '..', no name
+    Windows trims), Windows device names (CON, nul, LPT1...) get a leading '_', names longer than
+    MAX_STEM are cut and end in 8 hex digits of their hash, and names that then collide, even only in
+    case (case-insensitive file systems), get '_2', '_3', ... in order. A node name never picks a path
+    outside its folder."""
     out: dict[str, str] = {}
     taken: set[str] = set()
     for name in names:
-        stem = re.sub(r"[^A-Za-z0-9._-]", "_", name).lstrip(".") or "object"
+        stem = re.sub(r"[^A-Za-z0-9._-]", "_", name).strip(".") or "object"
+        if _RESERVED.fullmatch(stem):
+            stem = "_" + stem
+        if len(stem) > MAX_STEM:
+            stem = f"{stem[:MAX_STEM - 9]}_{sha256_bytes(name.encode())[:8]}"
         candidate, k = stem, 1
         while candidate.lower() in taken:
             k += 1

@@ -64,6 +64,59 @@ def _resolve_uri(uri: str, base: Path, what: str) -> bytes:
     return target.read_bytes()
 
 
+#: Top-level arrays whose items are objects (glTF 2.0 schema).
+_OBJECT_ARRAYS = ("accessors", "animations", "buffers", "bufferViews", "cameras", "images", "materials", "meshes",
+                  "nodes", "samplers", "scenes", "skins", "textures")
+
+
+def _type_problem(js: dict) -> str | None:
+    """The first place where the JSON's types are not the schema's, for the properties this tool reads
+    (what a careless exporter or a fuzzer gets wrong: a string in `targets`, an int in `extensionsUsed`,
+    `indices: 1.5`, a node named 5), or None. Checked once where the JSON is read, so no reader later
+    meets a type it does not expect."""
+    def index(v) -> bool:
+        return isinstance(v, int) and not isinstance(v, bool) and v >= 0
+
+    for key in ("extensionsUsed", "extensionsRequired"):
+        v = js.get(key, [])
+        if not isinstance(v, list) or not all(isinstance(e, str) for e in v):
+            return f"'{key}' must be a list of strings"
+    for key in _OBJECT_ARRAYS:
+        v = js.get(key, [])
+        if not isinstance(v, list) or not all(isinstance(e, dict) for e in v):
+            return f"'{key}' must be a list of objects"
+        for i, item in enumerate(v):
+            if not isinstance(item.get("name", ""), str):
+                return f"{key}[{i}].name must be a string"
+    for i, node in enumerate(js.get("nodes", [])):
+        for k in ("mesh", "skin", "camera"):
+            if k in node and not index(node[k]):
+                return f"nodes[{i}].{k} must be an index (an integer >= 0)"
+        if not isinstance(node.get("children", []), list) or not all(index(c) for c in node.get("children", [])):
+            return f"nodes[{i}].children must be a list of indices"
+        for k, n in (("matrix", 16), ("translation", 3), ("rotation", 4), ("scale", 3)):
+            v = node.get(k)
+            if v is not None and (not isinstance(v, list) or len(v) != n or not all(
+                    isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)):
+                return f"nodes[{i}].{k} must be {n} numbers"
+    for i, mesh in enumerate(js.get("meshes", [])):
+        prims = mesh.get("primitives", [])
+        if not isinstance(prims, list) or not all(isinstance(p, dict) for p in prims):
+            return f"meshes[{i}].primitives must be a list of objects"
+        for j, prim in enumerate(prims):
+            where = f"meshes[{i}].primitives[{j}]"
+            targets = prim.get("targets", [])
+            if not isinstance(targets, list):
+                return f"{where}.targets must be a list"
+            for attrs in [prim.get("attributes", {})] + targets:
+                if not isinstance(attrs, dict) or not all(isinstance(k, str) and index(v) for k, v in attrs.items()):
+                    return f"{where}: attributes and targets must map names to accessor indices"
+            for k in ("indices", "material", "mode"):
+                if k in prim and not index(prim[k]):
+                    return f"{where}.{k} must be an integer >= 0"
+    return None
+
+
 def read(path: Path) -> Document:
     """Read a .gltf or .glb file; external buffers are loaded (safely), images are left untouched."""
     path = Path(path)
@@ -86,15 +139,22 @@ def read(path: Path) -> Document:
             doc_json = json.loads(chunks[0][1].decode("utf-8"))
         except (UnicodeDecodeError, json.JSONDecodeError) as e:
             raise BakeError(f"{path.name}: GLB JSON chunk is not valid JSON ({e})") from None
+        except RecursionError:
+            raise BakeError(f"{path.name}: GLB JSON nested deeper than the parser allows") from None
         bin_chunk = next((c for t, c in chunks[1:] if t == CHUNK_BIN), None)
     else:
         try:
             doc_json = json.loads(data.decode("utf-8"))
         except (UnicodeDecodeError, json.JSONDecodeError) as e:
             raise BakeError(f"{path.name}: not a glTF file ({e})") from None
+        except RecursionError:
+            raise BakeError(f"{path.name}: JSON nested deeper than the parser allows") from None
     asset = doc_json.get("asset") if isinstance(doc_json, dict) else None
     if not isinstance(asset, dict) or str(asset.get("version", "")).split(".")[0] != "2":
         raise BakeError(f"{path.name}: not glTF 2.0 (asset.version missing or not 2.x)")
+    problem = _type_problem(doc_json)
+    if problem:
+        raise BakeError(f"{path.name}: {problem}")
     buffers = []
     for i, buf in enumerate(doc_json.get("buffers", [])):
         if not isinstance(buf, dict):

@@ -419,6 +419,10 @@ def _obj_document(path: Path) -> gltf.Document:
     for name, mesh in loaded.geometry.items():
         if not isinstance(mesh, trimesh.Trimesh):
             continue  # point clouds and paths have no surface
+        bad = int(np.count_nonzero(~(np.abs(mesh.vertices) <= np.finfo(np.float32).max)))
+        if bad:  # checked before the float32 cast, which would warn and turn them into Inf
+            raise BakeError(f"{path.name}: object {name}: {bad} vertex coordinate(s) are NaN, Inf or beyond "
+                            f"float32's range (3.4e38)")
         add_mesh(writer, name, np.asarray(mesh.vertices), np.asarray(mesh.faces))
     return gltf.Document(writer.json, [b"".join(writer.chunks)], path)
 

@@ -1,4 +1,5 @@
-"""The `bake` command: parses, calls the `bake` library, prints. Exit codes: 0 clean, 2 bad input or usage."""
+"""The `bake` command: parses, calls the `bake` library, prints. Exit codes: 0 clean, 1 validation errors,
+2 bad input or usage, 3 an internal error (a bug: one line naming the input; the traceback with --debug)."""
 from __future__ import annotations
 
 import os
@@ -68,9 +69,35 @@ def _plan(level: Path, config_path: Path | None, out: Path | None, sets, only) -
     return pipeline.make_plan(scene, cfg, out or Path("build") / level.stem, tuple(only))
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+class _Guarded(click.Group):
+    """Anything the checks did not foresee ends as one line naming the command's input and asking for a
+    bug report, exit 3; `bake --debug ...` lets the traceback through instead."""
+
+    def parse_args(self, ctx: click.Context, args: list[str]) -> list[str]:
+        ctx.meta["words"] = list(args)
+        return super().parse_args(ctx, args)
+
+    def invoke(self, ctx: click.Context):
+        words = ctx.meta.get("words", [])
+        try:
+            return super().invoke(ctx)
+        except (click.exceptions.Exit, click.exceptions.Abort, click.ClickException, KeyboardInterrupt):
+            raise
+        except Exception as e:
+            if ctx.params.get("debug"):
+                raise
+            command = next((k for k, w in enumerate(words) if w in self.commands), len(words))
+            target = next((w for w in words[command + 1:] if not w.startswith("-")), "bake")
+            detail = (str(e).splitlines() or [""])[0][:200]
+            click.echo(f"error: {target}: internal error ({type(e).__name__}: {detail}); please report it "
+                       f"with the output of 'bake --debug {' '.join(w for w in words if w != '--debug')}'", err=True)
+            ctx.exit(3)
+
+
+@click.group(cls=_Guarded, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(package_name="conviction-bake")
-def main() -> None:
+@click.option("--debug", is_flag=True, help="Show the traceback of an internal error (exit 3) instead of one line.")
+def main(debug: bool) -> None:
     """conviction-bake: bake AO and visibility data for a game level (after Hill, GDC 2010)."""
 
 

@@ -116,3 +116,42 @@ def test_repository_pipeline_file_is_valid(tmp_path):
     for name, stage in pipeline.STAGES.items():
         settings.parse(stage.Settings, cfg.stages.get(name, {}), name)
     assert cfg.tags["structural"]
+
+
+@pytest.mark.parametrize("text, message", [
+    (b"stages:\n  vertex_ao:\n    samples: 6\xff\xfe4\n", "is UTF-8 text; byte 35 is not"),
+    (b"stages: " + b"[" * 1000 + b"]" * 1000 + b"\n", "nested deeper than the YAML parser allows"),
+])
+def test_unreadable_pipeline_file_is_one_line_exit_2(tmp_path, text, message):
+    """A pipeline file that is not UTF-8, or nested 1,000 deep: one error line naming it, exit 2."""
+    cfg = tmp_path / "p.yaml"
+    cfg.write_bytes(text)
+    res = CliRunner().invoke(main, ["plan", str(_level(tmp_path)), "-c", str(cfg)])
+    assert res.exit_code == 2 and res.output.count("\n") == 1 and message in res.output, res.output
+
+
+def test_obj_coordinate_beyond_float32_is_one_line(tmp_path):
+    """1e39 in an OBJ: one line naming the file and the object, no numpy overflow warning before it."""
+    obj = tmp_path / "big.obj"
+    obj.write_text("v 0 0 0\nv 1e39 0 0\nv 0 1 0\nf 1 2 3\n")
+    res = subprocess.run([sys.executable, "-W", "default", "-m", "cli.main", "plan", str(obj)],
+                         capture_output=True, text=True)
+    assert res.returncode == 2 and res.stderr.count("\n") == 1 and "beyond float32's range" in res.stderr, res.stderr
+
+
+def test_an_internal_error_is_one_line_exit_3_and_debug_shows_the_traceback(tmp_path, monkeypatch):
+    """An exception no check foresaw (here the planner raising one): one line naming the level and
+    asking for a report, exit 3; with --debug the exception itself comes through."""
+    from bake import pipeline
+
+    def broken(*args, **kwargs):
+        raise ZeroDivisionError("unforeseen")
+
+    monkeypatch.setattr(pipeline, "make_plan", broken)
+    level = _level(tmp_path)
+    res = CliRunner().invoke(main, ["plan", str(level)])
+    assert res.exit_code == 3 and res.output.count("\n") == 1, res.output
+    assert f"error: {level}: internal error (ZeroDivisionError: unforeseen)" in res.output
+    assert "bake --debug plan" in res.output
+    res = CliRunner().invoke(main, ["--debug", "plan", str(level)])
+    assert isinstance(res.exception, ZeroDivisionError)

@@ -89,3 +89,49 @@ def test_sparse_indices_must_be_unsigned():
                                           "values": {"bufferView": 1}}}]}, data)
     with pytest.raises(BakeError, match="sparse indices must be unsigned"):
         gltf.accessor(doc, 0, "evil")
+
+
+def _gltf_text(tmp_path, mutate) -> "Path":
+    """A one-triangle .gltf (buffer as a data: URI) with `mutate(json)` applied."""
+    import base64
+    import json
+
+    data = np.array([0, 0, 0, 1, 0, 0, 0, 1, 0], np.float32).tobytes() + np.array([0, 1, 2], np.uint32).tobytes()
+    js = {"asset": {"version": "2.0"}, "scene": 0, "scenes": [{"nodes": [0]}],
+          "nodes": [{"name": "tri", "mesh": 0}],
+          "meshes": [{"primitives": [{"attributes": {"POSITION": 0}, "indices": 1}]}],
+          "buffers": [{"byteLength": len(data), "uri": "data:application/octet-stream;base64,"
+                       + base64.b64encode(data).decode()}],
+          "bufferViews": [{"buffer": 0, "byteLength": 36}, {"buffer": 0, "byteOffset": 36, "byteLength": 12}],
+          "accessors": [{"bufferView": 0, "componentType": 5126, "count": 3, "type": "VEC3",
+                         "min": [0, 0, 0], "max": [1, 1, 0]},
+                        {"bufferView": 1, "componentType": 5125, "count": 3, "type": "SCALAR"}]}
+    text = mutate(js)
+    path = tmp_path / "t.gltf"
+    path.write_text(text if isinstance(text, str) else json.dumps(js))
+    return path
+
+
+@pytest.mark.parametrize("mutate, message", [
+    (lambda js: js["meshes"][0]["primitives"][0].update(indices=1.5), "indices must be an integer"),
+    (lambda js: js["meshes"][0]["primitives"][0].update(targets=["x"]), "attributes and targets"),
+    (lambda js: js.update(extensionsUsed=[5]), "'extensionsUsed' must be a list of strings"),
+    (lambda js: js["nodes"][0].update(name=5), "nodes[0].name must be a string"),
+    (lambda js: js["nodes"][0].update(translation=[1, "2", 3]), "translation must be 3 numbers"),
+    (lambda js: js["nodes"][0].update(children=[-1]), "children must be a list of indices"),
+    (lambda js: js.update(nodes={"0": {}}), "'nodes' must be a list of objects"),
+    (lambda js: json_nested(js, 3000), "nested deeper than the parser allows"),
+])
+def test_wrong_types_are_one_error_naming_the_place(tmp_path, mutate, message):
+    """Types the schema forbids, found where the JSON is read: one BakeError naming the file and the place
+    (these reached readers as AttributeError / TypeError / RecursionError tracebacks)."""
+    with pytest.raises(BakeError, match="t.gltf: .*" + message.replace("[", r"\[").replace("]", r"\]")):
+        gltf.read(_gltf_text(tmp_path, mutate))
+    gltf.read(_gltf_text(tmp_path, lambda js: None))  # the unmutated file reads
+
+
+def json_nested(js: dict, depth: int) -> str:
+    """The document's text with an array nested `depth` deep in its extras."""
+    import json
+
+    return json.dumps(js)[:-1] + ', "extras": ' + "[" * depth + "]" * depth + "}"
