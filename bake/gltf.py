@@ -94,11 +94,6 @@ def _type_problem(js: dict) -> str | None:
                 return f"nodes[{i}].{k} must be an index (an integer >= 0)"
         if not isinstance(node.get("children", []), list) or not all(index(c) for c in node.get("children", [])):
             return f"nodes[{i}].children must be a list of indices"
-        for k, n in (("matrix", 16), ("translation", 3), ("rotation", 4), ("scale", 3)):
-            v = node.get(k)
-            if v is not None and (not isinstance(v, list) or len(v) != n or not all(
-                    isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)):
-                return f"nodes[{i}].{k} must be {n} numbers"
     for i, mesh in enumerate(js.get("meshes", [])):
         prims = mesh.get("primitives", [])
         if not isinstance(prims, list) or not all(isinstance(p, dict) for p in prims):

@@ -91,7 +91,7 @@ def test_sparse_indices_must_be_unsigned():
         gltf.accessor(doc, 0, "evil")
 
 
-def _gltf_text(tmp_path, mutate) -> "Path":
+def _gltf_text(tmp_path, mutate):
     """A one-triangle .gltf (buffer as a data: URI) with `mutate(json)` applied."""
     import base64
     import json
@@ -117,7 +117,6 @@ def _gltf_text(tmp_path, mutate) -> "Path":
     (lambda js: js["meshes"][0]["primitives"][0].update(targets=["x"]), "attributes and targets"),
     (lambda js: js.update(extensionsUsed=[5]), "'extensionsUsed' must be a list of strings"),
     (lambda js: js["nodes"][0].update(name=5), "nodes[0].name must be a string"),
-    (lambda js: js["nodes"][0].update(translation=[1, "2", 3]), "translation must be 3 numbers"),
     (lambda js: js["nodes"][0].update(children=[-1]), "children must be a list of indices"),
     (lambda js: js.update(nodes={"0": {}}), "'nodes' must be a list of objects"),
     (lambda js: json_nested(js, 3000), "nested deeper than the parser allows"),

@@ -194,7 +194,7 @@ def _set(path: str, value):
     (_set("accessors.1.componentType", 5126), r"^quad: primitive 0: indices must be an unsigned integer"),
     (_set("meshes.0.primitives.0.attributes.NORMAL", 1), r"^quad: primitive 0: NORMAL is not a float VEC3"),
     (_set("nodes.0.skin", 3), r"^quad: skin 3 does not exist"),
-    (_set("nodes", {"0": {}}), r"^the node hierarchy: malformed glTF in m.gltf \(KeyError"),
+    (_set("nodes", {"0": {}}), r"^m.gltf: 'nodes' must be a list of objects"),
     (_set("buffers.0.uri", "data:application/octet-stream;base64,@@@"), r"data URI is not valid base64"),
 ])
 def test_malformed_gltf_is_one_clear_error(tmp_path, mutate, message):

@@ -93,6 +93,9 @@ class Previewer:
                 "gpu_ms": {"depth": t.depth, "pyramid": t.pyramid, "tests": t.tests}}
 
     def close(self) -> None:
+        # Wrappers collected after this must not release their GL names: in another context made since
+        # (a later preview, a test's), the same names are that context's objects.
+        self.ctx.gc_mode = None
         if self.owned:
             self.ctx.release()  # with every object made in it
 
