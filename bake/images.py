@@ -22,13 +22,22 @@ def exr_bytes(channels: dict[str, np.ndarray], attributes: dict[str, str], half:
     header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage, **attributes}
     pixels = {k: np.ascontiguousarray(v, np.float16 if half else np.float32) for k, v in channels.items()}
     fd, tmp = tempfile.mkstemp(suffix=".exr")
-    os.close(fd)
+    # OpenEXR writes only to a path. On Linux the file is unlinked before it is written, through its
+    # descriptor's /proc path, so a killed bake leaves nothing in the temp folder; elsewhere it is removed
+    # after reading.
+    direct = Path(f"/proc/self/fd/{fd}")
+    if direct.exists():
+        os.unlink(tmp)
     try:
         with OpenEXR.File(header, pixels) as f:
-            f.write(tmp)
-        return Path(tmp).read_bytes()
+            f.write(str(direct) if direct.exists() else tmp)
+        os.lseek(fd, 0, os.SEEK_SET)
+        with os.fdopen(os.dup(fd), "rb") as stream:
+            return stream.read()
     finally:
-        os.unlink(tmp)
+        os.close(fd)
+        if os.path.exists(tmp):
+            os.unlink(tmp)
 
 
 def read_exr(path: Path) -> tuple[dict[str, np.ndarray], dict]:

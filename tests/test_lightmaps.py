@@ -559,3 +559,44 @@ def test_adaptive_passes_reach_the_target_and_stay_exact(tmp_path, target):
         return 1.0 - analytic.parallel_rectangle(p[:, 0], p[:, 1], -1.0, 1.0, -0.5, 0.5, 1.0)
 
     _check_against(floor, exact, exact, f"lightmap table top, {target}")
+
+
+def test_exr_bytes_leave_nothing_in_the_temp_folder(tmp_path, monkeypatch):
+    """The EXR encoder's temp file (OpenEXR writes only to paths) is gone from the temp folder while it is
+    written (Linux) and after; the bytes equal a second encoding's."""
+    import tempfile
+
+    from bake import images
+
+    monkeypatch.setenv("TMPDIR", str(tmp_path))
+    monkeypatch.setattr(tempfile, "tempdir", None)  # re-read TMPDIR
+    seen = []
+    real = images.OpenEXR.File
+
+    class Spy:
+        def __init__(self, *args):
+            self.file = real(*args)
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            return self.file.__exit__(*exc)
+
+        def write(self, path):
+            seen.append(sorted(p.name for p in tmp_path.iterdir()))
+            self.file.write(path)
+
+    monkeypatch.setattr(images.OpenEXR, "File", Spy)
+    values = np.random.default_rng(0).random((9, 7))
+    a = images.exr_bytes({"Y": values}, {"k": "v"})
+    monkeypatch.setattr(images.OpenEXR, "File", real)
+    assert a == images.exr_bytes({"Y": values}, {"k": "v"}) and a[:4] == b"\x76\x2f\x31\x01"
+    assert seen == [[]] and not list(tmp_path.iterdir())
+    channels, header = images.read_exr(_write(tmp_path / "x.exr", a))
+    np.testing.assert_array_equal(channels["Y"], values.astype(np.float16))
+
+
+def _write(path, data: bytes):
+    path.write_bytes(data)
+    return path
