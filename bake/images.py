@@ -25,18 +25,20 @@ def exr_bytes(channels: dict[str, np.ndarray], attributes: dict[str, str], half:
     # OpenEXR writes only to a path. On Linux the file is unlinked before it is written, through its
     # descriptor's /proc path, so a killed bake leaves nothing in the temp folder; elsewhere it is removed
     # after reading.
-    direct = Path(f"/proc/self/fd/{fd}")
-    if direct.exists():
+    target = f"/proc/self/fd/{fd}"
+    if os.path.exists(target):
         os.unlink(tmp)
+    else:
+        target = tmp
     try:
         with OpenEXR.File(header, pixels) as f:
-            f.write(str(direct) if direct.exists() else tmp)
+            f.write(target)
         os.lseek(fd, 0, os.SEEK_SET)
         with os.fdopen(os.dup(fd), "rb") as stream:
             return stream.read()
     finally:
         os.close(fd)
-        if os.path.exists(tmp):
+        if target == tmp:
             os.unlink(tmp)
 
 

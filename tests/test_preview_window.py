@@ -28,8 +28,9 @@ def baked(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("window")
     level = write_level(tmp / "lvl.glb", _objects())
     out = tmp / "out"
-    res = CliRunner().invoke(main, ["level", str(level), "-o", str(out), "-c", "pipeline.yaml", "--only", "occluders",
-                                    "--only", "ao_fields", "--set", "ao_fields.samples=16"])
+    res = CliRunner().invoke(main, ["level", str(level), "-o", str(out), "-c", "pipeline.yaml",
+                                    "--set", "vertex_ao.samples=16", "--set", "lightmap_ao.samples=16",
+                                    "--set", "ao_fields.samples=16"])
     assert res.exit_code == 0, res.output
     return out
 
@@ -78,16 +79,23 @@ def test_picture_is_the_composite_of_the_objects_culling_kept(session):
     assert expected[frame["id"] > 0].min() < 0.9  # the crate's field darkens the ground in view
 
 
+def _gray(frame: dict, channel: str) -> np.ndarray:
+    return np.where(frame["id"] > 0, frame[channel], 1.0)
+
+
 def test_toggles_change_what_they_name(session):
-    """Fields off: every covered pixel reads the baked AO (1 here: only fields and occluders were baked);
-    baked off: the field term alone (equal to the composite when the baked AO is 1)."""
+    """Fields off: the picture is the baked AO (lightmaps and vertex AO) alone; baked off: the field term
+    alone; each differs from the composite where the other term darkens (to 8-bit rounding otherwise)."""
     s, win = session
-    both = _show(s, win)
-    assert both.min() < 230
-    no_fields = _show(s, win, {"fields": False})
-    assert (no_fields == 255).all()
-    no_baked = _show(s, win, {"baked": False})
-    np.testing.assert_array_equal(no_baked, both)
+    both = _show(s, win)[..., 0] / 255.0
+    frame = s.preview.comp.read()
+    baked, field = _gray(frame, "baked"), _gray(frame, "field")
+    assert baked.min() < 0.9 and field.min() < 0.9  # both terms darken something in view
+    no_fields = _show(s, win, {"fields": False})[..., 0] / 255.0
+    assert np.abs(no_fields - baked).max() <= 0.5 / 255 + 1e-6
+    no_baked = _show(s, win, {"baked": False})[..., 0] / 255.0
+    assert np.abs(no_baked - field).max() <= 0.5 / 255 + 1e-6
+    assert np.abs(no_fields - both).max() > 0.05 and np.abs(no_baked - both).max() > 0.05
     assert s.key("2") == "fields" and not s.toggles["fields"] and s.key("x") is None
 
 

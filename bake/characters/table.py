@@ -13,13 +13,12 @@ Both are exact at the ends: x = 0 (infinitely far) gives 0, 0; x = 1 (touching) 
 """
 from __future__ import annotations
 
-import hashlib
 from pathlib import Path
 
 import numpy as np
 
 from .. import analytic
-from ..files import memo_array
+from ..files import memo_array, sha256_bytes
 
 VARIANTS = ("zh", "fit")
 #: Normals (angles theta to the centre direction) the fit and the error figures integrate over.
@@ -81,7 +80,7 @@ def build(n: int, variant: str) -> np.ndarray:
     # module's source and scipy's version (what the fit depends on).
     import scipy
 
-    source = hashlib.sha256(Path(__file__).read_bytes()).hexdigest()[:16]
+    source = sha256_bytes(Path(__file__).read_bytes())[:16]
     return memo_array(("characters", f"fit-{source}-scipy-{scipy.__version__}", f"n{n}.npy"),
                       lambda: np.stack(fit(x), axis=1), (n, 2))
 

@@ -108,7 +108,17 @@ def level_scene(out: Path) -> tuple[list[Part], list[Splat], dict[int, np.ndarra
     return parts, splats, pages
 
 
-#: A box's 12 triangles over its corners k = (x: k & 1, y: k >> 1 & 1, z: k >> 2).
+#: Which of (lo, hi) each of a box's corners k = 0..7 takes per axis: x = k & 1, y = k >> 1 & 1, z = k >> 2.
+_CORNER_BITS = np.array([[k & 1, k >> 1 & 1, k >> 2] for k in range(8)], bool)
+
+
+def box_corners(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """The 8 corners (..., 8, 3) of boxes with min and max corners lo, hi (..., 3), in `_CORNER_BITS` order."""
+    lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
+    return np.where(_CORNER_BITS, hi[..., None, :], lo[..., None, :])
+
+
+#: A box's 12 triangles over its corners k (`box_corners`).
 _BOX = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
                  [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])
 
@@ -197,9 +207,7 @@ class Compositor:
                 big = float(e.radii.max())
                 half = np.abs(e.rotation) @ e.radii + ELLIPSOID_REACH * big
                 lo, hi = e.centre - half - self.centre, e.centre + half - self.centre
-                corners = np.array([[(lo, hi)[k & 1][0], (lo, hi)[(k >> 1) & 1][1], (lo, hi)[k >> 2][2]]
-                                    for k in range(8)])
-                vbo = self.ctx.buffer(corners[_BOX.ravel()].astype(np.float32).tobytes())
+                vbo = self.ctx.buffer(box_corners(lo, hi)[_BOX.ravel()].astype(np.float32).tobytes())
                 vao = self.ctx.vertex_array(prog, [(vbo, "3f", "in_pos")])
                 self._ellipsoids.append((vao, vbo, e, big, ch))
 
@@ -207,9 +215,7 @@ class Compositor:
         """A splat's GL objects: its box's 12 triangles (world, relative to the centre), nodes texture, and
         uniforms (the pixel's point -> grid coordinates, the object's rotation)."""
         f, m = s.field, np.asarray(s.transform, np.float64)
-        corners = np.array([[(f.lo, f.hi)[k & 1][0], (f.lo, f.hi)[(k >> 1) & 1][1], (f.lo, f.hi)[k >> 2][2]]
-                            for k in range(8)])
-        world = corners @ m[:3, :3].T + m[:3, 3] - self.centre
+        world = box_corners(f.lo, f.hi) @ m[:3, :3].T + m[:3, 3] - self.centre
         tri = _BOX
         if np.linalg.det(m[:3, :3]) < 0:  # a mirrored object turns the winding: its back faces stay back
             tri = tri[:, ::-1]

@@ -31,6 +31,10 @@ class Timings:
     boxes: int = 0
     ids: float = 0.0
 
+    def culling(self) -> dict[str, float]:
+        """The culling passes' milliseconds by name (depth, pyramid, tests)."""
+        return {"depth": self.depth, "pyramid": self.pyramid, "tests": self.tests}
+
 
 def _flip_y(proj: np.ndarray) -> np.ndarray:
     """`proj` with clip y negated: framebuffer row 0 (GL's bottom) holds the image's top row."""

@@ -87,10 +87,9 @@ class Previewer:
         mismatches against `bake.hzb` on the same depth."""
         visible, reference = self.cull.judge(self.occ_mesh, view, self.proj, self.bounds, views.NEAR, self.margin)
         seen = culling.seen(ids, len(self.objects))
-        t = self.cull.timings
         return {"culled": int((~visible).sum()), "hidden": int((~seen).sum()),
                 "false_culls": int((seen & ~visible).sum()), "mismatches": int((reference != visible).sum()),
-                "gpu_ms": {"depth": t.depth, "pyramid": t.pyramid, "tests": t.tests}}
+                "gpu_ms": self.cull.timings.culling()}
 
     def close(self) -> None:
         # Wrappers collected after this must not release their GL names: in another context made since

@@ -20,6 +20,7 @@ import numpy as np
 from .. import hzb, views
 from ..files import BakeError
 from . import shaders
+from .composite import box_corners
 from .culling import _mat, _translate
 from .headless import Previewer, cameras
 
@@ -33,7 +34,7 @@ MOVES = {"w": (0, 0, -1), "s": (0, 0, 1), "a": (-1, 0, 0), "d": (1, 0, 0), "q": 
 TURN = 0.004
 #: Overlay colours (RGBA, blended): occluder triangles, culled objects' box edges.
 OCCLUDER_COLOUR, CULLED_COLOUR = (0.2, 0.5, 1.0, 0.25), (1.0, 0.15, 0.1, 1.0)
-#: The 12 edges of a box over its corners k = (x: k & 1, y: k >> 1 & 1, z: k >> 2).
+#: The 12 edges of a box over its corners k (`composite.box_corners`).
 _EDGES = np.array([[0, 1], [2, 3], [4, 5], [6, 7], [0, 2], [1, 3], [4, 6], [5, 7], [0, 4], [1, 5], [2, 6], [3, 7]])
 
 
@@ -116,10 +117,8 @@ class Session:
         occ = preview.occ_mesh
         self.occluders = None if occ is None else ctx.vertex_array(self.overlay, [(occ.vbo, "3f", "in_pos")],
                                                                     index_buffer=occ.ibo, index_element_size=4)
-        bits = np.array([[k & 1, k >> 1 & 1, k >> 2] for k in range(8)], bool)
-        corners = np.where(bits[None], preview.bounds[:, 1, None], preview.bounds[:, 0, None])  # (objects, 8, 3)
-        self.box_centre = preview.comp.centre
-        self.boxes = ctx.buffer((corners[:, _EDGES.ravel()] - self.box_centre).astype(np.float32).tobytes()
+        corners = box_corners(preview.bounds[:, 0], preview.bounds[:, 1])  # (objects, 8, 3)
+        self.boxes = ctx.buffer((corners[:, _EDGES.ravel()] - preview.comp.centre).astype(np.float32).tobytes()
                                 or b"\0" * 12)
         self.box_array = ctx.vertex_array(self.overlay, [(self.boxes, "3f", "in_pos")])
         self.writer = None
@@ -151,8 +150,7 @@ class Session:
             p.cull.depth(p.occ_mesh, at, p.proj)
             p.cull.pyramid()
             self.visible = p.cull.test(at, p.proj, p.bounds, views.NEAR, margin=p.margin)
-            self.stats.gpu_ms = {"depth": p.cull.timings.depth, "pyramid": p.cull.timings.pyramid,
-                                 "tests": p.cull.timings.tests}
+            self.stats.gpu_ms = p.cull.timings.culling()
         self.stats.culled = int((~self.visible).sum())
         composed = time.perf_counter()
         p.comp.draw(view, p.proj, t["fields"], t["characters"], self.visible)
@@ -173,7 +171,7 @@ class Session:
             self.overlay["colour"].value = OCCLUDER_COLOUR
             self.occluders.render(moderngl.TRIANGLES)
         if t["culled"]:
-            self.overlay["mvp"].write(_mat(proj @ view @ _translate(self.box_centre)))
+            self.overlay["mvp"].write(_mat(proj @ view @ _translate(p.comp.centre)))
             self.overlay["colour"].value = CULLED_COLOUR
             for k in np.flatnonzero(~self.visible):
                 self.box_array.render(moderngl.LINES, vertices=24, first=24 * int(k))
@@ -215,8 +213,8 @@ def open_window(out: Path, size: tuple[int, int] = (1280, 720), scale: int = 2, 
         extent = float(np.linalg.norm(preview.bounds[:, 1].max(axis=0) - preview.bounds[:, 0].min(axis=0)))
         session = Session(preview, FlyCamera.from_view(view, max(extent / 30.0, 1.0)))
         keys = window.keys
-        names = {getattr(keys, n): c for c, n in [("1", "NUMBER_1"), ("2", "NUMBER_2"), ("3", "NUMBER_3")]}
-        names.update({getattr(keys, c.upper()): c for c in "focte" + "wasdq"})
+        # The window system's key -> our key name, for every key KEYS and MOVES use.
+        names = {getattr(keys, f"NUMBER_{c}" if c.isdigit() else c.upper()): c for c in KEYS.keys() | MOVES.keys()}
 
         def on_key(key, action, modifiers) -> None:
             if action == keys.ACTION_PRESS:
