@@ -13,8 +13,7 @@ from bake import hzb, views
 from bake.preview import window as window_mod
 from bake.preview.headless import Previewer
 from cli.main import main
-from conftest import write_level
-from test_validate import _objects
+from test_validate import bake_objects
 
 W, H = 160, 96
 #: In front of the building: the box behind it (object 3) is hidden; the crate (a field) in view.
@@ -25,14 +24,7 @@ INSIDE = ((0.0, 1.5, -2.4), (0.0, 0.25, -4.5))
 
 @pytest.fixture(scope="module")
 def baked(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("window")
-    level = write_level(tmp / "lvl.glb", _objects())
-    out = tmp / "out"
-    res = CliRunner().invoke(main, ["level", str(level), "-o", str(out), "-c", "pipeline.yaml",
-                                    "--set", "vertex_ao.samples=16", "--set", "lightmap_ao.samples=16",
-                                    "--set", "ao_fields.samples=16"])
-    assert res.exit_code == 0, res.output
-    return out
+    return bake_objects(tmp_path_factory.mktemp("window"))[1]
 
 
 @pytest.fixture(scope="module")

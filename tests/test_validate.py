@@ -23,15 +23,20 @@ def _objects(shift=0.0):
             {"name": "box_behind", "vertices": hidden.vertices, "faces": hidden.faces}]
 
 
-@pytest.fixture
-def baked(tmp_path):
-    level = write_level(tmp_path / "lvl.glb", _objects())
-    out = tmp_path / "out"
+def bake_objects(folder):
+    """`_objects()` written to folder/lvl.glb and baked by every stage at 16 samples into folder/out."""
+    level = write_level(folder / "lvl.glb", _objects())
+    out = folder / "out"
     res = CliRunner().invoke(main, ["level", str(level), "-o", str(out), "-c", "pipeline.yaml",
                                     "--set", "vertex_ao.samples=16", "--set", "lightmap_ao.samples=16",
                                     "--set", "ao_fields.samples=16"])
     assert res.exit_code == 0, res.output
     return level, out
+
+
+@pytest.fixture
+def baked(tmp_path):
+    return bake_objects(tmp_path)
 
 
 def _validate(out, tmp_path):
