@@ -7,7 +7,9 @@ the count.
 """
 from __future__ import annotations
 
+import dataclasses
 import fnmatch
+import functools
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -79,10 +81,22 @@ class SceneObject:
     uv1: np.ndarray | None = None
     #: The rig of a skinned object (None otherwise).
     skin: Skin | None = None
+    #: (n, 3) the vertices less the translation, computed without it (local @ linear^T), so they are the
+    #: same bits wherever the object is moved (`at_origin`); None: vertices - translation.
+    shape: np.ndarray | None = None
 
+    @functools.cached_property
     def geometry_hash(self) -> str:
-        """Content hash of the world-space geometry (positions, normals, faces)."""
+        """Content hash of the world-space geometry (positions, normals, faces), computed once (every
+        stage's keys ask; the arrays are never changed in place)."""
         return sha256_bytes(self.vertices.tobytes() + self.normals.tobytes() + self.faces.tobytes())
+
+    @functools.cached_property
+    def at_origin(self) -> "SceneObject":
+        """This object translated to the origin (its `shape`, world axes and scale kept): what a self-AO bake
+        sees, so moving a prop changes neither its cache key nor a bit of its result."""
+        shape = self.vertices - self.translation if self.shape is None else self.shape
+        return dataclasses.replace(self, vertices=shape, translation=np.zeros(3))
 
 
 @dataclass
@@ -339,13 +353,14 @@ def _load_object(doc: gltf.Document, i: int, name: str, world: np.ndarray, world
         blend, rig = _skin_blend(doc, node, prims, worlds, name, len(local))
         world_v = np.einsum("vij,vj->vi", blend[:, :3, :3], local) + blend[:, :3, 3]
         world_n = np.einsum("vji,vj->vi", np.linalg.inv(blend[:, :3, :3]), local_n)
-        linear, translation = np.eye(3), np.zeros(3)
+        linear, translation, shape = np.eye(3), np.zeros(3), world_v
     else:
         linear, translation = world[:3, :3], world[:3, 3]
         if abs(np.linalg.det(linear)) <= 1e-12 * np.prod(np.linalg.norm(linear, axis=0)) or not linear.any():
             warnings.append(f"{name}: skipped: zero scale (a hidden object)")
             return None
-        world_v = local @ linear.T + world[:3, 3]
+        shape = local @ linear.T
+        world_v = shape + translation
         world_n = local_n @ np.linalg.inv(linear)
     if not np.all(np.isfinite(world_v)) or np.abs(world_v).max() > MAX_COORDINATE:
         raise BakeError(f"{name}: absurd size: world coordinates beyond {MAX_COORDINATE:g} units (or non-finite)")
@@ -357,7 +372,7 @@ def _load_object(doc: gltf.Document, i: int, name: str, world: np.ndarray, world
     faces_all = _drop_degenerate(world_v, faces_all, name, warnings)
     return SceneObject(name, i, mesh_index, world_v, world_n / length[:, None], faces_all, prims, frozenset(),
                        linear=linear, translation=translation, skinned=skinned, uv1=_uv1(doc, prims, name),
-                       skin=rig)
+                       skin=rig, shape=shape)
 
 
 def _uv1(doc: gltf.Document, prims: list[Primitive], name: str) -> np.ndarray | None:

@@ -44,13 +44,25 @@ class Task:
         judged = getattr(type(self.settings), "JUDGED_AFTER", ())
         settings = sorted((k, v) for k, v in as_dict(self.settings).items() if k not in judged)
         parts = [self.stage, self.code_version, repr(settings), self.name,
-                 self.objects[0].geometry_hash(), self.key_extra] + [o.geometry_hash() for o in self.occluders]
+                 self.subject.geometry_hash, self.key_extra] + [o.geometry_hash for o in self.scene_objects]
         return sha256_bytes("\0".join(parts).encode())
 
     @functools.cached_property
+    def subject(self) -> SceneObject:
+        """The object the stage bakes: the first receiver in world space when structural; a self-AO task's at
+        the origin (`SceneObject.at_origin`), its only occluder too, so a moved prop keeps its key and its
+        bytes, and its coordinates keep their precision however far from the origin it stands."""
+        return self.objects[0] if self.structural else self.objects[0].at_origin
+
+    @property
+    def scene_objects(self) -> list[SceneObject]:
+        """The occluders in the subject's frame: the structural set as it is, or the subject alone."""
+        return self.occluders if self.structural else [self.subject]
+
+    @functools.cached_property
     def receivers(self) -> tuple[np.ndarray, np.ndarray]:
-        """`unique_vertices` of the first object, computed once per task (plan, bake and cache all ask)."""
-        return unique_vertices(self.objects[0])
+        """`unique_vertices` of the subject, computed once per task (plan, bake and cache all ask)."""
+        return unique_vertices(self.subject)
 
 
 def same_shape(a: SceneObject, b: SceneObject) -> bool:

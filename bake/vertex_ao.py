@@ -153,8 +153,8 @@ def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = Non
     `scene` is the task's occluder scene when the caller already built it (structural tasks share one).
     """
     start = time.perf_counter()
-    obj, s = task.objects[0], task.settings
-    scene = scene or tasks_mod.occluder_scene(task.occluders)
+    obj, s = task.subject, task.settings
+    scene = scene or tasks_mod.occluder_scene(task.scene_objects)
     first, inverse = task.receivers
     corners = inverse[obj.faces]
     points, normals = obj.vertices[first], obj.normals[first]

@@ -9,6 +9,7 @@ import trimesh
 from bake import config, gltf, pipeline, sampling, tasks
 from bake.files import sha256_file
 from bake.gltf_validator import validate
+from bake.images import read_exr
 from bake.scene import add_mesh, load_level
 from conftest import bake_objects, grid, quad, read_ao, write_level
 
@@ -254,3 +255,47 @@ def test_only_refuses_when_another_stage_is_partly_cached(tmp_path):
                                     "--only", "occluders"])
     assert res.exit_code == 2 and res.output.count("\n") == 1 and res.output.startswith("error: --only occluders:")
     assert _hashes(out) == before
+
+
+def _prop_level(path, translation):
+    """A crate (rigid: vertex AO, a lightmap and a field of its own, all self AO) turned 30 degrees about z
+    and scaled 1.5 at `translation`, beside a structural floor that receives nothing."""
+    v, f, nrm = grid(4, -4.0, 4.0, -4.0, 4.0)
+    box = trimesh.creation.box(extents=(0.5, 0.7, 0.3))
+    c, s = np.cos(np.pi / 6), np.sin(np.pi / 6)
+    m = np.eye(4)
+    m[:3, :3] = 1.5 * np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+    m[:3, 3] = translation
+    return write_level(path, [{"name": "floor", "vertices": v, "faces": f, "normals": nrm, "tags": ["structural"]},
+                              {"name": "crate", "vertices": box.vertices, "faces": box.faces, "matrix": m}])
+
+
+def _self_ao(level, out):
+    on = {"receivers": ["rigid"], "samples": 32}
+    cfg = config.Config(stages={"vertex_ao": {**on, "coarse": "warn"}, "lightmap_ao": {**on, "texels_per_unit": 8.0},
+                                "ao_fields": on, "character_ao": {"receivers": []}, "occluders": {"sources": []}})
+    return pipeline.run(pipeline.make_plan(load_level(level, cfg.tags), cfg, out), 1)
+
+
+def test_moved_prop_keeps_its_self_ao_bytes_and_rebakes_nothing(tmp_path):
+    """Self AO is baked with the prop at the origin (`Task.subject`): moved 1e5 units away, the crate's
+    vertex AO, lightmap and field re-bake nothing (0 rays, every task cached), and the outputs are byte for
+    byte those of a fresh bake of the moved level; its `_AO`, lightmap page and field texture are those
+    baked where it stood (only its transform and the field's sidecar change)."""
+    near = _prop_level(tmp_path / "near.glb", [1.0, 2.0, 0.15])
+    far = _prop_level(tmp_path / "far.glb", [1e5, -3e4, 0.15])
+    _self_ao(near, tmp_path / "out")
+    before = _hashes(tmp_path / "out")
+    moved = _self_ao(far, tmp_path / "out")
+    for name in ("vertex_ao", "lightmap_ao", "ao_fields"):
+        totals = moved["stages"][name]["totals"]
+        assert totals["baked"] == 0 and totals["cached"] == 1 and totals["rays"] == 0, name
+    _self_ao(far, tmp_path / "fresh")
+    assert _hashes(tmp_path / "out") == _hashes(tmp_path / "fresh")
+    assert _hashes(tmp_path / "out")["fields/crate.json"] != before["fields/crate.json"]
+    _self_ao(near, tmp_path / "out_near")
+    assert np.array_equal(read_ao(tmp_path / "out_near" / "level.glb")["crate"],
+                          read_ao(tmp_path / "fresh" / "level.glb")["crate"])
+    for texture in ("lightmaps/page_0.exr", "fields/crate.exr"):  # pixels equal (headers name the input)
+        a, b = (read_exr(tmp_path / d / texture)[0] for d in ("out_near", "fresh"))
+        assert a.keys() == b.keys() and all(np.array_equal(a[c], b[c]) for c in a), texture

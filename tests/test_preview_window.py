@@ -151,3 +151,40 @@ def test_cli_window(baked, monkeypatch):
     res = CliRunner().invoke(main, ["preview", str(baked), "--frames", "1"])
     assert res.exit_code == 2
     assert res.output.count("\n") == 1 and "--headless" in res.output, res.output
+
+
+def test_characters_toggle_removes_the_ellipsoids_darkening(tmp_path):
+    """A character (one ellipsoid) on a floor, only character_ao baked: with characters on, the floor at
+    its feet is darker than 0.9 and the picture equals the compositor's field term; key 3 turns them off
+    and every drawn pixel reads 1 (no other AO was baked)."""
+    import moderngl_window as mglw
+
+    from conftest import box, write_level
+
+    body_v, body_f = box((-0.2, 0.0, -0.15), (0.2, 1.8, 0.15))
+    floor_v, floor_f = box((-3, -0.1, -3), (3, 0.0, 3))
+    level = write_level(tmp_path / "lvl.glb", [
+        {"name": "ground", "vertices": floor_v, "faces": floor_f, "tags": ["structural"]},
+        {"name": "hero", "vertices": body_v, "faces": body_f, "tags": ["character"]}])
+    res = CliRunner().invoke(main, ["level", str(level), "-o", str(tmp_path / "out"), "-c", "pipeline.yaml",
+                                    "--only", "character_ao"])
+    assert res.exit_code == 0, res.output
+    win = mglw.get_local_window_cls("headless")(size=(W, H), gl_version=(4, 3), backend="egl")
+    mglw.activate_context(window=win)
+    preview = Previewer(tmp_path / "out", (W, H), 2, ctx=win.ctx)
+    try:
+        preview.load()
+        camera = ((1.8, 1.6, 2.2), (0.0, 0.4, 0.0))
+        s = window_mod.Session(preview, window_mod.FlyCamera.from_view(hzb.look_at(*camera), 1.0))
+        on = _show(s, win, camera=camera)[..., 0] / 255.0
+        frame = preview.comp.read()
+        assert np.abs(on - _gray(frame, "field")).max() <= 0.5 / 255 + 1e-6
+        assert on[frame["id"] > 0].min() < 0.9
+        s.toggles.update({k: k in ("baked", "fields", "characters") for k in s.toggles})
+        assert s.key("3") == "characters" and not s.toggles["characters"]
+        s.frame(win.fbo)
+        off = np.frombuffer(win.fbo.read(components=3), np.uint8).reshape(H, W, 3)[::-1][..., 0]
+        assert (off[preview.comp.read()["id"] > 0] == 255).all()
+    finally:
+        preview.close()
+        win.destroy()

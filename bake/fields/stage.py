@@ -119,12 +119,13 @@ def object_grid(obj: SceneObject, s: Settings) -> tuple[grid_mod.Grid, float]:
 def tasks(level: Level, settings_for: Callable[[SceneObject], Settings]) -> list[Task]:
     """One task per field object, instances of one mesh with the same shape sharing it (`bake.tasks.group`);
     the occluder is always the object alone, even when it is also structural; the first instance's
-    transform is part of the cache key."""
+    linear part is part of the cache key (its translation is not: `Task.subject`)."""
     out = tasks_mod.group(level, settings_for, NAME, STAGE.code_version)
     for t in out:
         t.occluders, t.structural = [t.objects[0]], False
-        # The result is in the object's frame: equal world geometry under another transform is another field.
-        t.key_extra = sha256_bytes(t.objects[0].linear.tobytes() + t.objects[0].translation.tobytes())
+        # The result is in the object's frame, baked at the origin (`Task.subject`): equal shapes under
+        # another linear part are another field, a move is the same one.
+        t.key_extra = sha256_bytes(t.objects[0].linear.tobytes())
     return out
 
 
@@ -190,9 +191,9 @@ def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = Non
          scene: rays.RayScene | None = None) -> Result:
     """Trace the interior nodes of one object's field, fill inside nodes, encode in the object's frame."""
     start = time.perf_counter()
-    obj, s = task.objects[0], task.settings
+    obj, s = task.subject, task.settings
     grid, voxel = object_grid(obj, s)
-    scene = scene or tasks_mod.occluder_scene([obj])
+    scene = scene or tasks_mod.occluder_scene(task.scene_objects)
     flags = np.where(grid.boundary(), BOUNDARY, 0).astype(np.uint8)
     interior = np.flatnonzero(flags == 0)
     vis = visibility(scene, grid.nodes()[interior] @ obj.linear.T + obj.translation, s,
@@ -247,7 +248,7 @@ def check_error(field: field_mod.Field, scene: rays.RayScene, grid: grid_mod.Gri
 def estimate_rays(task: Task) -> int:
     """Rays the first pass of `task` will cast: its interior nodes times rays per node."""
     s = task.settings
-    nx, ny, nz = object_grid(task.objects[0], s)[0].dims
+    nx, ny, nz = object_grid(task.subject, s)[0].dims
     probe = estimator.INSIDE_RAYS if s.inside_threshold is not None else 0
     return (nx - 2) * (ny - 2) * (nz - 2) * (s.replicates * s.net_size + probe)
 

@@ -7,6 +7,7 @@ never average in unbaked texels (`fill.fill_nearest`).
 """
 from __future__ import annotations
 
+import hashlib
 import json
 from dataclasses import dataclass, field
 
@@ -109,6 +110,11 @@ def piece_names(name: str, pieces: int) -> list[str]:
     return [name] if pieces == 1 else [f"{name}#{k}" for k in range(pieces)]
 
 
+#: The pages last assembled in this process and their content hash: a watch's re-bake that left every
+#: rectangle as it was (a prop moved) re-encodes only the EXR headers (market: 0.45 s of a 1.8 s round trip).
+_LAST: dict = {}
+
+
 def build(rects: list[tuple[str, np.ndarray, np.ndarray, int]], page_size: int, attributes: dict[str, str]) -> Atlas:
     """Pack, assemble and encode the pages of rectangles (name, image, flags, pieces: the rectangle is that
     many equal pieces stacked, each placed on its own); `attributes` go into every EXR header, with the
@@ -118,15 +124,21 @@ def build(rects: list[tuple[str, np.ndarray, np.ndarray, int]], page_size: int, 
         step = img.shape[0] // pieces
         split += [(i, piece, img[k * step:(k + 1) * step], flags[k * step:(k + 1) * step])
                   for k, piece in enumerate(piece_names(name, pieces))]
-    flat = pack([(img.shape[1], img.shape[0]) for _, _, img, _ in split], page_size)
-    pages = assemble([(name, img, flags) for _, name, img, flags in split], flat, page_size)
-    exr, png = {}, []
+    content = hashlib.sha256(repr((page_size, [(name, img.shape, img.dtype.str, f.dtype.str) for _, name, img, f in split])).encode())
+    for _, _, img, flags in split:
+        content.update(np.ascontiguousarray(img))
+        content.update(np.ascontiguousarray(flags))
+    if _LAST.get("key") != content.digest():
+        flat = pack([(img.shape[1], img.shape[0]) for _, _, img, _ in split], page_size)
+        pages = assemble([(name, img, flags) for _, name, img, flags in split], flat, page_size)
+        _LAST.update(key=content.digest(), flat=flat, pages=pages, png=[images.png16_bytes(p.image) for p, _, _ in pages])
+    flat, pages, png = _LAST["flat"], _LAST["pages"], _LAST["png"]
+    exr = {}
     for k, (page, _, _) in enumerate(pages):
         where = {name: [p.x, p.y, img.shape[1], img.shape[0]]
                  for (_, name, img, _), p in zip(split, flat) if p.page == k}
         attrs = {**attributes, "bake_page": str(k), "bake_rectangles": json.dumps(where, sort_keys=True)}
         exr[f"page_{k}.exr"] = images.exr_bytes({"Y": page.image}, attrs)
-        png.append(images.png16_bytes(page.image))
     placements: list[list[Placement]] = [[] for _ in rects]
     for (i, _, _, _), p in zip(split, flat):
         placements[i].append(p)

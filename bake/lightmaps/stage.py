@@ -171,13 +171,13 @@ def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = Non
     """Chart, rasterize, bake, fill, dilate and de-seam one object's lightmap rectangle."""
     start = time.perf_counter()
     clock = _Phases()
-    obj, s = task.objects[0], task.settings
+    obj, s = task.subject, task.settings
     try:
         lay, warnings = charts.layout(obj, s.texels_per_unit, s.max_resolution, s.padding, s.use_existing_uvs)
     except ValueError as e:
         raise BakeError(str(e)) from None
     clock.lap("charts")
-    scene = scene or tasks_mod.occluder_scene(task.occluders)
+    scene = scene or tasks_mod.occluder_scene(task.scene_objects)
     clock.lap("scene")
     fp = raster.rasterize(lay)
     pt = raster.patches(fp, obj, lay, scene.centre)
@@ -233,7 +233,7 @@ def check_error(task: Task, lay: charts.Layout, image: np.ndarray, scene: rays.R
     """The representation error a user sees (`surface.held_out_error`): the lightmap read bilinearly at
     held-out points of the object's surface (spread over the layout's own triangles, read at their
     lightmap UVs) against AO traced there with the stage's settings."""
-    obj, s = task.objects[0], task.settings
+    obj, s = task.subject, task.settings
 
     def read(pts: surface.Points) -> np.ndarray:
         return images.bilinear(image, np.einsum("pc,pcd->pd", pts.bary, lay.uv[lay.faces[pts.face]]))
@@ -268,7 +268,7 @@ class _Phases:
 def estimate_rays(task: Task) -> int:
     """Rays the first pass of `task` will cast, from its area at its density (for progress bars)."""
     s = task.settings
-    texels = charts.surface_area(task.objects[0]) * s.texels_per_unit ** 2
+    texels = charts.surface_area(task.subject) * s.texels_per_unit ** 2
     probe = estimator.INSIDE_RAYS if s.inside_threshold is not None else 0
     return int(min(texels, s.max_resolution ** 2) * (s.replicates * s.net_size + probe))
 
