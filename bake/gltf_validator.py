@@ -1,24 +1,91 @@
-"""Run the Khronos glTF-Validator (npm `gltf-validator`, through Node.js) on a file we wrote."""
+"""Run the Khronos glTF-Validator (npm `gltf-validator`, through Node.js) on files we wrote, wherever this
+package is installed: the validator is found by `find` (an explicit folder, $BAKE_GLTF_VALIDATOR, the
+source checkout's node_modules, the user cache) or installed into the user cache by npm on first use."""
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 from pathlib import Path
 
-from .files import BakeError
+from .files import BakeError, memo_path
 
 SCRIPT = Path(__file__).with_name("gltf_validator.mjs")
+#: The npm package and the version this tool is tested with (package.json pins the same).
+PACKAGE, VERSION = "gltf-validator", "2.0.0-dev.3.10"
+#: Environment variable naming the validator's package folder (or a folder with node_modules/gltf-validator).
+ENV = "BAKE_GLTF_VALIDATOR"
 
 
-def validate(path: Path) -> dict:
-    """The validator's JSON report for `path` (issues.numErrors, issues.messages[], each with a severity:
-    0 error, 1 warning, 2 info, 3 hint). Raises BakeError when Node.js or the package is missing."""
+def _package(folder: Path) -> Path | None:
+    """`folder` itself when it is the package, or its node_modules/gltf-validator; None if neither."""
+    for candidate in (folder, folder / "node_modules" / PACKAGE):
+        try:
+            if json.loads((candidate / "package.json").read_text()).get("name") == PACKAGE:
+                return candidate
+        except (OSError, ValueError):
+            continue
+    return None
+
+
+def _node() -> str:
     node = shutil.which("node")
     if node is None:
-        raise BakeError("glTF validation needs Node.js ('node' not on PATH)")
-    proc = subprocess.run([node, str(SCRIPT), str(path)], capture_output=True, text=True, timeout=300)
-    if proc.returncode != 0:
+        raise BakeError("glTF validation needs Node.js ('node' not on PATH): install Node.js 18 or later "
+                        f"(it runs the Khronos validator, npm package {PACKAGE})")
+    return node
+
+
+def find(given: Path | None = None, install: bool = True) -> Path:
+    """The validator's package folder: `given` (--validator), else $BAKE_GLTF_VALIDATOR, else the source
+    checkout's node_modules (`npm ci`), else the user cache's (<cache>/conviction-bake/node), installed
+    there with npm when missing and `install`. One-line BakeError saying how to get it otherwise."""
+    if given is not None or os.environ.get(ENV):
+        folder = Path(given if given is not None else os.environ[ENV])
+        found = _package(folder)
+        if found is None:
+            raise BakeError(f"{folder}: no {PACKAGE} package there (a folder holding its package.json, or "
+                            f"node_modules/{PACKAGE})")
+        return found
+    cache = memo_path("node")
+    for folder in [Path(__file__).resolve().parents[1]] + ([cache] if cache else []):
+        found = _package(folder)
+        if found is not None:
+            return found
+    npm = shutil.which("npm")
+    if not install or cache is None or npm is None:
+        raise BakeError(f"the Khronos glTF-Validator is not installed: run 'npm install --prefix {cache or 'DIR'} "
+                        f"{PACKAGE}@{VERSION}' (Node.js and npm needed), or give --validator DIR")
+    _node()
+    cache.mkdir(parents=True, exist_ok=True)
+    # --prefer-offline: npm's own cache serves it when an earlier install fetched it (no network then).
+    proc = subprocess.run([npm, "install", "--prefix", str(cache), "--no-save", "--no-audit", "--no-fund",
+                           "--prefer-offline", f"{PACKAGE}@{VERSION}"], capture_output=True, text=True, timeout=600)
+    found = _package(cache)
+    if proc.returncode != 0 or found is None:
         last = (proc.stderr.strip().splitlines() or ["no output"])[-1]
-        raise BakeError(f"{path.name}: glTF-Validator failed to run ({last}); run 'npm ci' in the repository")
-    return json.loads(proc.stdout)
+        raise BakeError(f"installing the Khronos glTF-Validator into {cache} with npm failed ({last}); run "
+                        f"'npm install --prefix {cache} {PACKAGE}@{VERSION}' or give --validator DIR")
+    return found
+
+
+def validate_many(paths: list[Path], validator: Path | None = None) -> list[dict]:
+    """The validator's JSON report for each of `paths`, in one Node.js process (issues.numErrors,
+    issues.messages[], each with a severity: 0 error, 1 warning, 2 info, 3 hint). `validator`: its package
+    folder (default: `find`). Raises BakeError when Node.js or the package is missing."""
+    if not paths:
+        return []
+    package = find(validator)
+    proc = subprocess.run([_node(), str(SCRIPT), str(package), *map(str, paths)], capture_output=True, text=True,
+                          timeout=300 + 10 * len(paths))
+    lines = proc.stdout.splitlines()
+    if proc.returncode != 0 or len(lines) != len(paths):
+        last = (proc.stderr.strip().splitlines() or ["no output"])[-1]
+        raise BakeError(f"{Path(paths[0]).name}: glTF-Validator failed to run ({last}; validator at {package})")
+    return [json.loads(line) for line in lines]
+
+
+def validate(path: Path, validator: Path | None = None) -> dict:
+    """The validator's JSON report for one file (`validate_many`)."""
+    return validate_many([path], validator)[0]

@@ -72,16 +72,18 @@ def _level_hash(path: Path) -> str:
         return ""
 
 
-def check_gltf(out: Path, manifest: dict, rep: Report) -> None:
-    for rel in sorted(manifest.get("files", {})):
-        if rel.endswith((".glb", ".gltf")) and (out / rel).is_file():
-            issues = gltf_validator.validate(out / rel)["issues"]
-            if issues["numErrors"]:
-                first = next((m for m in issues["messages"] if m["severity"] == 0), {})
-                rep.add("error", "GLTF_INVALID", f"{rel}: {issues['numErrors']} glTF-Validator error(s), first: "
-                        f"{first.get('code', '?')} {first.get('message', '')}")
-            elif issues["numWarnings"]:
-                rep.add("info", "GLTF_WARNINGS", f"{rel}: {issues['numWarnings']} glTF-Validator warning(s)")
+def check_gltf(out: Path, manifest: dict, rep: Report, validator: Path | None = None) -> None:
+    """Every glTF the manifest lists through the Khronos validator (`gltf_validator.find` locates it)."""
+    files = [rel for rel in sorted(manifest.get("files", {}))
+             if rel.endswith((".glb", ".gltf")) and (out / rel).is_file()]
+    for rel, report in zip(files, gltf_validator.validate_many([out / rel for rel in files], validator)):
+        issues = report["issues"]
+        if issues["numErrors"]:
+            first = next((m for m in issues["messages"] if m["severity"] == 0), {})
+            rep.add("error", "GLTF_INVALID", f"{rel}: {issues['numErrors']} glTF-Validator error(s), first: "
+                    f"{first.get('code', '?')} {first.get('message', '')}")
+        elif issues["numWarnings"]:
+            rep.add("info", "GLTF_WARNINGS", f"{rel}: {issues['numWarnings']} glTF-Validator warning(s)")
 
 
 def _embree_frames(occ: tuple, objs: list, sources: list, views: list, proj: np.ndarray, bounds: np.ndarray,
@@ -205,12 +207,13 @@ def check_visibility(out: Path, level_path: Path, rep: Report, count: int, seed:
                         "chunks": meta["chunks"], "chunk_triangles": meta["chunk_triangles"]})
 
 
-def validate(out: Path, count: int = 64, seed: int = 0, min_power: float | None = None, gpu: bool = False
-             ) -> Report:
+def validate(out: Path, count: int = 64, seed: int = 0, min_power: float | None = None, gpu: bool = False,
+             validator: Path | None = None) -> Report:
     """Check a baked directory (module docstring). Raises BakeError when it has no manifest. min_power: an
     occluder power (culls against the sources' own visual mesh as occluder) below it is an error. gpu: the
     visibility check on the GPU (`bake.preview.culling`: rasterized depth and ids, compute pyramid and
-    tests, each view's decisions checked against `bake.hzb` on the same depth)."""
+    tests, each view's decisions checked against `bake.hzb` on the same depth). validator: the Khronos
+    validator's package folder (default: `gltf_validator.find`)."""
     out = Path(out)
     path = out / "manifest.json"
     if not path.is_file():
@@ -218,7 +221,7 @@ def validate(out: Path, count: int = 64, seed: int = 0, min_power: float | None 
     manifest = json.loads(path.read_text())
     rep = Report()
     check_files(out, manifest, rep)
-    check_gltf(out, manifest, rep)
+    check_gltf(out, manifest, rep, validator)
     inputs = [Path(i["path"]) for i in manifest.get("inputs", []) if Path(i["path"]).is_file()]
     if inputs and not any(m["code"] == "STALE" for m in rep.messages):
         check_visibility(out, inputs[0], rep, count, seed, gpu)

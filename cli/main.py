@@ -148,15 +148,18 @@ def plan(level: Path, config_path, out, sets, only) -> None:
               help="Fail when the occluders cull less than this share of what their sources cull.")
 @click.option("--gpu", is_flag=True, help="Run the visibility check on the GPU (OpenGL 4.3 through EGL; "
               "llvmpipe without one), its decisions checked against the numpy reference.")
+@click.option("--validator", type=click.Path(file_okay=False, path_type=Path),
+              help="The Khronos glTF-Validator's npm package folder (default: $BAKE_GLTF_VALIDATOR, the source "
+                   "checkout's node_modules, or the user cache, where npm installs it on first use).")
 def validate(out: Path, json_path: Path | None, cameras: int, seed: int, min_power: float | None,
-             gpu: bool) -> None:
+             gpu: bool, validator: Path | None) -> None:
     """Check a baked directory: files against the manifest, inputs unchanged, glTF valid, and no object
     culled by the occluders while visible. Exit 0 clean, 1 on errors, 2 on bad usage."""
     from bake import validate as validate_mod
     from bake.files import atomic_write
 
     try:
-        rep = validate_mod.validate(out, cameras, seed, min_power, gpu)
+        rep = validate_mod.validate(out, cameras, seed, min_power, gpu, validator)
     except BakeError as e:
         _fail(str(e))
     for m in rep.messages:
