@@ -45,6 +45,34 @@ def canonical_json(value: Any) -> bytes:
     return (json.dumps(value, sort_keys=True, indent=1, allow_nan=False) + "\n").encode()
 
 
+#: Suffix of `atomic_write`'s temporary files, named .<file>.<pid>.<random>.tmp beside their target.
+TEMP_SUFFIX = ".tmp"
+_TEMP = re.compile(r"^\..+\.(\d+)\.[^.]+\.tmp$")
+
+
+def remove_stale(folder: Path) -> list[Path]:
+    """Remove the temporary files (`atomic_write`) under `folder` whose writer process is gone (a bake killed
+    while writing); a live writer's (another bake into the same folder) are kept. Returns those removed."""
+    removed = []
+    for path in Path(folder).rglob(f".*{TEMP_SUFFIX}"):
+        m = _TEMP.match(path.name)
+        if not m or not path.is_file():
+            continue
+        try:
+            os.kill(int(m.group(1)), 0)
+            continue  # alive (or pid reused: left for a later bake)
+        except ProcessLookupError:
+            pass
+        except (PermissionError, OverflowError, ValueError):
+            continue  # another user's live process, or not a pid
+        try:
+            path.unlink()
+            removed.append(path)
+        except FileNotFoundError:
+            pass
+    return removed
+
+
 def atomic_write(path: Path, data: bytes) -> None:
     """Write `data` to `path` through a temporary file in the same folder and a rename.
 
@@ -52,7 +80,8 @@ def atomic_write(path: Path, data: bytes) -> None:
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    # The writer's pid in the name: a later bake removes the files of writers no longer alive (`remove_stale`).
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{os.getpid()}.", suffix=TEMP_SUFFIX, dir=path.parent)
     try:
         os.fchmod(fd, _FILE_MODE)  # mkstemp makes 0600; outputs are ordinary files for the team to read
         with os.fdopen(fd, "wb") as f:

@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Callable
 
 from . import __version__, config as config_mod, output, report, settings as settings_mod
-from .files import BakeError, atomic_write, canonical_json
+from .files import BakeError, atomic_write, canonical_json, remove_stale
 from .registry import STAGES
 from .scene import Level, SceneObject, load_level
 from .stage import Context, Outputs, Stage
@@ -155,6 +155,8 @@ def run(plan: Plan, jobs: int = 1, progress: Callable[[str, int], Callable[[int]
     """
     start = time.perf_counter()
     out = plan.out
+    if out.is_dir():
+        remove_stale(out)  # what a bake killed while writing left behind
     results: dict[str, list[tuple]] = {}
     walls: dict[str, float] = {}
     for sp in plan.stages:

@@ -2,15 +2,21 @@
 from __future__ import annotations
 
 import json
+import os
+import signal
+import subprocess
+import sys
 
 import numpy as np
 import trimesh
+from click.testing import CliRunner
 
 from bake import config, gltf, pipeline, sampling, tasks
 from bake.files import sha256_file
 from bake.gltf_validator import validate
 from bake.images import read_exr
 from bake.scene import add_mesh, load_level
+from cli.main import main
 from conftest import bake_objects, grid, quad, read_ao, write_level
 
 
@@ -299,3 +305,33 @@ def test_moved_prop_keeps_its_self_ao_bytes_and_rebakes_nothing(tmp_path):
     for texture in ("lightmaps/page_0.exr", "fields/crate.exr"):  # pixels equal (headers name the input)
         a, b = (read_exr(tmp_path / d / texture)[0] for d in ("out_near", "fresh"))
         assert a.keys() == b.keys() and all(np.array_equal(a[c], b[c]) for c in a), texture
+
+
+def test_a_bake_killed_while_writing_leaves_temp_files_the_next_bake_removes(tmp_path):
+    """kill -9 in the write phase (the process kills itself at its third rename, its temporary file written
+    and synced): a temporary file is left in OUT; the next bake removes it (its writer is gone), leaves no
+    other, and OUT is as a clean bake's. A live writer's temporary file is kept."""
+    level = write_level(tmp_path / "level.glb", _scene())
+    script = ("import os, signal, sys\n"
+              "calls = []\n"
+              "real = os.replace\n"
+              "def replace(a, b):\n"
+              "    calls.append(a)\n"
+              "    if len(calls) == 3:\n"
+              "        os.kill(os.getpid(), signal.SIGKILL)\n"
+              "    real(a, b)\n"
+              "os.replace = replace\n"
+              "from cli.main import main\n"
+              "main(sys.argv[1:])\n")
+    args = ["level", str(level), "-o", str(tmp_path / "out"), "-c", "pipeline.yaml", "--jobs", "1",
+            "--set", "vertex_ao.samples=16", "--set", "lightmap_ao.receivers=[]", "--set", "ao_fields.receivers=[]"]
+    proc = subprocess.run([sys.executable, "-c", script, *args], capture_output=True, text=True)
+    assert proc.returncode == -signal.SIGKILL, proc.stderr
+    left = list((tmp_path / "out").rglob(".*.tmp"))
+    assert len(left) == 1
+    live = tmp_path / "out" / f".other.glb.{os.getpid()}.abc123.tmp"  # this process is alive
+    live.write_bytes(b"x")
+    assert CliRunner().invoke(main, args).exit_code == 0
+    assert list((tmp_path / "out").rglob(".*.tmp")) == [live]
+    live.unlink()
+    assert CliRunner().invoke(main, ["validate", str(tmp_path / "out"), "--cameras", "4"]).exit_code == 0
