@@ -44,6 +44,9 @@ def load(path: Path | None, known_stages: set[str]) -> Config:
     unknown = sorted(set(stages) - known_stages)
     if unknown:
         raise BakeError(f"{path}: unknown stage(s) {unknown} (known: {sorted(known_stages)})")
+    for name, params in stages.items():
+        if params is not None and not isinstance(params, dict):
+            raise BakeError(f"{path}: stages.{name} must map parameter names to values, got {params!r:.60}")
     return Config(tags, {k: dict(v or {}) for k, v in stages.items()}, path)
 
 

@@ -42,26 +42,46 @@ class Document:
     path: Path | None = None
 
 
-def _resolve_uri(uri: str, base: Path, what: str) -> bytes:
-    """Bytes behind a glTF URI: a data URI, or a relative path that must stay inside `base`."""
+#: Largest data: URI payload read (base64 characters): bigger buffers belong in the GLB or a .bin file.
+MAX_DATA_URI = 64 << 20
+#: Largest buffer read (bytes): far above any level a bake handles on one machine.
+MAX_BUFFER = 4 << 30
+
+
+def _resolve_uri(uri: str, base: Path, what: str, declared: int | None = None, used: int | None = None) -> bytes:
+    """Bytes behind a glTF URI: a data URI, or a relative path that must stay inside `base`. With
+    `declared` (a buffer's byteLength) the data must hold that many bytes; with `used`, only the first
+    `used` bytes are read (what the bufferViews reach), never the rest of a huge file."""
     if not isinstance(uri, str) or "\0" in unquote(uri):
         raise BakeError(f"{what}: URI must be a string without NUL characters")
     if uri.startswith("data:"):
         head, _, payload = uri.partition(",")
         if not head.endswith(";base64"):
             raise BakeError(f"{what}: only base64 data URIs are supported")
+        if len(payload) > MAX_DATA_URI:
+            raise BakeError(f"{what}: data URI of {len(payload) / 2 ** 20:.0f} MiB exceeds the "
+                            f"{MAX_DATA_URI >> 20} MiB cap: store the buffer in the GLB or a .bin file")
+        size = len(payload) // 4 * 3 - len(payload[-2:]) + len(payload[-2:].rstrip("="))
+        if used is not None:
+            payload = payload[:-(-used // 3) * 4]  # the base64 quads holding the first `used` bytes
         try:
-            return base64.b64decode(payload, validate=True)
+            data = base64.b64decode(payload, validate=True)[:used]
         except ValueError:
             raise BakeError(f"{what}: data URI is not valid base64") from None
-    if ":" in uri.split("/")[0] or uri.startswith("/") or uri.startswith("\\"):
-        raise BakeError(f"{what}: external URI '{uri}' refused (absolute path or scheme)")
-    target = (base / unquote(uri)).resolve()
-    if not target.is_relative_to(base.resolve()):
-        raise BakeError(f"{what}: external URI '{uri}' refused (leaves the level's folder)")
-    if not target.is_file():
-        raise BakeError(f"{what}: external file '{uri}' not found")
-    return target.read_bytes()
+    else:
+        if ":" in uri.split("/")[0] or uri.startswith("/") or uri.startswith("\\"):
+            raise BakeError(f"{what}: external URI '{uri}' refused (absolute path or scheme)")
+        target = (base / unquote(uri)).resolve()
+        if not target.is_relative_to(base.resolve()):
+            raise BakeError(f"{what}: external URI '{uri}' refused (leaves the level's folder)")
+        if not target.is_file():
+            raise BakeError(f"{what}: external file '{uri}' not found")
+        size = target.stat().st_size
+        with open(target, "rb") as f:
+            data = f.read(-1 if used is None else used)
+    if declared is not None and size < declared:
+        raise BakeError(f"{what} holds {size} bytes, declares {declared}")
+    return data
 
 
 #: Top-level arrays whose items are objects (glTF 2.0 schema).
@@ -115,6 +135,9 @@ def _type_problem(js: dict) -> str | None:
 def read(path: Path) -> Document:
     """Read a .gltf or .glb file; external buffers are loaded (safely), images are left untouched."""
     path = Path(path)
+    if path.stat().st_size > MAX_BUFFER:
+        raise BakeError(f"{path.name}: {path.stat().st_size / 2 ** 30:.1f} GiB, over the {MAX_BUFFER >> 30} GiB "
+                        f"this tool reads")
     data = path.read_bytes()
     bin_chunk = None
     if data[:4] == b"glTF":
@@ -123,13 +146,26 @@ def read(path: Path) -> Document:
         magic, version, length = struct.unpack_from("<III", data, 0)
         if version != 2:
             raise BakeError(f"{path.name}: GLB version {version} is not 2")
+        if length != len(data):
+            raise BakeError(f"{path.name}: GLB header declares {length} bytes, the file has {len(data)}")
         offset, chunks = 12, []
-        while offset + 8 <= min(length, len(data)):
+        while offset < length:
+            if offset + 8 > length:
+                raise BakeError(f"{path.name}: GLB chunk header at byte {offset} is truncated")
             clen, ctype = struct.unpack_from("<II", data, offset)
+            if clen % 4:
+                raise BakeError(f"{path.name}: GLB chunk at byte {offset} has a length not a multiple of 4 ({clen})")
+            if offset + 8 + clen > length:
+                raise BakeError(f"{path.name}: GLB chunk at byte {offset} runs past the end of the file")
+            if ctype in (CHUNK_JSON, CHUNK_BIN) and any(t == ctype for t, _ in chunks):
+                raise BakeError(f"{path.name}: GLB has a second {'JSON' if ctype == CHUNK_JSON else 'BIN'} chunk")
             chunks.append((ctype, data[offset + 8: offset + 8 + clen]))
             offset += 8 + clen
         if not chunks or chunks[0][0] != CHUNK_JSON:
-            raise BakeError(f"{path.name}: GLB has no JSON chunk")
+            raise BakeError(f"{path.name}: GLB has no JSON chunk first")
+        if any(t == CHUNK_BIN for t, _ in chunks[2:]) or (len(chunks) > 1 and chunks[1][0] != CHUNK_BIN
+                                                            and any(t == CHUNK_BIN for t, _ in chunks)):
+            raise BakeError(f"{path.name}: GLB's BIN chunk must come right after the JSON chunk")
         try:
             doc_json = json.loads(chunks[0][1].decode("utf-8"))
         except (UnicodeDecodeError, json.JSONDecodeError) as e:
@@ -154,20 +190,33 @@ def read(path: Path) -> Document:
     for i, buf in enumerate(doc_json.get("buffers", [])):
         if not isinstance(buf, dict):
             raise BakeError(f"{path.name}: buffer {i} is not an object")
+        declared = integer(buf, "byteLength", f"{path.name}: buffer {i}", lo=1)
+        if min(declared, _used(doc_json, i)) > MAX_BUFFER:
+            raise BakeError(f"{path.name}: buffer {i}: its bufferViews use over the {MAX_BUFFER >> 30} GiB "
+                            f"this tool reads")
         if "uri" in buf:
-            content = _resolve_uri(buf["uri"], path.parent, f"{path.name}: buffer {i}")
+            content = _resolve_uri(buf["uri"], path.parent, f"{path.name}: buffer {i}", declared,
+                                   min(declared, _used(doc_json, i)))
+            declared = len(content)
         elif i == 0 and bin_chunk is not None:
             content = bin_chunk
         else:
             raise BakeError(f"{path.name}: buffer {i} has no data")
-        declared = integer(buf, "byteLength", f"{path.name}: buffer {i}", lo=1)
         if len(content) < declared:
             raise BakeError(f"{path.name}: buffer {i} holds {len(content)} bytes, declares {declared}")
         buffers.append(content)
     for i, img in enumerate(doc_json.get("images", [])):
         if isinstance(img, dict) and "uri" in img and not str(img["uri"]).startswith("data:"):
-            _resolve_uri(img["uri"], path.parent, f"{path.name}: image {i}")
+            _resolve_uri(img["uri"], path.parent, f"{path.name}: image {i}", used=0)  # exists, inside
     return Document(doc_json, buffers, path)
+
+
+def _used(js: dict, buffer: int) -> int:
+    """Bytes of buffer `buffer` its bufferViews reach (0 when none uses it); views are checked later."""
+    ends = [v.get("byteOffset", 0) + v.get("byteLength", 0) for v in js.get("bufferViews", [])
+            if isinstance(v, dict) and v.get("buffer") == buffer
+            and all(isinstance(v.get(k, 0), int) and not isinstance(v.get(k, 0), bool) for k in ("byteOffset", "byteLength"))]
+    return max(0, max(ends, default=0))
 
 
 #: Elements one accessor may declare: far above any real mesh, far below an allocation that takes a machine down.

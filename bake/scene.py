@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import gltf
+from . import conformance, gltf
 from .files import BakeError, sha256_bytes
 from .geometry import face_cross, positions, ranks
 
@@ -482,6 +482,7 @@ def load_level(path: Path, tag_rules: dict[str, list[str]] | None = None) -> Lev
     where = path.name
     try:
         doc = _obj_document(path) if suffix == ".obj" else gltf.read(path)
+        warnings += conformance.conform(doc, path.name)
         where = "the node hierarchy"
         worlds = world_matrices(doc.json)
         for i in sorted(worlds):

@@ -119,7 +119,7 @@ def test_declared_count_larger_than_buffer_is_an_error(tmp_path):
     body = doc.buffers[0]
     data = struct.pack("<III", gltf.GLB_MAGIC, 2, 28 + len(js) + len(body)) + struct.pack("<II", len(js), gltf.CHUNK_JSON)
     path.write_bytes(data + js + struct.pack("<II", len(body), gltf.CHUNK_BIN) + body)
-    with pytest.raises(BakeError, match=r"^liar: primitive 0: accessor 0 declares 1000 elements"):
+    with pytest.raises(BakeError, match=r"^liar: primitive 0: POSITION: accessor 0 declares 1000 elements"):
         load_level(path)
 
 
