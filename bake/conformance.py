@@ -41,6 +41,7 @@ def conform(doc: gltf.Document, name: str) -> list[str]:
     warnings: list[str] = []
     js = doc.json
     _extensions(js, name, warnings)
+    _hints(js, name, warnings)
     _references(js, len(doc.buffers), name, warnings)
     _matrices(js, name)
     _skins(js, warnings)
@@ -57,6 +58,41 @@ def _extensions(js: dict, name: str, warnings: list[str]) -> None:
         if ext not in used:
             used.append(ext)
             warnings.append(f"{name}: extension {ext} is required but was not listed as used: added")
+
+
+#: Optional properties that only hint (dropped with a warning when their value is not one the schema
+#: allows): (array, property, allowed values).
+_HINTS = (("bufferViews", "target", (34962, 34963)),)
+#: Properties whose value changes what the data mean (refused when not one the schema allows).
+_ENUMS = (("accessors", "normalized", (True, False)), ("bufferViews", "byteStride", tuple(range(4, 253, 4))))
+
+
+def _hints(js: dict, name: str, warnings: list[str]) -> None:
+    """Schema values of properties the bake passes through without reading (the validator checks them)."""
+    if "scene" in js and not js.get("scenes"):
+        warnings.append(f"{name}: 'scene' {js.pop('scene')!r} names a scene, but there are none: dropped")
+    for array, key, allowed in _HINTS:
+        for i, item in enumerate(js.get(array, [])):
+            if key in item and not _one_of(item[key], allowed):
+                warnings.append(f"{name}: {array}[{i}].{key} {item.pop(key)!r:.40} is not one of {list(allowed)}: "
+                                f"dropped")
+    for array, key, allowed in _ENUMS:
+        for i, item in enumerate(js.get(array, [])):
+            if key in item and not _one_of(item[key], allowed):
+                raise BakeError(f"{name}: {array}[{i}].{key} {item[key]!r:.40} is not one the glTF schema allows")
+    for i, node in enumerate(js.get("nodes", [])):
+        if "matrix" in node and any(k in node for k in ("translation", "rotation", "scale")):
+            raise BakeError(f"{name}: node {i} has both 'matrix' and translation/rotation/scale")
+        q = node.get("rotation")
+        if isinstance(q, list) and len(q) == 4 and all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                                       for v in q):
+            length = float(np.linalg.norm(q))
+            if not abs(length - 1.0) <= UNIT_TOLERANCE:
+                raise BakeError(f"{name}: node {i}: 'rotation' is not a unit quaternion (length {length:.4g})")
+
+
+def _one_of(value, allowed: tuple) -> bool:
+    return any(type(value) is type(a) and value == a for a in allowed)
 
 
 def _count(js: dict, key: str) -> int:
