@@ -73,6 +73,18 @@ def remove_stale(folder: Path) -> list[Path]:
     return removed
 
 
+def memory_available() -> int | None:
+    """Bytes of memory available to a new allocation without swapping (Linux MemAvailable), or None."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
 def atomic_write(path: Path, data: bytes) -> None:
     """Write `data` to `path` through a temporary file in the same folder and a rename.
 

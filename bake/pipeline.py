@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Callable
 
 from . import __version__, config as config_mod, output, report, settings as settings_mod
-from .files import BakeError, atomic_write, canonical_json, remove_stale
+from .files import BakeError, atomic_write, canonical_json, memory_available, remove_stale
 from .registry import STAGES
 from .scene import Level, SceneObject, load_level
 from .stage import Context, Outputs, Stage
@@ -117,6 +117,33 @@ def _set_tasks(plan: Plan, sp: StagePlan, handed: list) -> None:
                             f"so its outputs cannot be kept; bake without --only, or add --only {sp.name}")
 
 
+def memory_needed(plan: Plan, jobs: int = 1) -> tuple[int, dict[str, int]]:
+    """A lower bound of the bake's peak memory (bytes), and per stage: every result is kept until the
+    outputs are written (`Stage.memory`'s first bound, baked or cached), plus the `jobs` largest bakes'
+    working memory at once."""
+    kept, working = {}, []
+    for sp in plan.stages:
+        stage = STAGES[sp.name]
+        if sp.skipped or stage.memory is None:
+            continue
+        bounds = [(stage.memory(t), sp.cached[t.name]) for t in sp.tasks]
+        kept[sp.name] = sum(k for (k, _), _ in bounds)
+        working += [w for (_, w), cached in bounds if not cached]
+    return sum(kept.values()) + sum(sorted(working)[-max(1, jobs):]), kept
+
+
+def check_memory(plan: Plan, jobs: int = 1) -> None:
+    """Refuse (BakeError, before any ray) a bake whose lower bound (`memory_needed`) exceeds the memory
+    available, naming the stages' shares and what to lower."""
+    available = memory_available()
+    need, kept = memory_needed(plan, jobs)
+    if available is not None and need > available:
+        shares = ", ".join(f"{k} {v / 2 ** 30:.1f} GiB" for k, v in sorted(kept.items(), key=lambda kv: -kv[1]) if v)
+        raise BakeError(f"the bake needs at least {need / 2 ** 30:.1f} GiB ({shares}; the rest working memory) and "
+                        f"{available / 2 ** 30:.1f} GiB are available: lower lightmap_ao.texels_per_unit or "
+                        f"max_resolution, raise ao_fields.voxel_size or lower its max_resolution, or use --jobs 1")
+
+
 def describe(plan: Plan) -> list[str]:
     """Human-readable lines: what would run and why."""
     lines = [f"level {plan.level.path} ({len(plan.level.objects)} objects) -> {plan.out}",
@@ -134,6 +161,10 @@ def describe(plan: Plan) -> list[str]:
             why = "unchanged: cached" if sp.cached[t.name] else "new or changed"
             inst = f" x{len(t.objects)} instances" if len(t.objects) > 1 else ""
             lines.append(f"  {t.name}{inst}: {why}")
+    need, _ = memory_needed(plan)
+    available = memory_available()
+    lines.append(f"memory: at least {need / 2 ** 20:.0f} MiB with one job"
+                 + (f" ({available / 2 ** 30:.1f} GiB available)" if available is not None else ""))
     return lines
 
 
@@ -154,6 +185,7 @@ def run(plan: Plan, jobs: int = 1, progress: Callable[[str, int], Callable[[int]
     progress(stage, total_rays) returns a callback taking rays done; None runs silently.
     """
     start = time.perf_counter()
+    check_memory(plan, jobs)
     out = plan.out
     if out.is_dir():
         remove_stale(out)  # what a bake killed while writing left behind

@@ -157,7 +157,8 @@ class Stage:
     bytes) -> the result, cached. outputs(rows, context) -> Outputs, from (task, result) rows of every
     task. idle(settings): why the stage has nothing to do when it has no tasks. folder and patterns: the
     files in OUT/folder it owns, pruned when a run no longer writes them. counts: per-object report fields
-    summed in the stage's totals.
+    summed in the stage's totals. memory(task) -> (bytes its result keeps until the outputs are
+    written, bytes its bake needs besides): lower bounds (`bake.pipeline.check_memory`).
 
     Stages that hand work on (vertex_ao passes the props too coarse for vertex AO to the lightmaps): the
     upstream stage's hands_over(rows) gives the tasks it hands on; the downstream stage names it in
@@ -181,6 +182,7 @@ class Stage:
     counts: tuple[str, ...] = ()
     after: str | None = None
     hands_over: Callable[[list[tuple[Task, Any]]], list[Task]] | None = None
+    memory: Callable[[Task], tuple[int, int]] | None = None
 
     @functools.cached_property
     def code_version(self) -> str:

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -12,6 +13,7 @@ import trimesh
 from click.testing import CliRunner
 
 from bake import config, gltf, pipeline, sampling, tasks
+from bake.fields import stage as fields_stage
 from bake.files import sha256_file
 from bake.gltf_validator import validate
 from bake.images import read_exr
@@ -335,3 +337,30 @@ def test_a_bake_killed_while_writing_leaves_temp_files_the_next_bake_removes(tmp
     assert list((tmp_path / "out").rglob(".*.tmp")) == [live]
     live.unlink()
     assert CliRunner().invoke(main, ["validate", str(tmp_path / "out"), "--cameras", "4"]).exit_code == 0
+
+
+def test_a_bake_that_cannot_fit_in_memory_is_refused_before_any_ray(tmp_path, monkeypatch):
+    """Fields at 256 nodes along their longest side: the bound is 33 bytes per node of every field (kept
+    until written) plus 72 per node of the largest (baking, one job). With one byte less available
+    (MemAvailable, read through `pipeline.memory_available`, set here) the bake is one error line naming
+    the fields' share, exit 2, nothing written; `bake plan` prints the bound; with one byte more it passes."""
+    level = write_level(tmp_path / "level.glb", _scene())
+    sets = ["vertex_ao.receivers=[]", "lightmap_ao.receivers=[]", "ao_fields.max_resolution=256",
+            "ao_fields.resolution=256"]
+    cfg = config.with_overrides(config.load("pipeline.yaml", set(pipeline.STAGES)), sets, set(pipeline.STAGES))
+    plan = pipeline.make_plan(load_level(level, cfg.tags), cfg, tmp_path / "out")
+    fields = next(sp for sp in plan.stages if sp.name == "ao_fields")
+    nodes = [math.prod(fields_stage.object_grid(t.subject, t.settings)[0].dims) for t in fields.tasks]
+    need, kept = pipeline.memory_needed(plan)
+    assert max(nodes) > 200 ** 3 and kept == {"ao_fields": 33 * sum(nodes)}
+    assert need == 33 * sum(nodes) + 72 * max(nodes)
+    args = ["level", str(level), "-o", str(tmp_path / "out"), "-c", "pipeline.yaml", "--jobs", "1"] + [
+        x for a in sets for x in ("--set", a)]
+    monkeypatch.setattr(pipeline, "memory_available", lambda: need - 1)
+    res = CliRunner().invoke(main, args)
+    assert res.exit_code == 2 and not (tmp_path / "out").exists(), res.output
+    assert res.output.count("\n") == 1 and f"needs at least {need / 2 ** 30:.1f} GiB (ao_fields " in res.output
+    planned = CliRunner().invoke(main, ["plan", *[a for a in args[1:] if a not in ("--jobs", "1")]]).output
+    assert f"memory: at least {need / 2 ** 20:.0f} MiB with one job" in planned, planned
+    monkeypatch.setattr(pipeline, "memory_available", lambda: need + 1)
+    pipeline.check_memory(plan)

@@ -113,7 +113,9 @@ def _local(obj: SceneObject) -> np.ndarray:
 
 def object_grid(obj: SceneObject, s: Settings) -> tuple[grid_mod.Grid, float]:
     """The grid of `obj` under settings `s` (`grid.make_grid`)."""
-    return grid_mod.make_grid(_local(obj), obj.linear, s.distance, s.voxel_size, s.resolution, s.max_resolution)
+    # `resolution`, when given, decides the spacing instead of voxel_size (its documented meaning).
+    voxel = None if s.resolution is not None else s.voxel_size
+    return grid_mod.make_grid(_local(obj), obj.linear, s.distance, voxel, s.resolution, s.max_resolution)
 
 
 def tasks(level: Level, settings_for: Callable[[SceneObject], Settings]) -> list[Task]:
@@ -253,6 +255,14 @@ def estimate_rays(task: Task) -> int:
     return (nx - 2) * (ny - 2) * (nz - 2) * (s.replicates * s.net_size + probe)
 
 
+def memory(task: Task) -> tuple[int, int]:
+    """Lower bounds of a task's memory (`Stage.memory`): its grid's nodes kept as float32 RGBA, SE and
+    samples, flags and interior indices (33 bytes), and while baking the float64 values and the filled
+    copy (72)."""
+    nodes = math.prod(object_grid(task.subject, task.settings)[0].dims)
+    return 33 * nodes, 72 * nodes
+
+
 def bake_tasks(tasks: list[Task], jobs: int = 1, progress: Callable[[int], None] | None = None) -> list[Result]:
     """Bake several tasks, results in input order (`bake.tasks.bake_all`)."""
     return tasks_mod.bake_all(tasks, bake, estimate_rays, jobs, progress)
@@ -319,4 +329,4 @@ def outputs(rows: list[tuple[Task, Result]], context: Context) -> Outputs:
 
 
 STAGE = Stage(NAME, __name__, Settings, tasks, bake_tasks, estimate_rays, result_bytes, load_result, outputs,
-              folder=FOLDER, patterns=("*.exr", "*.json"), counts=("nodes", "inside_nodes"))
+              folder=FOLDER, patterns=("*.exr", "*.json"), counts=("nodes", "inside_nodes"), memory=memory)

@@ -273,6 +273,15 @@ def estimate_rays(task: Task) -> int:
     return int(min(texels, s.max_resolution ** 2) * (s.replicates * s.net_size + probe))
 
 
+def memory(task: Task) -> tuple[int, int]:
+    """Lower bounds of a task's memory (`Stage.memory`): its rectangle's texels (at least its surface at
+    the density, or a quarter of max_resolution^2 when that is less) kept as float32 AO, flags, SE and
+    samples (13 bytes), and while baking at least the float64 image, values and probe fractions (40)."""
+    s = task.settings
+    texels = min(charts.surface_area(task.subject) * s.texels_per_unit ** 2, s.max_resolution ** 2 / 4)
+    return int(13 * texels), int(40 * texels)
+
+
 def bake_tasks(tasks: list[Task], jobs: int = 1, progress: Callable[[int], None] | None = None) -> list[Result]:
     """Bake several tasks, results in input order (`bake.tasks.bake_all`)."""
     return tasks_mod.bake_all(tasks, bake, estimate_rays, jobs, progress)
@@ -320,5 +329,5 @@ def outputs(rows: list[tuple[Task, Result]], context: Context) -> Outputs:
 
 
 STAGE = Stage(NAME, __name__, Settings, tasks, bake_tasks, estimate_rays, result_bytes, load_result, outputs,
-              folder=FOLDER, patterns=("page_*.exr",), after="vertex_ao",
+              folder=FOLDER, patterns=("page_*.exr",), after="vertex_ao", memory=memory,
               counts=("texels", "invalid_found", "invalid_filled", "invalid_unresolved", "padding_texels"))
