@@ -103,15 +103,15 @@ def _write(path: Path, data: bytes) -> Path:
 
 # ---- mutations -------------------------------------------------------------------------------------------
 
-def _paths(value, prefix=()):
-    """Every (path, value) in a JSON tree."""
-    yield prefix, value
+def json_paths(value, prefix=()):
+    """Every path (tuple of keys and indices) in a JSON tree, the root's () first."""
+    yield prefix
     if isinstance(value, dict):
         for k, v in value.items():
-            yield from _paths(v, prefix + (k,))
+            yield from json_paths(v, prefix + (k,))
     elif isinstance(value, list):
         for i, v in enumerate(value):
-            yield from _paths(v, prefix + (i,))
+            yield from json_paths(v, prefix + (i,))
 
 
 def _odd_value(rng: random.Random, old):
@@ -131,7 +131,7 @@ def mutate_json(js: dict, rng: random.Random) -> dict:
     skins, matrices, extensions, counts, byteLength, deep nesting)."""
     js = copy.deepcopy(js)
     for _ in range(rng.randint(1, 3)):
-        paths = [p for p, _ in _paths(js) if p]
+        paths = [p for p in json_paths(js) if p]
         op = rng.random()
         if op < 0.2 and paths:
             path = rng.choice(paths)
@@ -266,7 +266,7 @@ def mutate_yaml(text: bytes, rng: random.Random) -> bytes:
         return mutate_bytes(text, rng)
     cfg = yaml.safe_load(text)
     for _ in range(rng.randint(1, 3)):
-        path = rng.choice([p for p, _ in _paths(cfg) if p])
+        path = rng.choice([p for p in json_paths(cfg) if p])
         parent = _get(cfg, path[:-1])
         if rng.random() < 0.15 and isinstance(parent, dict):
             parent["unknown_key"] = 1

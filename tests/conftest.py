@@ -1,6 +1,8 @@
 """Shared test scaffolding: small levels written as real glTF files and baked through the real pipeline."""
 from __future__ import annotations
 
+import json
+import struct
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -43,6 +45,15 @@ def merge(*parts):
         faces.append(f + off)
         off += len(v)
     return np.concatenate(verts), np.concatenate(faces)
+
+
+def glb_bytes(js: dict, body: bytes) -> bytes:
+    """A GLB of JSON `js` and BIN chunk `body` (both padded), as a careless exporter might write it."""
+    text = json.dumps(js).encode()
+    text += b" " * (-len(text) % 4)
+    body += b"\0" * (-len(body) % 4)
+    return (struct.pack("<III", gltf.GLB_MAGIC, 2, 28 + len(text) + len(body))
+            + struct.pack("<II", len(text), gltf.CHUNK_JSON) + text + struct.pack("<II", len(body), gltf.CHUNK_BIN) + body)
 
 
 def write_level(path: Path, objects: list[dict]) -> Path:

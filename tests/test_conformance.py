@@ -17,7 +17,7 @@ from bake.files import BakeError
 from bake.gltf_validator import validate_many
 from bake.scene import load_level
 from cli.main import main
-from conftest import box, write_level
+from conftest import box, glb_bytes, write_level
 
 SETS = ["--set", "vertex_ao.samples=16", "--set", "lightmap_ao.receivers=[]", "--set", "ao_fields.receivers=[]",
         "--set", "occluders.sources=[]"]
@@ -31,14 +31,6 @@ def _level(tmp_path):
                                                {"name": "crate", "vertices": cv, "faces": cf,
                                                 "normals": (cv - [0, 0.3, 0]) / np.linalg.norm(cv - [0, 0.3, 0], axis=1)[:, None]}])
     return gltf.read(path)
-
-
-def _glb(js: dict, body: bytes) -> bytes:
-    text = json.dumps(js).encode()
-    text += b" " * (-len(text) % 4)
-    body += b"\0" * (-len(body) % 4)
-    return (struct.pack("<III", gltf.GLB_MAGIC, 2, 28 + len(text) + len(body)) + struct.pack("<II", len(text), gltf.CHUNK_JSON)
-            + text + struct.pack("<II", len(body), gltf.CHUNK_BIN) + body)
 
 
 def _bake(tmp_path, data: bytes, name="lvl.glb"):
@@ -82,7 +74,7 @@ def test_repairs_warn_and_the_output_validates(tmp_path):
         body = edit(js, doc)
         folder = tmp_path / f"case{k}"
         folder.mkdir()
-        data = _glb(js, body if isinstance(body, bytes) else doc.buffers[0])
+        data = glb_bytes(js, body if isinstance(body, bytes) else doc.buffers[0])
         res = _bake(folder, data)
         assert res.exit_code == 0, (name, res.output)
         assert warning in res.output, (name, res.output)
@@ -110,7 +102,7 @@ def test_refusals_are_one_line_and_write_nothing(tmp_path, edit, message):
     doc = _level(tmp_path)
     js = json.loads(json.dumps(doc.json))
     edit(js)
-    res = _bake(tmp_path, _glb(js, doc.buffers[0]))
+    res = _bake(tmp_path, glb_bytes(js, doc.buffers[0]))
     assert res.exit_code == 2 and not (tmp_path / "out").exists(), res.output
     errors = [ln for ln in res.output.splitlines() if not ln.startswith("warning: ")]
     assert len(errors) == 1 and errors[0].startswith("error: "), res.output

@@ -5,7 +5,6 @@ The long run, through whole bakes, is benchmarks/fuzz.py."""
 from __future__ import annotations
 
 import json
-import struct
 
 import numpy as np
 import pytest
@@ -17,7 +16,8 @@ from bake.files import BakeError
 from bake.gltf_validator import validate_many
 from bake.scene import load_level
 from cli.main import STAGES
-from conftest import box, write_level
+from benchmarks.fuzz import json_paths
+from conftest import box, glb_bytes, write_level
 
 FUZZ = settings(max_examples=150, derandomize=True, deadline=None, database=None,
                 suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
@@ -38,21 +38,11 @@ def seed(tmp_path_factory):
     return path.read_bytes(), gltf.read(path)
 
 
-def _paths(value, prefix=()):
-    yield prefix
-    if isinstance(value, dict):
-        for k, v in value.items():
-            yield from _paths(v, prefix + (k,))
-    elif isinstance(value, list):
-        for i, v in enumerate(value):
-            yield from _paths(v, prefix + (i,))
-
-
 def _edit(js, edits):
     """Apply (path choice, new value or None to delete) edits to a copy of `js`."""
     js = json.loads(json.dumps(js))
     for choice, value in edits:
-        paths = [p for p in _paths(js) if p]
+        paths = [p for p in json_paths(js) if p]
         path = paths[choice % len(paths)]
         parent = js
         for k in path[:-1]:
@@ -62,13 +52,6 @@ def _edit(js, edits):
         else:
             parent[path[-1]] = value
     return js
-
-
-def _glb(js: dict, body: bytes) -> bytes:
-    text = json.dumps(js).encode()
-    text += b" " * (-len(text) % 4)
-    return (struct.pack("<III", gltf.GLB_MAGIC, 2, 28 + len(text) + len(body)) + struct.pack("<II", len(text), gltf.CHUNK_JSON)
-            + text + struct.pack("<II", len(body), gltf.CHUNK_BIN) + body)
 
 
 def _one_line(fn) -> object | None:
@@ -101,7 +84,7 @@ def _write(path, data):
 def test_mutated_gltf_json_loads_or_is_one_error_line(seed, loaded, tmp_path, edits):
     data, doc = seed
     path = tmp_path / "m.glb"
-    path.write_bytes(_glb(_edit(doc.json, edits), doc.buffers[0]))
+    path.write_bytes(glb_bytes(_edit(doc.json, edits), doc.buffers[0]))
     level = _one_line(lambda: load_level(path))
     if level is not None:
         loaded(level)
