@@ -27,7 +27,7 @@ from .geometry import face_cross
 
 #: Required extensions a bake carries through unchanged (materials and textures: the bake reads neither).
 CARRIED_REQUIRED = ("KHR_materials_", "KHR_texture_transform", "KHR_texture_basisu", "EXT_texture_webp",
-                    "KHR_lights_punctual")
+                    "KHR_lights_punctual", "KHR_mesh_quantization")
 #: The validator's tolerance on a unit vector's length (glTF-Validator `unitLengthThresholdVec3`).
 UNIT_TOLERANCE = 0.00674
 #: Orthogonality tolerance of a node matrix's columns (cosine of the angle between two columns).
@@ -203,7 +203,12 @@ def _matrices(js: dict, name: str) -> None:
     for i, node in enumerate(js.get("nodes", [])):
         if "matrix" not in node or not isinstance(node["matrix"], list) or len(node["matrix"]) != 16:
             continue  # a matrix of the wrong shape is the scene's error, with the node's name
-        m = np.asarray(node["matrix"], dtype=np.float64).reshape(4, 4).T
+        try:
+            m = np.asarray(node["matrix"], dtype=np.float64).reshape(4, 4).T
+        except (TypeError, ValueError, OverflowError):
+            continue  # not 16 finite numbers: the scene's error, with the node's name
+        if not np.all(np.isfinite(m)):
+            continue
         norms = np.linalg.norm(m[:3, :3], axis=0)
         columns = m[:3, :3] / np.where(norms > 0, norms, 1.0)  # a zero scale (a hidden object) is TRS
         cosines = np.abs(columns.T @ columns - np.diag(columns.T @ columns).clip(0, 1) * np.eye(3))
@@ -236,7 +241,7 @@ def _raw(doc: gltf.Document, i: int, what: str) -> np.ndarray:
                             doc.buffers)
         i = 0
     values = gltf.accessor(doc, i, what)
-    return values.reshape(len(values), -1)
+    return values.reshape(len(values), gltf.TYPE_SIZES[acc["type"]])
 
 
 def _bounds(doc: gltf.Document, name: str, warnings: list[str]) -> None:
@@ -295,9 +300,12 @@ def _normals(doc: gltf.Document, name: str, warnings: list[str]) -> None:
             pos = gltf.accessor(doc, prim["attributes"]["POSITION"], f"{where}: POSITION").astype(np.float64)
             if pos.shape != n.shape:
                 continue  # counts differ: the scene refuses it
-            faces = (gltf.accessor(doc, prim["indices"], f"{where}: indices").astype(np.int64).reshape(-1, 3)
-                     if "indices" in prim and prim.get("mode", 4) == 4 else np.arange(len(pos) // 3 * 3).reshape(-1, 3))
-            faces = faces[(faces < len(pos)).all(axis=1)]
+            if "indices" in prim and prim.get("mode", 4) == 4:
+                idx = gltf.accessor(doc, prim["indices"], f"{where}: indices").astype(np.int64).ravel()
+                faces = idx[:len(idx) // 3 * 3].reshape(-1, 3)
+            else:
+                faces = np.arange(len(pos) // 3 * 3).reshape(-1, 3)
+            faces = faces[((faces >= 0) & (faces < len(pos))).all(axis=1)]
             acc = np.zeros_like(pos)
             for c in range(3):
                 np.add.at(acc, faces[:, c], face_cross(pos, faces))

@@ -6,6 +6,7 @@ import io
 import json
 import os
 import re
+import socket
 import tempfile
 from pathlib import Path
 from typing import Any, Callable
@@ -47,19 +48,24 @@ def canonical_json(value: Any) -> bytes:
 
 #: Suffix of `atomic_write`'s temporary files, named .<file>.<pid>.<random>.tmp beside their target.
 TEMP_SUFFIX = ".tmp"
-_TEMP = re.compile(r"^\..+\.(\d+)\.[^.]+\.tmp$")
+#: This host in temporary file names (8 hex digits of its name): another host's pids mean nothing here.
+_HOST = hashlib.sha256(socket.gethostname().encode()).hexdigest()[:8]
+_TEMP = re.compile(r"^\..+\.([0-9a-f]{8})-(\d+)\.[^.]+\.tmp$")
+#: Folder depths under OUT that bakes write into (OUT/cache/<stage>/<key>.npy is the deepest).
+_DEPTHS = ("", "*/", "*/*/")
 
 
 def remove_stale(folder: Path) -> list[Path]:
-    """Remove the temporary files (`atomic_write`) under `folder` whose writer process is gone (a bake killed
-    while writing); a live writer's (another bake into the same folder) are kept. Returns those removed."""
+    """Remove the temporary files (`atomic_write`) in `folder` and the two levels under it whose writer, a
+    process of this host, is gone (a bake killed while writing); a live writer's (another bake into the
+    same folder) and other hosts' are kept. Returns those removed."""
     removed = []
-    for path in Path(folder).rglob(f".*{TEMP_SUFFIX}"):
+    for path in (p for depth in _DEPTHS for p in Path(folder).glob(f"{depth}.*{TEMP_SUFFIX}")):
         m = _TEMP.match(path.name)
-        if not m or not path.is_file():
+        if not m or m.group(1) != _HOST or not path.is_file():
             continue
         try:
-            os.kill(int(m.group(1)), 0)
+            os.kill(int(m.group(2)), 0)
             continue  # alive (or pid reused: left for a later bake)
         except ProcessLookupError:
             pass
@@ -92,8 +98,9 @@ def atomic_write(path: Path, data: bytes) -> None:
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    # The writer's pid in the name: a later bake removes the files of writers no longer alive (`remove_stale`).
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{os.getpid()}.", suffix=TEMP_SUFFIX, dir=path.parent)
+    # The writer's host and pid in the name: a later bake on this host removes the files of writers no longer
+    # alive (`remove_stale`).
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{_HOST}-{os.getpid()}.", suffix=TEMP_SUFFIX, dir=path.parent)
     try:
         os.fchmod(fd, _FILE_MODE)  # mkstemp makes 0600; outputs are ordinary files for the team to read
         with os.fdopen(fd, "wb") as f:

@@ -186,17 +186,17 @@ def read(path: Path) -> Document:
     problem = _type_problem(doc_json)
     if problem:
         raise BakeError(f"{path.name}: {problem}")
-    buffers = []
+    buffers, used = [], _used(doc_json)
     for i, buf in enumerate(doc_json.get("buffers", [])):
         if not isinstance(buf, dict):
             raise BakeError(f"{path.name}: buffer {i} is not an object")
         declared = integer(buf, "byteLength", f"{path.name}: buffer {i}", lo=1)
-        if min(declared, _used(doc_json, i)) > MAX_BUFFER:
+        if min(declared, used.get(i, 0)) > MAX_BUFFER:
             raise BakeError(f"{path.name}: buffer {i}: its bufferViews use over the {MAX_BUFFER >> 30} GiB "
                             f"this tool reads")
         if "uri" in buf:
             content = _resolve_uri(buf["uri"], path.parent, f"{path.name}: buffer {i}", declared,
-                                   min(declared, _used(doc_json, i)))
+                                   min(declared, used.get(i, 0)))
             declared = len(content)
         elif i == 0 and bin_chunk is not None:
             content = bin_chunk
@@ -206,17 +206,21 @@ def read(path: Path) -> Document:
             raise BakeError(f"{path.name}: buffer {i} holds {len(content)} bytes, declares {declared}")
         buffers.append(content)
     for i, img in enumerate(doc_json.get("images", [])):
-        if isinstance(img, dict) and "uri" in img and not str(img["uri"]).startswith("data:"):
-            _resolve_uri(img["uri"], path.parent, f"{path.name}: image {i}", used=0)  # exists, inside
+        if isinstance(img, dict) and "uri" in img:  # exists, stays inside, a data: URI under the cap
+            _resolve_uri(img["uri"], path.parent, f"{path.name}: image {i}", used=0)
     return Document(doc_json, buffers, path)
 
 
-def _used(js: dict, buffer: int) -> int:
-    """Bytes of buffer `buffer` its bufferViews reach (0 when none uses it); views are checked later."""
-    ends = [v.get("byteOffset", 0) + v.get("byteLength", 0) for v in js.get("bufferViews", [])
-            if isinstance(v, dict) and v.get("buffer") == buffer
-            and all(isinstance(v.get(k, 0), int) and not isinstance(v.get(k, 0), bool) for k in ("byteOffset", "byteLength"))]
-    return max(0, max(ends, default=0))
+def _used(js: dict) -> dict:
+    """Per buffer index, the bytes its bufferViews reach (absent: none uses it); views are checked later."""
+    out: dict = {}
+    for v in js.get("bufferViews", []):
+        ints = [v.get(k, 0) for k in ("byteOffset", "byteLength")] if isinstance(v, dict) else [None]
+        if all(isinstance(x, int) and not isinstance(x, bool) for x in ints):
+            b = v.get("buffer")
+            if isinstance(b, int) and not isinstance(b, bool):
+                out[b] = max(out.get(b, 0), ints[0] + ints[1])
+    return out
 
 
 #: Elements one accessor may declare: far above any real mesh, far below an allocation that takes a machine down.

@@ -60,8 +60,12 @@ def find(given: Path | None = None, install: bool = True) -> Path:
     _node()
     cache.mkdir(parents=True, exist_ok=True)
     # --prefer-offline: npm's own cache serves it when an earlier install fetched it (no network then).
-    proc = subprocess.run([npm, "install", "--prefix", str(cache), "--no-save", "--no-audit", "--no-fund",
-                           "--prefer-offline", f"{PACKAGE}@{VERSION}"], capture_output=True, text=True, timeout=600)
+    try:
+        proc = subprocess.run([npm, "install", "--prefix", str(cache), "--no-save", "--no-audit", "--no-fund",
+                               "--prefer-offline", f"{PACKAGE}@{VERSION}"], capture_output=True, text=True, timeout=600)
+    except subprocess.TimeoutExpired:
+        raise BakeError(f"installing the Khronos glTF-Validator into {cache} with npm took over 10 minutes; run "
+                        f"'npm install --prefix {cache} {PACKAGE}@{VERSION}' or give --validator DIR") from None
     found = _package(cache)
     if proc.returncode != 0 or found is None:
         last = (proc.stderr.strip().splitlines() or ["no output"])[-1]
@@ -77,8 +81,11 @@ def validate_many(paths: list[Path], validator: Path | None = None) -> list[dict
     if not paths:
         return []
     package = find(validator)
-    proc = subprocess.run([_node(), str(SCRIPT), str(package), *map(str, paths)], capture_output=True, text=True,
-                          timeout=300 + 10 * len(paths))
+    try:
+        proc = subprocess.run([_node(), str(SCRIPT), str(package), *map(str, paths)], capture_output=True, text=True,
+                              timeout=300 + 10 * len(paths))
+    except subprocess.TimeoutExpired:
+        raise BakeError(f"{Path(paths[0]).name}: glTF-Validator did not finish in {300 + 10 * len(paths)} s") from None
     lines = proc.stdout.splitlines()
     if proc.returncode != 0 or len(lines) != len(paths):
         last = (proc.stderr.strip().splitlines() or ["no output"])[-1]

@@ -196,6 +196,7 @@ def run(plan: Plan, jobs: int = 1, progress: Callable[[str, int], Callable[[int]
         if sp.pending:  # its upstream stage has baked: the tasks it hands over are known now
             sp.pending = False
             _set_tasks(plan, sp, STAGES[stage.after].hands_over(results.get(stage.after, [])))
+            check_memory(plan, jobs)  # with the handed-over tasks counted now
         if sp.skipped == NOT_SELECTED and all(sp.cached.values()):
             results[sp.name] = _rows(out, sp, stage, {})
         if sp.skipped:

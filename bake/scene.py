@@ -122,8 +122,11 @@ def _quat_matrix(q) -> np.ndarray:
 
 def _numbers(node: dict, key: str, n: int, default: list[float]) -> np.ndarray:
     value = node.get(key, default)
-    arr = np.asarray(value, dtype=np.float64) if isinstance(value, list) and len(value) == n and all(
-        isinstance(v, (int, float)) and not isinstance(v, bool) for v in value) else None
+    try:
+        arr = np.asarray(value, dtype=np.float64) if isinstance(value, list) and len(value) == n and all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) for v in value) else None
+    except OverflowError:  # an integer beyond float64
+        arr = None
     if arr is None or not np.all(np.isfinite(arr)):
         raise BakeError(f"node '{node.get('name', '')}': '{key}' must be {n} finite numbers, got {value!r}")
     return arr
@@ -369,7 +372,8 @@ def _load_object(doc: gltf.Document, i: int, name: str, world: np.ndarray, world
     if broken.any():
         world_n[broken] = vertex_normals(world_v, faces_all)[broken]
         length[broken] = 1.0
-    faces_all = _drop_degenerate(world_v, faces_all, name, warnings)
+    # Judged on the shape (translation-free), so a move never changes which faces a self-AO bake keeps.
+    faces_all = _drop_degenerate(shape, faces_all, name, warnings)
     return SceneObject(name, i, mesh_index, world_v, world_n / length[:, None], faces_all, prims, frozenset(),
                        linear=linear, translation=translation, skinned=skinned, uv1=_uv1(doc, prims, name),
                        skin=rig, shape=shape)

@@ -398,7 +398,12 @@ def main() -> None:
             case = work / f"case_{i:05d}_{kind}"
             case.mkdir()
             shutil.copytree(good_dir / "out", case / "out")
-            level, pipe = make_case(kind, r, seeds, case)
+            for _ in range(20):  # a mutation the mutator itself cannot apply (it edited a type away): redraw
+                try:
+                    level, pipe = make_case(kind, r, seeds, case)
+                    break
+                except (TypeError, KeyError, IndexError, AttributeError, ValueError):
+                    continue
             args_ = ["level", str(level), "-o", str(case / "out"), "-c", str(pipe), "--jobs", "1"]
             running[start(case, args_)] = (i, kind, case, time.perf_counter(), level)
         done = None

@@ -12,7 +12,7 @@ import numpy as np
 import trimesh
 from click.testing import CliRunner
 
-from bake import config, gltf, pipeline, sampling, tasks
+from bake import config, files, gltf, pipeline, sampling, tasks
 from bake.fields import stage as fields_stage
 from bake.files import sha256_file
 from bake.gltf_validator import validate
@@ -331,7 +331,7 @@ def test_a_bake_killed_while_writing_leaves_temp_files_the_next_bake_removes(tmp
     assert proc.returncode == -signal.SIGKILL, proc.stderr
     left = list((tmp_path / "out").rglob(".*.tmp"))
     assert len(left) == 1
-    live = tmp_path / "out" / f".other.glb.{os.getpid()}.abc123.tmp"  # this process is alive
+    live = tmp_path / "out" / f".other.glb.{files._HOST}-{os.getpid()}.abc123.tmp"  # this process is alive
     live.write_bytes(b"x")
     assert CliRunner().invoke(main, args).exit_code == 0
     assert list((tmp_path / "out").rglob(".*.tmp")) == [live]

@@ -14,7 +14,7 @@ from typing import Callable
 import numpy as np
 
 from .. import estimator, images, rays, sampling, tasks as tasks_mod
-from ..files import BakeError, canonical_json, file_stems, npy_bundle, read_npy_bundle
+from ..files import BakeError, canonical_json, file_stems, npy_bundle, read_npy_bundle, sha256_bytes
 from ..geometry import affine
 from ..scene import Level, SceneObject
 from ..stage import Context, Cost, Outputs, Row, Stage, error_figures
@@ -114,6 +114,8 @@ def tasks(level: Level, settings_for: Callable[[SceneObject], Settings]) -> list
         if (t.settings.table_size, t.settings.table_variant) != (first.table_size, first.table_variant):
             raise BakeError(f"{t.name}: extras.bake.character_ao sets table_size or table_variant; the table is "
                             f"one per bake, set them in stages.character_ao")
+    for t in out:  # ellipsoids are fitted and kept in world space: a moved (unskinned) character is another
+        t.key_extra = sha256_bytes(t.objects[0].translation.tobytes())
     return out
 
 
