@@ -19,7 +19,7 @@ from bake.gltf_validator import validate
 from bake.images import read_exr
 from bake.scene import add_mesh, load_level
 from cli.main import main
-from conftest import bake_objects, grid, quad, read_ao, write_level
+from conftest import bake_objects, box, grid, quad, read_ao, write_level
 
 
 def _scene():
@@ -364,3 +364,25 @@ def test_a_bake_that_cannot_fit_in_memory_is_refused_before_any_ray(tmp_path, mo
     assert f"memory: at least {need / 2 ** 20:.0f} MiB with one job" in planned, planned
     monkeypatch.setattr(pipeline, "memory_available", lambda: need + 1)
     pipeline.check_memory(plan)
+
+
+def test_a_moved_unskinned_character_is_baked_again_where_it_stands(tmp_path):
+    """Character ellipsoids are fitted and kept in world space, so unlike self AO a moved (unskinned)
+    character is baked again: its ellipsoid's world centre follows the node by exactly the move."""
+    body_v, body_f = box((-0.2, 0.0, -0.15), (0.2, 1.8, 0.15))
+
+    def bake_at(x):
+        m = np.eye(4)
+        m[0, 3] = x
+        level = write_level(tmp_path / "lvl.glb", [{"name": "hero", "vertices": body_v, "faces": body_f,
+                                                    "tags": ["character"], "matrix": m}])
+        res = CliRunner().invoke(main, ["level", str(level), "-o", str(tmp_path / "out"), "-c", "pipeline.yaml",
+                                        "--only", "character_ao", "--json"])
+        assert res.exit_code == 0, res.output
+        centre = json.loads((tmp_path / "out" / "characters" / "hero.json").read_text())["ellipsoids"][0]["world"]
+        return json.loads(res.output)["stages"]["character_ao"]["totals"], np.array(centre["centre"])
+
+    _, before = bake_at(0.0)
+    totals, after = bake_at(3.0)
+    assert totals["baked"] == 1 and totals["cached"] == 0
+    np.testing.assert_allclose(after - before, [3.0, 0.0, 0.0], atol=1e-9)
