@@ -45,6 +45,8 @@ def conform(doc: gltf.Document, name: str) -> list[str]:
     _references(js, len(doc.buffers), name, warnings)
     _matrices(js, name)
     _skins(js, warnings)
+    _morph_weights(js, name, warnings)
+    _vertex_views(js, name)
     _bounds(doc, name, warnings)
     _normals(doc, name, warnings)
     return warnings
@@ -231,6 +233,51 @@ def _skins(js: dict, warnings: list[str]) -> None:
             del node["skin"]
             warnings.append(f"node {i} ({node.get('name', '')!r}): skin on a mesh without joints (JOINTS_0): "
                             f"dropped (baked as a rigid mesh)")
+
+
+def _morph_weights(js: dict, name: str, warnings: list[str]) -> None:
+    """Default morph weights must have one number per morph target (NODE_WEIGHTS_INVALID, MESH_INVALID_WEIGHTS):
+    weights that do not are dropped (they only pick a default pose the bake never reads)."""
+    meshes = js.get("meshes", [])
+    targets = [len(_arr(mesh["primitives"][0], "targets", name)) if mesh.get("primitives") else 0 for mesh in meshes]
+    for m, mesh in enumerate(meshes):
+        if "weights" in mesh and len(_arr(mesh, "weights", f"{name}: mesh {m}")) != targets[m]:
+            del mesh["weights"]
+            warnings.append(f"{name}: mesh {m}: 'weights' do not match its {targets[m]} morph target(s): dropped")
+    for i, node in enumerate(js.get("nodes", [])):
+        if "weights" in node:
+            n = targets[node["mesh"]] if _exists(node.get("mesh"), len(meshes)) else 0
+            if len(_arr(node, "weights", f"{name}: node {i}")) != n or n == 0:
+                del node["weights"]
+                warnings.append(f"{name}: node {i}: 'weights' do not match its mesh's {n} morph target(s): dropped")
+
+
+def _vertex_views(js: dict, name: str) -> None:
+    """Per primitive, every attribute has POSITION's count (MESH_PRIMITIVE_UNEQUAL_ACCESSOR_COUNT), and a
+    bufferView several of its vertex attributes share has a byteStride (MESH_PRIMITIVE_ACCESSOR_WITHOUT_
+    BYTESTRIDE); every accessor has a count >= 1 (VALUE_NOT_IN_RANGE)."""
+    accs = js.get("accessors", [])
+    for i, acc in enumerate(accs):
+        if not (isinstance(acc.get("count"), int) and acc["count"] >= 1):
+            raise BakeError(f"{name}: accessor {i}: 'count' must be an integer >= 1, got {acc.get('count')!r:.40}")
+    views = js.get("bufferViews", [])
+    for m, mesh in enumerate(js.get("meshes", [])):
+        for p, prim in enumerate(mesh.get("primitives", [])):
+            where = f"{mesh.get('name') or f'mesh {m}'}: primitive {p}"
+            for attrs in [prim.get("attributes", {})] + prim.get("targets", []):
+                counts = {k: accs[a]["count"] for k, a in attrs.items()}
+                first = counts.get("POSITION", next(iter(counts.values()), 0))
+                odd = sorted(k for k, c in counts.items() if c != first)
+                if odd:
+                    raise BakeError(f"{where}: {odd[0]} has {counts[odd[0]]} elements, POSITION {first}")
+                shared: dict = {}  # bufferView -> the distinct accessors (and names) in it
+                for k, a in attrs.items():
+                    if "bufferView" in accs[a]:
+                        shared.setdefault(accs[a]["bufferView"], {})[a] = k
+                for v, names in shared.items():
+                    if len(names) > 1 and "byteStride" not in views[v]:
+                        raise BakeError(f"{where}: {' and '.join(sorted(names.values()))} share bufferView {v}, "
+                                        f"which has no byteStride")
 
 
 def _raw(doc: gltf.Document, i: int, what: str) -> np.ndarray:

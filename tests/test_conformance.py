@@ -59,6 +59,7 @@ REPAIRS = {
     "dangling camera": (lambda js, d: js["nodes"][1].update(camera=4), "camera 4 does not exist: dropped"),
     "dangling material": (lambda js, d: js["meshes"][1]["primitives"][0].update(material=2),
                           "material 2 does not exist: dropped"),
+    "morph weights, no targets": (lambda js, d: js["nodes"][1].update(weights=[0.5]), "'weights' do not match"),
     "required, not used": (lambda js, d: js.update(extensionsRequired=["KHR_texture_transform"]),
                            "required but was not listed as used: added"),
 }
@@ -97,7 +98,11 @@ def test_repairs_warn_and_the_output_validates(tmp_path):
      r"TEXCOORD_0: accessor 99 does not exist"),
     (lambda js: js["accessors"].append({"bufferView": 0, "componentType": 5126, "count": 10 ** 6, "type": "VEC3"}),
      r"accessor \d+ declares 1000000 elements, its bufferView is too small"),
-], ids=["non-TRS matrix", "empty morph target", "draco required", "missing accessor", "accessor too long"])
+    (lambda js: js["meshes"][1]["primitives"][0]["attributes"].update(TEXCOORD_0=js["meshes"][1]["primitives"][0]["indices"]),
+     r"crate: primitive 0: TEXCOORD_0 has 36 elements, POSITION 8"),
+    (lambda js: js["accessors"][0].update(count=0), r"accessor 0: 'count' must be an integer >= 1, got 0"),
+], ids=["non-TRS matrix", "empty morph target", "draco required", "missing accessor", "accessor too long",
+        "unequal counts", "count 0"])
 def test_refusals_are_one_line_and_write_nothing(tmp_path, edit, message):
     doc = _level(tmp_path)
     js = json.loads(json.dumps(doc.json))

@@ -192,7 +192,7 @@ def _set(path: str, value):
     (_set("nodes.0.extras", "oops"), r"^quad: extras.bake must be an object"),
     (_set("scene", 4), r"^the level: 'scene' must be an integer"),
     (_set("accessors.1.componentType", 5126), r"^quad: primitive 0: indices must be an unsigned integer"),
-    (_set("meshes.0.primitives.0.attributes.NORMAL", 1), r"^quad: primitive 0: NORMAL is not a float VEC3"),
+    (_set("meshes.0.primitives.0.attributes.NORMAL", 1), r"^quad: primitive 0: NORMAL has 6 elements, POSITION 4"),
     (_set("nodes.0.skin", 3), r"^quad: skin 3 does not exist"),
     (_set("nodes", {"0": {}}), r"^m.gltf: 'nodes' must be a list of objects"),
     (_set("buffers.0.uri", "data:application/octet-stream;base64,@@@"), r"data URI is not valid base64"),
@@ -202,7 +202,7 @@ def test_malformed_gltf_is_one_clear_error(tmp_path, mutate, message):
     path = _mutated(tmp_path, mutate)
     if "skin" in message:
         js = json.loads(path.read_text())
-        js["meshes"][0]["primitives"][0]["attributes"]["JOINTS_0"] = 1
+        js["meshes"][0]["primitives"][0]["attributes"]["JOINTS_0"] = 0  # as many as POSITION
         path.write_text(json.dumps(js))
     with pytest.raises(BakeError, match=message):
         load_level(path)
