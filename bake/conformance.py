@@ -253,14 +253,15 @@ def _morph_weights(js: dict, name: str, warnings: list[str]) -> None:
 
 
 def _vertex_views(js: dict, name: str) -> None:
-    """Per primitive, every attribute has POSITION's count (MESH_PRIMITIVE_UNEQUAL_ACCESSOR_COUNT), and a
-    bufferView several of its vertex attributes share has a byteStride (MESH_PRIMITIVE_ACCESSOR_WITHOUT_
-    BYTESTRIDE); every accessor has a count >= 1 (VALUE_NOT_IN_RANGE)."""
+    """Per primitive, every attribute has POSITION's count (MESH_PRIMITIVE_UNEQUAL_ACCESSOR_COUNT); a
+    bufferView that distinct vertex-attribute accessors share (anywhere in the document) has a byteStride
+    (MESH_PRIMITIVE_ACCESSOR_WITHOUT_BYTESTRIDE); every accessor has a count >= 1 (VALUE_NOT_IN_RANGE)."""
     accs = js.get("accessors", [])
     for i, acc in enumerate(accs):
         if not (isinstance(acc.get("count"), int) and acc["count"] >= 1):
             raise BakeError(f"{name}: accessor {i}: 'count' must be an integer >= 1, got {acc.get('count')!r:.40}")
     views = js.get("bufferViews", [])
+    shared: dict = {}  # bufferView -> {vertex accessor: where it is used}, over the whole document
     for m, mesh in enumerate(js.get("meshes", [])):
         for p, prim in enumerate(mesh.get("primitives", [])):
             where = f"{mesh.get('name') or f'mesh {m}'}: primitive {p}"
@@ -270,14 +271,13 @@ def _vertex_views(js: dict, name: str) -> None:
                 odd = sorted(k for k, c in counts.items() if c != first)
                 if odd:
                     raise BakeError(f"{where}: {odd[0]} has {counts[odd[0]]} elements, POSITION {first}")
-                shared: dict = {}  # bufferView -> the distinct accessors (and names) in it
                 for k, a in attrs.items():
                     if "bufferView" in accs[a]:
-                        shared.setdefault(accs[a]["bufferView"], {})[a] = k
-                for v, names in shared.items():
-                    if len(names) > 1 and "byteStride" not in views[v]:
-                        raise BakeError(f"{where}: {' and '.join(sorted(names.values()))} share bufferView {v}, "
-                                        f"which has no byteStride")
+                        shared.setdefault(accs[a]["bufferView"], {}).setdefault(a, f"{where}: {k}")
+    for v, users in shared.items():
+        if len(users) > 1 and "byteStride" not in views[v]:
+            raise BakeError(f"{' and '.join(sorted(users.values())[:2])}: their accessors share bufferView {v}, "
+                            f"which has no byteStride")
 
 
 def _raw(doc: gltf.Document, i: int, what: str) -> np.ndarray:
