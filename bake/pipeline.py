@@ -155,10 +155,12 @@ def describe(plan: Plan) -> list[str]:
             lines.append(f"{sp.name}: skipped: {sp.skipped}")
             continue
         fresh = [t for t in sp.tasks if not sp.cached[t.name]]
+        rays = {t.name: STAGES[sp.name].estimate_rays(t) for t in fresh}
         lines.append(f"{sp.name}: {len(fresh)} to bake, {len(sp.tasks) - len(fresh)} unchanged (cached)"
+                     + (f", about {sum(rays.values()):,} rays in their first pass" if fresh else "")
                      + (f", and what {STAGES[sp.name].after} hands over once it has baked" if sp.pending else ""))
         for t in sp.tasks:
-            why = "unchanged: cached" if sp.cached[t.name] else "new or changed"
+            why = "unchanged: cached" if sp.cached[t.name] else f"new or changed, about {rays[t.name]:,} rays"
             inst = f" x{len(t.objects)} instances" if len(t.objects) > 1 else ""
             lines.append(f"  {t.name}{inst}: {why}")
     need, _ = memory_needed(plan)

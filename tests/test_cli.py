@@ -4,11 +4,14 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 from click.testing import CliRunner
 
+from bake import config, pipeline, vertex_ao
+from bake.scene import load_level
 from cli.main import main
 from conftest import grid, quad, write_level
 
@@ -82,6 +85,13 @@ def test_plan_says_what_would_run_and_what_is_cached(tmp_path):
     first = runner.invoke(main, ["plan", str(level), "-o", str(out)])
     assert first.exit_code == 0 and "vertex_ao: 2 to bake, 0 unchanged" in first.output
     assert not out.exists()
+    # The tasks and their first pass's rays (`Stage.estimate_rays`), to size a machine or a farm by.
+    cfg = config.load("pipeline.yaml" if Path("pipeline.yaml").is_file() else None, set(pipeline.STAGES))
+    plan = pipeline.make_plan(load_level(level, cfg.tags), cfg, out)
+    vertex = next(sp for sp in plan.stages if sp.name == "vertex_ao")
+    rays = [vertex_ao.STAGE.estimate_rays(t) for t in vertex.tasks]
+    assert f"vertex_ao: 2 to bake, 0 unchanged (cached), about {sum(rays):,} rays in their first pass" in first.output
+    assert all(f"new or changed, about {r:,} rays" in first.output for r in rays)
     runner.invoke(main, ["level", str(level), "-o", str(out), "--set", "vertex_ao.samples=32"])
     again = runner.invoke(main, ["plan", str(level), "-o", str(out), "--set", "vertex_ao.samples=32"])
     assert "vertex_ao: 0 to bake, 2 unchanged (cached)" in again.output
