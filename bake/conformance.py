@@ -23,7 +23,7 @@ import numpy as np
 
 from . import gltf
 from .files import BakeError
-from .geometry import face_cross
+from .geometry import vertex_normals
 
 #: Required extensions a bake carries through unchanged (materials and textures: the bake reads neither).
 CARRIED_REQUIRED = ("KHR_materials_", "KHR_texture_transform", "KHR_texture_basisu", "EXT_texture_webp",
@@ -155,9 +155,6 @@ def _references(js: dict, buffers: int, name: str, warnings: list[str]) -> None:
     for i, node in enumerate(js.get("nodes", [])):
         if "camera" in node and not _exists(node["camera"], n["cameras"]):
             warnings.append(f"{name}: node {i}: camera {node.pop('camera')!r} does not exist: dropped")
-        if "skin" in node and not _exists(node["skin"], n["skins"]) and not _skinned(js, node):
-            # A rigid mesh loses nothing; a mesh with joints needs its skin (the scene refuses it).
-            warnings.append(f"{name}: node {i}: skin {node.pop('skin')!r} does not exist: dropped")
     for s, skin in enumerate(js.get("skins", [])):
         for j in _arr(skin, "joints", f"{name}: skin {s}"):
             _need(j, n["nodes"], f"{name}: skin {s}: joint node")
@@ -228,8 +225,10 @@ def _skinned(js: dict, node: dict) -> bool:
 
 
 def _skins(js: dict, warnings: list[str]) -> None:
+    """A skin (existing or not) on a node whose mesh has no joints is dropped: a rigid mesh loses nothing.
+    A mesh with joints needs its skin; a missing one is the scene's error, with the object's name."""
     for i, node in enumerate(js.get("nodes", [])):
-        if "skin" in node and "mesh" in node and not _skinned(js, node):
+        if "skin" in node and not _skinned(js, node):
             del node["skin"]
             warnings.append(f"node {i} ({node.get('name', '')!r}): skin on a mesh without joints (JOINTS_0): "
                             f"dropped (baked as a rigid mesh)")
@@ -353,16 +352,11 @@ def _normals(doc: gltf.Document, name: str, warnings: list[str]) -> None:
             else:
                 faces = np.arange(len(pos) // 3 * 3).reshape(-1, 3)
             faces = faces[((faces >= 0) & (faces < len(pos))).all(axis=1)]
-            acc = np.zeros_like(pos)
-            for c in range(3):
-                np.add.at(acc, faces[:, c], face_cross(pos, faces))
             fixed = n.astype(np.float64)
             ok = bad & np.isfinite(length) & (length > 1e-12)
             fixed[ok] /= length[ok, None]
             zero = bad & ~ok
-            acc_len = np.linalg.norm(acc, axis=1)
-            fixed[zero] = np.where(acc_len[zero, None] > 0, acc[zero] / np.maximum(acc_len[zero, None], 1e-300),
-                                   [0.0, 0.0, 1.0])
+            fixed[zero] = vertex_normals(pos, faces)[zero]
             data = fixed.astype("<f4").tobytes()
             doc.buffers.append(data)
             js.setdefault("buffers", []).append({"byteLength": len(data)})

@@ -54,3 +54,14 @@ def affine(linear: np.ndarray, translation: np.ndarray) -> np.ndarray:
 def bounds(points: np.ndarray) -> np.ndarray:
     """(2, 3): the min and max corners of points (n, 3)."""
     return np.stack([points.min(axis=0), points.max(axis=0)])
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Area-weighted vertex normals (n, 3), unit length; vertices in no face get +Z."""
+    face_n = face_cross(vertices, faces)
+    acc = np.zeros_like(vertices)
+    for c in range(3):
+        np.add.at(acc, faces[:, c], face_n)
+    length = np.linalg.norm(acc, axis=1)
+    acc[length == 0] = (0.0, 0.0, 1.0)
+    return acc / np.where(length == 0, 1.0, length)[:, None]

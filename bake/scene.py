@@ -17,7 +17,7 @@ import numpy as np
 
 from . import conformance, gltf
 from .files import BakeError, sha256_bytes
-from .geometry import face_cross, positions, ranks
+from .geometry import face_cross, positions, ranks, vertex_normals
 
 #: Tags an object may carry (README, "Tags and settings").
 KNOWN_TAGS = frozenset({"structural", "rigid", "field", "character", "occluder", "no_occluder"})
@@ -174,17 +174,6 @@ def _triangles(mode: int, idx: np.ndarray) -> np.ndarray:
         even = (k % 2) == 0
         return np.stack([idx[k], np.where(even, idx[k + 1], idx[k + 2]), np.where(even, idx[k + 2], idx[k + 1])], 1)
     return np.stack([np.full(n, idx[0]), idx[k + 1], idx[k + 2]], 1)
-
-
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Area-weighted vertex normals (n, 3), unit length; vertices in no face get +Z."""
-    face_n = face_cross(vertices, faces)
-    acc = np.zeros_like(vertices)
-    for c in range(3):
-        np.add.at(acc, faces[:, c], face_n)
-    length = np.linalg.norm(acc, axis=1)
-    acc[length == 0] = (0.0, 0.0, 1.0)
-    return acc / np.where(length == 0, 1.0, length)[:, None]
 
 
 def _skin_rig(doc: gltf.Document, skin_index: int, worlds: dict[int, np.ndarray],

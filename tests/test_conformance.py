@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import base64
 import json
+import re
 import resource
 import struct
 
@@ -111,7 +112,7 @@ def test_refusals_are_one_line_and_write_nothing(tmp_path, edit, message):
     assert res.exit_code == 2 and not (tmp_path / "out").exists(), res.output
     errors = [ln for ln in res.output.splitlines() if not ln.startswith("warning: ")]
     assert len(errors) == 1 and errors[0].startswith("error: "), res.output
-    assert __import__("re").search(message, errors[0]), errors[0]
+    assert re.search(message, errors[0]), errors[0]
 
 
 def _chunks(doc) -> tuple[bytes, bytes]:
