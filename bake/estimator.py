@@ -80,6 +80,13 @@ class RaySettings:
     #: A receiver whose 16 probe rays (unbounded, whatever D) hit back faces more often than this fraction
     #: is inside geometry; what a stage then does is its own (None: no test).
     inside_threshold: float | None = 0.5
+    #: Who answers the AO rays: "ray" (Embree, independent rays per receiver) or "peel" (`bake.peel`: K
+    #: directions shared by every receiver, each one orthographic depth-peeled render; `run_along`).
+    backend: str = "ray"
+    #: Peel: pixels across the receivers' extent per direction (None: h = D / 16, or 1024 when D is infinite).
+    peel_resolution: int | None = None
+    #: "sobol" (Owen-scrambled Sobol blocks, RQMC) or "random" (plain Monte Carlo points; for `bake study`).
+    sampler: str = "sobol"
 
     def __post_init__(self):
         if not 1 <= self.samples <= MAX_SAMPLES or not 1 <= self.max_samples <= MAX_SAMPLES:
@@ -97,11 +104,21 @@ class RaySettings:
         for name in ("target_error", "target_rms_error"):
             if getattr(self, name) is not None and not getattr(self, name) > 0:
                 raise ValueError(f"'{name}' must be > 0 or null, got {getattr(self, name)}")
+        if self.backend not in rays.ALONG:
+            raise ValueError(f"'backend' must be one of {', '.join(rays.ALONG)}, got {self.backend!r}")
+        if self.sampler not in sampling.SAMPLERS:
+            raise ValueError(f"'sampler' must be one of {', '.join(sampling.SAMPLERS)}, got {self.sampler!r}")
+        if self.peel_resolution is not None and not 4 <= self.peel_resolution <= 1 << 16:
+            raise ValueError(f"'peel_resolution' must be in [4, 65536] or null, got {self.peel_resolution}")
 
     @property
     def net_size(self) -> int:
         """Points per replicate: samples / replicates, rounded up to a power of two."""
         return 1 << max(0, math.ceil(math.log2(max(1, math.ceil(self.samples / self.replicates)))))
+
+    def sequence(self, dims: int = 2) -> sampling.Sequence:
+        """The samples of this stage's passes (`sampling.Sequence`, with this `sampler`)."""
+        return sampling.Sequence(self.net_size, self.seed, dims, self.sampler == "random")
 
 
 def _falloff(t: np.ndarray, settings: RaySettings) -> np.ndarray:
@@ -291,6 +308,75 @@ def _needing_more(acc: Passes, receivers: np.ndarray, settings: RaySettings, mom
     return receivers[more & ((acc.passes[receivers] + 1) * per_pass <= settings.max_samples)]
 
 
+def shared_directions(settings: RaySettings, key: np.uint64, replicate_ids: np.ndarray) -> np.ndarray:
+    """The directions every receiver shares in one pass (`run_along`): per replicate its block of the
+    stage's sequence (`RaySettings.sequence`) mapped uniformly onto the sphere, one rotation per object
+    (`key`), (R, m, 3) float32. The ray backend answers them as well, so two backends compare direction
+    by direction."""
+    net = settings.sequence().blocks(replicate_ids)
+    shift = sampling.receiver_shifts(key, np.zeros(1, np.int64), np.zeros(1, np.int64))
+    return sampling.sphere_directions(net, shift).reshape(len(replicate_ids), -1, 3)
+
+
+def run_along(scene: rays.RayScene, n: int, origins: np.ndarray, normals: np.ndarray | None, active: np.ndarray,
+              settings: RaySettings, key: np.uint64, jobs: int = 1, progress: Callable[[int], None] | None = None,
+              outside_only: bool | np.ndarray = False, moments: Moments = WEIGHT,
+              keep_replicates: bool = False) -> Passes:
+    """`run_passes` with directions shared by every receiver (`shared_directions`), answered by
+    `settings.backend` through `rays.hits_along`: the depth-peel baker's estimator (Hill 2010's
+    accumulated shadow maps), and the ray backend on the same directions to compare with it.
+
+    origins (n, 3): the receivers' ray origins (scene frame, off their surface); normals (n, 3) world unit
+    normals for hemisphere AO, each direction weighted by max(0, n . w) (uniform sphere directions: a
+    replicate's mean is sum(c w) / sum(c), a ratio estimator), or None for the whole sphere (fields:
+    `moments` of every direction). outside_only: as in `run_passes` (rays whose first hit is a closed back
+    face left out; unbounded queries). A ray-equivalent is one receiver-direction pair above its horizon.
+    """
+    reps, m, c = settings.replicates, settings.net_size, moments.channels
+    outside = np.broadcast_to(np.asarray(outside_only, bool), (n,))
+    receivers = active
+    acc = Passes(np.zeros((n, c)), np.zeros((n, c)), np.zeros(n, np.int64), np.zeros(n, np.int64),
+                 np.zeros(n, np.int64), by_replicate=np.zeros((n, reps, c)) if keep_replicates else None)
+    limit = math.inf if outside.any() else settings.distance
+    blocks = 1 if settings.backend != "ray" else max(1, jobs)
+    while len(active):
+        first = acc.passes[active[0]] * reps
+        dirs = shared_directions(settings, key, np.arange(first, first + reps))
+        means = np.zeros((len(active), reps, c))
+        counted = np.zeros((len(active), reps))
+        for r in range(reps):
+            def answer(chunk: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                nrm = None if normals is None else normals[active[chunk]]
+                return rays.hits_along(scene, origins[active[chunk]], dirs[r], limit, nrm, settings.backend,
+                                       settings.peel_resolution)
+
+            chunks = np.array_split(np.arange(len(active)), blocks)
+            parts = rays.parallel_map(answer, chunks, blocks)
+            t = np.concatenate([p[0] for p in parts])
+            back = np.concatenate([p[1] for p in parts]) & outside[active][:, None]
+            w = _falloff(t, settings).astype(np.float64)
+            weight = (~back).astype(np.float64)
+            if normals is not None:
+                weight *= np.maximum(normals[active] @ dirs[r].T.astype(np.float64), 0.0)
+            vals = moments.values(w.ravel(), np.tile(dirs[r], (len(active), 1))).reshape(len(active), m, c)
+            total = weight.sum(axis=1)
+            means[:, r] = (vals * weight[..., None]).sum(axis=1) / np.maximum(total, 1e-300)[:, None]
+            counted[:, r] = np.count_nonzero(weight > 0, axis=1)
+            if progress:
+                progress(int(counted[:, r].sum()))
+        good = (counted > 0)[..., None]
+        acc.used[active] += counted.sum(axis=1).astype(np.int64)
+        acc.s1[active] += (means * good).sum(axis=1)
+        acc.s2[active] += (np.square(means) * good).sum(axis=1)
+        acc.reps[active] += good[..., 0].sum(axis=1).astype(np.int64)
+        if acc.by_replicate is not None:
+            acc.by_replicate[active] += means
+        acc.passes[active] += 1
+        acc.rays += int(counted.sum())
+        active = _needing_more(acc, receivers, settings, moments, reps * m)
+    return acc
+
+
 @dataclass
 class Estimate:
     """AO per receiver: value in [0, 1], its standard error, the rays it took; which receivers are still
@@ -333,7 +419,6 @@ def estimate(scene: rays.RayScene, points: np.ndarray, normals: np.ndarray, key:
     replicates: also return each replicate slot's AO (`Estimate.replicates`).
     """
     n = len(points)
-    m = settings.net_size
     inside, moved = np.zeros(n, bool), np.zeros(n, bool)
     if n == 0 or settings.distance == 0:
         return Estimate(np.ones(n), np.zeros(n), np.zeros(n, np.int64), 0, inside, moved,
@@ -364,9 +449,13 @@ def estimate(scene: rays.RayScene, points: np.ndarray, normals: np.ndarray, key:
             free = idx[fraction <= settings.inside_threshold / 2]
             probe_rays += cast
             origins[free], normals[free], inside[free], moved[free] = trial[free], trial_n[free], False, True
-    net = sampling.Sequence(m, settings.seed)
-    acc = run_passes(scene, n, lambda chunk, reps: block_rays(origins, normals, net, key, chunk, reps),
-                     np.flatnonzero(~inside), settings, jobs, progress, keep_replicates=replicates)
+    net = settings.sequence()
+    if settings.backend == "ray":
+        acc = run_passes(scene, n, lambda chunk, reps: block_rays(origins, normals, net, key, chunk, reps),
+                         np.flatnonzero(~inside), settings, jobs, progress, keep_replicates=replicates)
+    else:
+        acc = run_along(scene, n, origins, normals, np.flatnonzero(~inside), settings, key, jobs, progress,
+                        keep_replicates=replicates)
     # Buried receivers cast no AO rays: they read as fully occluded until the caller fills them.
     ao, se, samples = acc.finish()
     slots = None

@@ -12,7 +12,7 @@ coordinate's magnitude, unlike a constant epsilon.
 from __future__ import annotations
 
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Callable, Iterable, Protocol, TypeVar
 
 import numpy as np
@@ -47,8 +47,10 @@ class Engine(Protocol):
     def intersect(self, origins: np.ndarray, dirs: np.ndarray, limit: float) -> tuple[np.ndarray, np.ndarray]:
         """(`first_hit` distances, the triangle index hit, -1 for none) per ray."""
 
-    def intersect_along(self, points: np.ndarray, dirs: np.ndarray, limit: float) -> tuple[np.ndarray, np.ndarray]:
-        """`intersect` of each point (n, 3) along each shared direction (k, 3): (t, prim), each (n, k)."""
+    def intersect_along(self, points: np.ndarray, dirs: np.ndarray, limit: float,
+                        normals: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """`intersect` of each point (n, 3) along each shared direction (k, 3): (t, prim), each (n, k).
+        normals: the points' surface normals (n, 3) or None, for a rasterising backend's depth bias."""
 
 
 #: Ray backends by name: each builds an Engine from a scene's float32 vertices (n, 3) and int32 faces (m, 3).
@@ -76,6 +78,11 @@ class RayScene:
     front: np.ndarray
     piece: np.ndarray
     piece_bounds: np.ndarray
+    #: The triangles in the scene's frame (float32 vertices, int32 faces), for engines built on demand.
+    vertices: np.ndarray | None = None
+    faces: np.ndarray | None = None
+    #: Engines of other backends built from them (`along_engine`), by (backend, resolution).
+    engines: dict = field(default_factory=dict)
 
     @property
     def closed(self) -> np.ndarray:
@@ -111,8 +118,26 @@ def build_scene(parts: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]], back
     corners = local[faces[closed].ravel()]
     np.minimum.at(bounds[:, 0], corner_piece, corners)
     np.maximum.at(bounds[:, 1], corner_piece, corners)
-    engine = BACKENDS[backend](local, faces.astype(np.int32))
-    return RayScene(engine, centre, len(faces), front, piece, bounds)
+    faces = faces.astype(np.int32)
+    engine = BACKENDS[backend](local, faces)
+    return RayScene(engine, centre, len(faces), front, piece, bounds, local, faces)
+
+
+#: Backends that answer receivers along shared directions only (`hits_along`), built on demand from a
+#: scene's triangles: the depth-peel baker (`bake.peel`). "ray" is the scene's own engine.
+ALONG = ("ray", "peel")
+
+
+def along_engine(scene: RayScene, backend: str = "ray", resolution: int | None = None):
+    """The engine answering `scene`'s shared-direction queries: its own (`ray`), or a depth-peel engine of
+    its triangles at `resolution` pixels across the receivers (None: `bake.peel.pixel_size`), built once."""
+    if backend == "ray":
+        return scene.engine
+    if (backend, resolution) not in scene.engines:
+        from . import peel
+
+        scene.engines[(backend, resolution)] = peel.Engine(scene.vertices, scene.faces, resolution)
+    return scene.engines[(backend, resolution)]
 
 
 def _front(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray) -> np.ndarray:
@@ -212,9 +237,13 @@ def hits(scene: RayScene, origins: np.ndarray, dirs: np.ndarray, limit: float) -
     return t, back_faces(scene, dirs, prim)
 
 
-def hits_along(scene: RayScene, points: np.ndarray, dirs: np.ndarray, limit: float) -> tuple[np.ndarray, np.ndarray]:
-    """`hits` of each point (n, 3) (scene frame) along each shared direction (k, 3): (t, back), each (n, k)."""
-    t, prim = scene.engine.intersect_along(points, dirs, limit)
+def hits_along(scene: RayScene, points: np.ndarray, dirs: np.ndarray, limit: float,
+               normals: np.ndarray | None = None, backend: str = "ray", resolution: int | None = None
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """`hits` of each point (n, 3) (scene frame) along each shared direction (k, 3): (t, back), each (n, k),
+    answered by `along_engine(scene, backend, resolution)`. normals (n, 3): the receivers' surface normals
+    (a rasterising backend's bias; it may leave directions below a receiver's horizon unresolved)."""
+    t, prim = along_engine(scene, backend, resolution).intersect_along(points, dirs, limit, normals)
     return t, back_faces(scene, np.broadcast_to(np.asarray(dirs, np.float32), prim.shape + (3,)), prim)
 
 

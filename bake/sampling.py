@@ -24,6 +24,8 @@ from .files import memo_array
 #: no longer changes the noise, only how steady and how conservative the error estimate is
 #: (`benchmarks/replicates_noise.py`).
 REPLICATES = 8
+#: Point sets a stage can sample with (`Sequence.random`): scrambled Sobol (RQMC) or plain random.
+SAMPLERS = ("sobol", "random")
 
 _M1 = np.uint64(0xBF58476D1CE4E5B9)
 _M2 = np.uint64(0x94D049BB133111EB)
@@ -92,10 +94,17 @@ class Sequence:
     m: int
     seed: int
     dims: int = 2
+    #: Plain Monte Carlo instead (`bake study`'s baseline): independent uniform points from numpy's
+    #: PCG64 seeded by `seed`; shifted per receiver they stay independent uniform points.
+    random: bool = False
 
     def blocks(self, replicate_ids: np.ndarray) -> np.ndarray:
         """The blocks of replicates `replicate_ids` (R, m, dims)."""
-        seq = sobol_net((int(replicate_ids.max()) + 1) * self.m, self.seed, self.dims)
+        count = (int(replicate_ids.max()) + 1) * self.m
+        if self.random:
+            seq = np.random.default_rng([self.seed, self.dims]).random((count, self.dims))
+        else:
+            seq = sobol_net(count, self.seed, self.dims)
         return seq[np.asarray(replicate_ids)[:, None] * self.m + np.arange(self.m)]
 
 

@@ -38,7 +38,7 @@ class BruteForce:
     def first_hit(self, origins, dirs, limit):
         return self.intersect(origins, dirs, limit)[0]
 
-    def intersect_along(self, points, dirs, limit):
+    def intersect_along(self, points, dirs, limit, normals=None):
         n, k = len(points), len(dirs)
         t, prim = self.intersect(np.repeat(points, k, axis=0), np.tile(dirs, (n, 1)), limit)
         return t.reshape(n, k), prim.reshape(n, k)

@@ -182,8 +182,12 @@ def visibility(scene: rays.RayScene, points: np.ndarray, s: Settings, key: np.ui
         probe = rays_for(estimator.probe_net(), estimator.INSIDE_SALT)
         fraction, probe_rays = estimator.back_fraction(scene, probe, np.arange(n), jobs, progress, s.inside_threshold)
         inside = fraction > s.inside_threshold
-    acc = estimator.run_passes(scene, n, rays_for(sampling.Sequence(s.net_size, s.seed), key),
-                               np.flatnonzero(~inside), s, jobs, progress, moments=MOMENTS)
+    if s.backend == "ray":
+        acc = estimator.run_passes(scene, n, rays_for(s.sequence(), key), np.flatnonzero(~inside), s, jobs,
+                                   progress, moments=MOMENTS)
+    else:  # nodes lie on no surface: the peel bias is eps0 alone
+        acc = estimator.run_along(scene, n, origins, None, np.flatnonzero(~inside), s, key, jobs, progress,
+                                  moments=MOMENTS)
     means = acc.means()  # points without rays read 0 occlusion: the identity
     return Visibility(field_mod.encode(1.0 - means[:, 0], -means[:, 1:4]), MOMENTS.error(acc.errors()), inside,
                       acc.used, acc.rays + probe_rays)

@@ -34,6 +34,9 @@ NAME = "lightmap_ao"
 FOLDER = "lightmaps"
 #: Texel flags in a result's `flags` image.
 COVERED, INVALID, UNRESOLVED, PADDING = 1, 2, 4, 8
+#: One net point whose direction is the normal (u1 = 0: `sampling._local_directions`) and whose footprint
+#: point is the median of the texel's area (0.5, 0.5): a texel's receiver for the shared-direction backends.
+_MEDIAN = np.array([[0.0, 0.0, 0.5, 0.5]])
 #: Largest page side: 16384 is the largest texture every current GPU API guarantees.
 MAX_PAGE = 16384
 
@@ -195,8 +198,13 @@ def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = Non
     clock.lap("probe")
     if s.distance > 0:
         # Texels none of whose probe rays started inside: their AO rays are taken as starting outside.
-        acc = estimator.run_passes(scene, n, ao_rays(fp, pt, s, key), np.flatnonzero(~invalid), s, jobs, progress,
-                                   back > 0)
+        if s.backend == "ray":
+            acc = estimator.run_passes(scene, n, ao_rays(fp, pt, s, key), np.flatnonzero(~invalid), s, jobs,
+                                       progress, back > 0)
+        else:  # shared directions: each texel a single point, its footprint's median, and the normal there
+            org, nrm = raster.texel_rays(fp, pt, np.arange(n), _MEDIAN, np.zeros((n, 1, 4)))
+            acc = estimator.run_along(scene, n, org, nrm.astype(np.float64), np.flatnonzero(~invalid), s, key,
+                                      jobs, progress, back > 0)
         raw, se, samples = acc.finish()
         cast = acc.rays
         # A texel with under two replicates outside geometry has no error estimate: it is inside, too.
@@ -244,7 +252,7 @@ def check_error(task: Task, lay: charts.Layout, image: np.ndarray, scene: rays.R
 
 def ao_rays(fp: raster.Footprint, pt: raster.Patches, s: Settings, key: np.uint64) -> estimator.RaysFor:
     """The AO rays of a layout's texels (`_rays_for` with the stage's Sobol net)."""
-    return _rays_for(fp, pt, sampling.Sequence(s.net_size, s.seed, 4), key)
+    return _rays_for(fp, pt, s.sequence(4), key)
 
 
 def probe_rays(fp: raster.Footprint, pt: raster.Patches, s: Settings, key: np.uint64) -> estimator.RaysFor:

@@ -1,0 +1,187 @@
+"""The depth-peel backend (`bake.peel`) against Embree on the same shared directions and against the exact
+form factor, with its discretisation bound derived per receiver; and its stiff cases. Runs on llvmpipe."""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+import trimesh
+
+from bake import analytic, estimator, peel, rays, sampling
+from conftest import assert_within_error, quad
+
+
+def _sphere_scene(height: float):
+    s = trimesh.creation.icosphere(4, radius=1.0)
+    v = s.vertices + [0.0, 0.0, height]
+    r_in = float(np.min(np.abs(np.einsum("ij,ij->i", s.face_normals, s.vertices[s.faces[:, 0]]))))
+    gv, gf = quad((-6, -6, 0), (6, -6, 0), (6, 6, 0), (-6, 6, 0))
+    scene = rays.build_scene([(v, s.faces, s.vertex_normals), (gv, gf, np.tile([0, 0, 1.0], (4, 1)))])
+    return scene, r_in
+
+
+def _receivers(n: int = 1500, seed: int = 5):
+    xy = np.random.default_rng(seed).uniform(-4.0, 4.0, (n, 2))
+    xy = xy[np.hypot(xy[:, 0], xy[:, 1]) > 1.05]
+    return np.c_[xy, np.zeros(len(xy))], np.tile([0.0, 0.0, 1.0], (len(xy), 1))
+
+
+def _delta(local: np.ndarray, w: np.ndarray, resolution: int | None, limit: float = math.inf) -> float:
+    """h / sqrt 2 for receivers (scene frame) along w: the farthest a pixel centre is from a receiver's ray."""
+    u, v = peel.frame(w)
+    return peel.pixel_size(max(np.ptp(local @ u), np.ptp(local @ v)), limit, resolution) / math.sqrt(2.0)
+
+
+def _bound(points, dirs, centre, r, r_in, resolution, scene) -> np.ndarray:
+    """Per receiver, the cosine-weighted share of the shared directions whose peel answer may differ from
+    the ray's (module `bake.peel`'s two error sources), averaged over replicates as the estimate is:
+    (1) coverage judged at the pixel centre, up to delta = h / sqrt 2 from the ray: the ray passes the centre
+    at rho in [r_in - delta, r + delta] (the tessellated sphere lies between the balls r_in and r); (2) the
+    bias: the r-ball's entry distance at offset rho + delta (the nearest the sphere's near side can be at
+    the pixel centre) within eps0 + delta tan(theta)."""
+    reps = dirs.shape[0]
+    out = np.zeros(len(points))
+    local = scene.to_local(points).astype(np.float64)
+    eps0 = float(rays.offset_step(np.array([np.abs(np.r_[scene.vertices.ravel(), local.ravel()]).max()]))[0])
+    for r_ in range(reps):
+        cos = np.maximum(dirs[r_] @ np.array([0, 0, 1.0]), 0.0)  # ground receivers: n = +z
+        amb = np.zeros((len(points), len(cos)), bool)
+        for j, w in enumerate(dirs[r_].astype(np.float64)):
+            if cos[j] <= 0:
+                continue
+            delta = _delta(local, w, resolution)
+            to_c = centre - points
+            along = to_c @ w
+            rho = np.linalg.norm(to_c - along[:, None] * w, axis=1)
+            band = (rho >= r_in - delta) & (rho <= r + delta)
+            edge = np.minimum(rho + delta, r)
+            entry = along - np.sqrt(np.maximum(r * r - edge * edge, 0.0))
+            near = (rho < r + delta) & (entry < peel.bias(2 * delta / math.sqrt(2.0), eps0, np.array([[0, 0, 1.0]]), w))
+            amb[:, j] = band | near
+        out += (amb * cos).sum(axis=1) / cos.sum()
+    return out / reps
+
+
+@pytest.mark.parametrize("height", [2.0, 0.5], ids=["above_horizon", "horizon_crossing"])
+def test_sphere_over_plane_peel_within_its_derived_bound(height):
+    """Ground receivers under a unit sphere: the peel estimate differs from Embree's on the same directions
+    by at most the derived discretisation bound at every receiver, at two resolutions; the bound and the
+    mean difference fall as the resolution rises (about as h); against the exact form factor (Quilez,
+    Snyder) the peel estimate lies within its bound plus the estimator's error."""
+    scene, r_in = _sphere_scene(height)
+    points, normals = _receivers()
+    centre = np.array([0.0, 0.0, height])
+    settings = estimator.RaySettings(samples=128, inside_threshold=None)
+    key = sampling.object_key(0, "ground")
+    org = rays.offset_origins(scene.to_local(points), normals)
+    idx = np.arange(len(points))
+    dirs = estimator.shared_directions(settings, key, np.arange(settings.replicates))
+    ray = estimator.run_along(scene, len(points), org, normals, idx, settings, key).finish()[0]
+    to_c = centre - points
+    d = np.linalg.norm(to_c, axis=1)
+    theta = np.arccos(to_c[:, 2] / d)
+    lo, hi = 1.0 - analytic.sphere(d, 1.0, theta), 1.0 - analytic.sphere(d, r_in, theta)
+    means = {}
+    for res in (128, 512):
+        peeled = dataclasses.replace(settings, backend="peel", peel_resolution=res)
+        ao, se, samples = estimator.run_along(scene, len(points), org, normals, idx, peeled, key).finish()
+        bound = _bound(points, dirs, centre, 1.0, r_in, res, scene)
+        diff = np.abs(ao - ray)
+        assert np.all(diff <= bound + 1e-9), f"res {res}: {np.count_nonzero(diff > bound + 1e-9)} receivers beyond"
+        assert_within_error(ao, se, samples, lo - bound, hi + bound, f"peel {res}, h={height}")
+        means[res] = (diff.mean(), bound.mean())
+        print(f"res {res}: mean |peel - embree| {diff.mean():.5f}, RMS {np.sqrt(np.mean(diff ** 2)):.5f}, "
+              f"mean bound {bound.mean():.5f}")
+    # 4x the resolution: an O(h) error falls 4x; at least 2x here (the counts of flipped directions are
+    # noisy). The bound keeps the tessellation's share (the band between r_in and r), which does not fall.
+    assert means[512][0] < means[128][0] / 2 and means[512][1] < means[128][1]
+
+
+def _engine_answers(parts, points, dirs, normals=None, **kw):
+    scene = rays.build_scene(parts)
+    local = scene.to_local(points) if normals is None else rays.offset_origins(scene.to_local(points), normals)
+    peeled = peel.Engine(scene.vertices, scene.faces, **kw).intersect_along(local, dirs, math.inf, normals)
+    return peeled, scene.engine.intersect_along(local, dirs, math.inf)
+
+
+def test_receivers_on_an_occluder_and_coplanar_layers():
+    """A receiver lying on another surface (t = 0: a decal quad exactly on the ground) is not occluded by
+    it (within the bias, as the ray backend's offset origin leaves it behind); two coincident overhead
+    quads peel as one layer and give Embree's hit distance."""
+    ground = quad((-2, -2, 0), (2, -2, 0), (2, 2, 0), (-2, 2, 0))
+    decal = quad((-1, -1, 0), (1, -1, 0), (1, 1, 0), (-1, 1, 0))
+    top = quad((-1, -1, 1), (1, -1, 1), (1, 1, 1), (-1, 1, 1))
+    up = np.tile([0.0, 0.0, 1.0], (4, 1))
+    parts = [(v, f, up) for v, f in (ground, decal, top, top)]
+    pts = np.c_[np.random.default_rng(1).uniform(-0.9, 0.9, (200, 2)), np.zeros(200)]
+    nrm = np.tile([0.0, 0.0, 1.0], (200, 1))
+    dirs = np.array([[0.0, 0.0, 1.0], [0.3, 0.1, 0.95], [-0.2, 0.4, 0.9]], np.float32)
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    (t, prim), _ = _engine_answers(parts, pts, dirs, nrm)
+    ahead = pts[:, None, :2] + dirs[None, :, :2] / dirs[None, :, 2:3]  # where each ray meets z = 1
+    under = np.all(np.abs(ahead) < 0.99, axis=2)
+    # The top's depth is read at the pixel centre, up to delta from the ray: off by delta tan(theta) at most.
+    local = pts - pts.mean(axis=0)
+    slack = np.array([_delta(local, w.astype(np.float64), None) * math.tan(math.acos(w[2])) for w in dirs])
+    col = np.nonzero(under)[1]
+    assert np.all(np.abs(t[under] - 1.0 / dirs[col, 2]) <= slack[col] + 1e-4)  # + the origin offset, 1.5e-5
+    assert np.all(prim[under] >= 4), "the decal and the ground at t = 0 must not count"
+    beside = np.any(np.abs(ahead) > 1.01, axis=2)  # within a pixel of the top's edge: either answer
+    assert np.all(prim[beside] == -1)
+
+
+def test_a_direction_grazing_a_wall():
+    """Receivers on a wall (normal +x) along a direction 0.06 degrees off its plane: the wall does not
+    occlude itself (the bias grows as tan(theta), capped at 1e3, and the cosine weight is 1e-3); a post
+    standing in front of the wall along that direction is found at Embree's distance."""
+    wall = quad((0, -3, 0), (0, 3, 0), (0, 3, 3), (0, -3, 3))
+    post = trimesh.creation.box((0.26, 0.2, 3.0))
+    post.apply_translation((0.17, 1.5, 1.5))
+    parts = [(wall[0], wall[1], np.tile([1.0, 0, 0], (4, 1))), (post.vertices, post.faces, post.vertex_normals)]
+    pts = np.c_[np.zeros(50), np.linspace(-2.0, -1.0, 50), np.full(50, 1.5)]
+    nrm = np.tile([1.0, 0.0, 0.0], (50, 1))
+    a = math.radians(0.06)
+    dirs = np.array([[math.sin(a), math.cos(a), 0.0], [0.1, 0.995, 0.0]], np.float32)
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    (t, prim), (t_ray, prim_ray) = _engine_answers(parts, pts, dirs, nrm)
+    assert np.all(prim[:, 0] == -1) and np.all(prim_ray[:, 0] == -1)
+    both = (prim[:, 1] >= 0) & (prim_ray[:, 1] >= 0)
+    assert both.sum() > 10
+    np.testing.assert_allclose(t[both, 1], t_ray[both, 1], atol=0.05)
+
+
+def test_far_from_the_origin_peels_as_at_the_origin():
+    """A level 1e5 from the origin: depths are taken in the scene's frame (triangles rebased to their box
+    centre before float32 rounding), so the peel's answers equal those at the origin."""
+    scene_parts = lambda off: [(v + off, f, n) for v, f, n in [  # noqa: E731
+        (*quad((-3, -3, 0), (3, -3, 0), (3, 3, 0), (-3, 3, 0)), np.tile([0, 0, 1.0], (4, 1))),
+        (*quad((-1, -1, 1), (1, -1, 1), (1, 1, 1), (-1, 1, 1)), np.tile([0, 0, -1.0], (4, 1)))]]
+    pts = np.c_[np.random.default_rng(2).uniform(-2.5, 2.5, (300, 2)), np.zeros(300)]
+    nrm = np.tile([0.0, 0.0, 1.0], (300, 1))
+    dirs = estimator.shared_directions(estimator.RaySettings(samples=64), np.uint64(7), np.arange(1))[0]
+    far = np.array([1e5, -3e4, 2e4])
+    (t0, p0), _ = _engine_answers(scene_parts(0.0), pts, dirs, nrm)
+    (t1, p1), _ = _engine_answers(scene_parts(far), pts + far, dirs, nrm)
+    np.testing.assert_array_equal(p0, p1)
+    np.testing.assert_allclose(t0, t1, atol=1e-4)
+
+
+def test_a_scene_larger_than_the_largest_texture_is_tiled():
+    """Receivers whose window needs more pixels than a texture side (forced to 64 here) are peeled in tiles
+    of one pixel grid: the same surfaces as one render, depths to float32 rounding."""
+    ground = quad((-5, -5, 0), (5, -5, 0), (5, 5, 0), (-5, 5, 0))
+    boxes = [trimesh.creation.box((0.5, 0.5, 1.0)) for _ in range(6)]
+    for k, b in enumerate(boxes):
+        b.apply_translation((-3.5 + 1.4 * k, 0.8 * (k % 3) - 1.0, 0.5))
+    parts = [(ground[0], ground[1], np.tile([0, 0, 1.0], (4, 1)))] + [(b.vertices, b.faces, b.vertex_normals)
+                                                                    for b in boxes]
+    pts = np.c_[np.random.default_rng(3).uniform(-4.5, 4.5, (400, 2)), np.zeros(400)]
+    nrm = np.tile([0.0, 0.0, 1.0], (400, 1))
+    dirs = estimator.shared_directions(estimator.RaySettings(samples=64), np.uint64(9), np.arange(1))[0]
+    (t_one, p_one), _ = _engine_answers(parts, pts, dirs, nrm, resolution=300)
+    (t_tiles, p_tiles), _ = _engine_answers(parts, pts, dirs, nrm, resolution=300, max_side=64)
+    np.testing.assert_array_equal(p_one, p_tiles)
+    np.testing.assert_allclose(t_one, t_tiles, atol=1e-5)  # the same surfaces; depths interpolated in another viewport
+    assert (p_one >= 0).mean() > 0.02
