@@ -80,8 +80,9 @@ class RaySettings:
     #: A receiver whose 16 probe rays (unbounded, whatever D) hit back faces more often than this fraction
     #: is inside geometry; what a stage then does is its own (None: no test).
     inside_threshold: float | None = 0.5
-    #: Who answers the AO rays: "ray" (Embree, independent rays per receiver) or "peel" (`bake.peel`: K
-    #: directions shared by every receiver, each one orthographic depth-peeled render; `run_along`).
+    #: Who answers the AO rays: "ray" (Embree, independent rays per receiver), "peel" (`bake.peel`: K
+    #: directions shared by every receiver, each one orthographic depth-peeled render; `run_along`), or
+    #: "ray-shared" (Embree on the peel's directions: the two then differ by the peel's discretisation only).
     backend: str = "ray"
     #: Peel: pixels across the receivers' extent per direction (None: h = D / 16, or 1024 when D is infinite).
     peel_resolution: int | None = None
@@ -300,7 +301,12 @@ def _needing_more(acc: Passes, receivers: np.ndarray, settings: RaySettings, mom
                                 np.inf))
     more = np.zeros(len(receivers), bool)
     if settings.target_error is not None:
-        more |= se > settings.target_error
+        # A receiver whose replicates all agree (no ray hit, or all did) has no spread to measure, not no
+        # error: an occluded fraction p escapes N rays with probability (1 - p)^N, so its error is bounded
+        # by the rule of three, 3 / N at 95%. Without this bound such receivers stopped after the first
+        # pass at any target (`bake study`: achieved RMS error 0.019 for a target of 0.005).
+        floor = 3.0 / np.maximum(acc.used[receivers], 1)
+        more |= np.where(se == 0, floor, se) > settings.target_error
     if settings.target_rms_error is not None:
         counted = se[np.isfinite(se)]  # a receiver with no replicate outside geometry has no error to count
         if len(counted) and np.sqrt(np.mean(np.square(counted))) > settings.target_rms_error:
@@ -338,7 +344,7 @@ def run_along(scene: rays.RayScene, n: int, origins: np.ndarray, normals: np.nda
     acc = Passes(np.zeros((n, c)), np.zeros((n, c)), np.zeros(n, np.int64), np.zeros(n, np.int64),
                  np.zeros(n, np.int64), by_replicate=np.zeros((n, reps, c)) if keep_replicates else None)
     limit = math.inf if outside.any() else settings.distance
-    blocks = 1 if settings.backend != "ray" else max(1, jobs)
+    blocks = 1 if settings.backend == "peel" else max(1, jobs)  # one GL context: peel renders in turn
     while len(active):
         first = acc.passes[active[0]] * reps
         dirs = shared_directions(settings, key, np.arange(first, first + reps))

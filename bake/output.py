@@ -9,8 +9,9 @@ from .scene import Level
 from .settings import as_dict
 from .stage import GlbPart
 
-#: Files of the baked directory that hold measurements (timings), not baked data: not hashed in the manifest.
-MEASUREMENT_FILES = ("report.json", "report.html")
+#: Files of the baked directory that hold measurements (timings; `bake study`), not baked data: not hashed in
+#: the manifest.
+MEASUREMENT_FILES = ("report.json", "report.html", "study.json", "study.png")
 #: Files the pipeline writes itself: no stage may write these paths.
 SHARED_FILES = ("level.glb", "manifest.json") + MEASUREMENT_FILES
 

@@ -5,19 +5,29 @@ peeling to support falloff/cutoff" (after Everitt 2001, "Interactive Order-Indep
 Hachisuka 2005, GPU Gems 2 ch. 38). For each direction w the occluders are rendered with an orthographic
 projection looking along +w into linear depth d = x . w (R32F, with the triangle index beside it); each
 further layer keeps, per pixel, the nearest surface strictly behind the previous layer (`discard` of
-d <= previous). A receiver p takes the first layer at its pixel deeper than d(p) + bias: that surface is
-the first one its ray along w meets, at t = layer - d(p). Peeling stops when every receiver of the tile
-is resolved (its hit found, or the pixel has no further layer), and the depth range is clipped to
-[min d(p), max d(p) + bias + limit] so layers behind every receiver or beyond the cutoff are never drawn.
+d <= previous). A receiver p takes the first layer at its pixel that lies ahead of it (below): that
+surface is the first one its ray along w meets. Peeling stops when every receiver of the tile is resolved
+(its hit found, or the pixel has no further layer), and the depth range is clipped to [min d(p) - bias,
+max d(p) + bias + limit] so layers behind every receiver or beyond the cutoff are never drawn.
 Both faces count (no culling), as with Embree.
 
-Bias (derived): a receiver's own surface, a plane through p tilted by theta from w, is sampled at the pixel
-centre, up to h / sqrt 2 from p's projection (h the pixel side), where its depth differs from d(p) by up to
-(h / sqrt 2) tan(theta). So bias = eps0 + (h / sqrt 2) tan(theta), eps0 = the ray backend's origin offset
-(256 ULPs of the scene's largest coordinate, `rays.offset_step`) for float32 depths; a receiver with no
-surface (a field node) takes eps0. Occluders nearer than the bias are missed: that, and coverage judged at
-the pixel centre (wrong for rays passing within h / sqrt 2 of a silhouette), are the discretisation error,
-O(h). Depth precision: depths are taken in the scene's frame (`rays.RayScene`: triangles rebased to their
+Depths (derived): a layer's depth is sampled at the pixel centre, up to delta = h / sqrt 2 from p's
+projection (h the pixel side), so a surface tilted by phi from w reads up to delta tan(phi) off its depth on
+p's ray. So each layer is judged on the plane of the triangle seen at that pixel (its index is in the
+layer): the distance along p's own ray to that plane, exact for it. p is the ray backend's origin, offset
+off its surface along the normal (`rays.offset_origins`), so its own surface lies behind it (distance
+<= -eps0, eps0 the offset: 256 ULPs of the scene's largest coordinate, `rays.offset_step`) and needs no
+slope bias. A surface through p (a column's base vertex on the floor: distance 0 to float rounding)
+occludes the directions entering its front (below the floor), not those leaving it, and only where p's
+own ray lies inside that triangle (exactly, not at the pixel centre: a box's corner receiver lies just
+off the neighbouring face). Embree differs there: from an origin on another surface it reports t = 0
+hits in every direction crossing it, leaving ones included (Cycles too), so at contact receivers the
+ray backend is darker than the peel (`benchmarks/peel_vs_embree.py` counts those pairs apart). A surface
+ahead (distance > eps0 / 16) occludes whichever face is seen. (A slope-scaled bias, eps0 + delta tan(theta), hid every
+nearby occluder in the concave corners of a level: the market's vertex AO differed from Embree's by 0.09
+on average at 256 pixels; the bias is kept only to place the near clip plane, with 64 delta of margin.)
+Coverage is judged at the pixel centre: a ray passing within delta of a silhouette may take the wrong
+answer, the discretisation error, O(h). Depth precision: depths are taken in the scene's frame (`rays.RayScene`: triangles rebased to their
 bounding-box centre before float32 rounding), so a level 1e5 from the origin peels as one at the origin.
 A window wider than the largest texture side is cut into tiles on one pixel grid, each rendered on its own:
 the answers are those of one big render.
@@ -86,8 +96,9 @@ def pixel_size(extent: float, limit: float, resolution: int | None) -> float:
 
 
 def bias(h: float, eps0: float, normals: np.ndarray | None, w: np.ndarray) -> np.ndarray | float:
-    """Depth bias per receiver along w: eps0 + (h / sqrt 2) tan(theta), theta between w and the receiver's
-    unit normal (module docstring); eps0 alone without normals. tan is capped at 1e3 (a grazing direction,
+    """Slope bias per receiver along w: eps0 + (h / sqrt 2) tan(theta), theta between w and the receiver's
+    unit normal (module docstring): how far its own surface's depth at a pixel centre can be from its own;
+    eps0 alone without normals. tan is capped at 1e3 (a grazing direction,
     whose cosine weight is then below 1e-3)."""
     if normals is None:
         return eps0
@@ -145,15 +156,19 @@ class Engine:
     """Depth-peel answers for one scene's triangles (vertices (n, 3) float32, faces (m, 3) int32, the scene's
     frame), on the process's OpenGL 4.3 context (`bake.preview.gl.context`: a GPU's EGL device, else Mesa
     llvmpipe). `resolution`: pixels across the receivers' extent per direction (None: `pixel_size`);
-    `max_side`: largest render side (tiles beyond). `layers` and `renders` count what was drawn."""
+    `max_side`: largest render side (tiles beyond); `front`: per triangle its front direction
+    (`rays.RayScene.front`; None: its winding's). `layers` and `renders` count what was drawn."""
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray, resolution: int | None = None,
-                 max_side: int = MAX_SIDE):
+                 max_side: int = MAX_SIDE, front: np.ndarray | None = None):
         if len(faces) >= MAX_TRIANGLES:
             raise BakeError(f"peel backend: {len(faces)} triangles, at most {MAX_TRIANGLES - 1} "
                             f"(triangle indices are stored as float32)")
         self.resolution = resolution
         self.vertices = np.ascontiguousarray(vertices, np.float32)
+        self.faces = np.ascontiguousarray(faces, np.int32)
+        self.front = front
+        self.neighbours = edge_neighbours(self.vertices, self.faces)
         self.eps0 = _offset_step(float(np.abs(self.vertices).max(initial=0.0)))
         self.vao = None
         with _LOCK:
@@ -162,7 +177,7 @@ class Engine:
             if len(faces):
                 with ctx:
                     vbo = ctx.buffer(self.vertices.tobytes())
-                    ibo = ctx.buffer(np.ascontiguousarray(faces, np.int32).tobytes())
+                    ibo = ctx.buffer(self.faces.tobytes())
                     self.vao = ctx.vertex_array(_GL["program"], [(vbo, "3f", "in_pos")], index_buffer=ibo,
                                                 index_element_size=4)
                 weakref.finalize(self, _free, vbo, ibo, self.vao)
@@ -195,7 +210,8 @@ class Engine:
 
     def _direction(self, points: np.ndarray, w: np.ndarray, limit: float, normals: np.ndarray | None,
                    eps0: float) -> tuple[np.ndarray, np.ndarray]:
-        """One direction: tiles of one pixel grid over the receivers' window, each peeled."""
+        """One direction: tiles of one pixel grid over the receivers' window (each with a one-pixel border,
+        so every receiver's 2 x 2 block of pixel centres is in its tile), each peeled."""
         from .rays import MISS
 
         u, v = frame(w)
@@ -203,11 +219,11 @@ class Engine:
         extent = max(a.max() - a.min(), b.max() - b.min())
         h = pixel_size(extent, limit, self.resolution)
         bias_p = np.broadcast_to(bias(h, eps0, normals, w), (len(points),))
-        # The pixel grid: origin half a pixel below the lowest receiver, so none sits on a pixel edge there.
-        ix = np.floor((a - a.min()) / h + 0.5).astype(np.int64)
-        iy = np.floor((b - b.min()) / h + 0.5).astype(np.int64)
+        # The pixel grid: origin half a pixel below the lowest receiver; fx, fy in pixels.
         lo = np.array([a.min() - 0.5 * h, b.min() - 0.5 * h])
-        side = self.max_side
+        fx, fy = (a - lo[0]) / h, (b - lo[1]) / h
+        ix, iy = np.floor(fx).astype(np.int64), np.floor(fy).astype(np.int64)
+        side = self.max_side - 2
         tiles = (ix // side) * (int(iy.max()) // side + 1) + iy // side
         # Depths are clipped to the scene's own range: a finite far plane keeps the depth test's precision.
         scene_d = self.vertices @ w.astype(np.float32)
@@ -216,31 +232,76 @@ class Engine:
         prim = np.full(len(points), -1, np.int32)
         order = np.argsort(tiles, kind="stable")
         for idx in np.split(order, np.flatnonzero(np.diff(tiles[order])) + 1):
-            tx, ty = int(ix[idx[0]] // side), int(iy[idx[0]] // side)
-            px, py = ix[idx] - tx * side, iy[idx] - ty * side
-            origin = lo + np.array([tx * side, ty * side]) * h
-            near = max(float(d[idx].min()) - eps0, float(scene_d.min()) - eps0)
+            gx, gy = int(ix[idx[0]] // side) * side - 1, int(iy[idx[0]] // side) * side - 1
+            tfx, tfy = fx[idx] - gx, fy[idx] - gy
+            size = (int(np.floor(tfx).max()) + 2, int(np.floor(tfy).max()) + 2)
+            # A surface through a receiver, tilted up to 89 degrees from w, lies within 64 delta of its depth.
+            near = max(float((d[idx] - bias_p[idx]).min()) - eps0 - 64 * h, float(scene_d.min()) - eps0)
             far = min(float(d[idx].max() + bias_p[idx].max()) + cap, float(scene_d.max()) + eps0)
             if far <= near:  # every surface is behind every receiver: nothing to peel
                 continue
-            t[idx], prim[idx] = self._peel(u, v, w, origin, h, (int(px.max()) + 1, int(py.max()) + 1),
-                                           (near, far), px, py, d[idx], bias_p[idx], cap)
+            t[idx], prim[idx] = self._peel((u, v, w), lo + np.array([gx, gy]) * h, h, size, (near, far),
+                                           tfx, tfy, points[idx], eps0, cap)
         return t, prim
 
-    def _peel(self, u, v, w, origin, h, size, depth_range, px, py, depth, bias_p, cap):
-        """Peel one tile until its receivers are resolved: (t, triangle) per receiver."""
+    def _exact(self, tri: np.ndarray, points: np.ndarray, axes, plane_only: bool = False
+               ) -> tuple[np.ndarray, np.ndarray]:
+        """Each point's ray along w against one triangle each (-1: none): (distance along w to the
+        triangle's plane, float64, inf where it does not count; whether it counts as the ray's hit).
+
+        It counts where the ray passes inside the triangle (exact, in the image plane) and the plane lies
+        ahead (distance > eps0 / 16), or through the point (|distance| <= eps0 / 16) with the ray entering
+        the triangle's front (a column's base vertex on the floor: below the floor is occluded, above not).
+        plane_only: (the plane distances wherever the triangle is given, whether the ray passes inside or not)."""
+        u, v, w = axes
+        ok = tri >= 0
+        tri = np.where(ok, tri, 0)
+        a, b, c = (self.vertices[self.faces[tri, k]].astype(np.float64) for k in range(3))
+        n = np.cross(b - a, c - a)
+        cos = n @ w
+        with np.errstate(divide="ignore", invalid="ignore"):
+            dist = np.einsum("ij,ij->i", a - points, n) / cos
+        if plane_only:
+            return np.where(ok, dist, np.inf), ok
+        q = np.stack([points @ u, points @ v], axis=1)
+        corners = [np.stack([x @ u, x @ v], axis=1) for x in (a, b, c)]
+        sides = np.stack([_edge(corners[i], corners[(i + 1) % 3], q) for i in range(3)], axis=1)
+        inside = (np.all(sides >= 0, axis=1) | np.all(sides <= 0, axis=1)) & np.any(sides != 0, axis=1)
+        front = n if self.front is None else self.front[tri].astype(np.float64)
+        tol = self._eps0 / 16
+        hit = ok & inside & np.isfinite(dist) & ((dist > tol) | ((dist > -tol) & (front @ w < 0)))
+        return np.where(hit, np.maximum(dist, 0.0), np.inf), hit
+
+    def _peel(self, axes, origin, h, size, depth_range, fx, fy, points, eps0, cap):
+        """Peel one tile until its receivers are resolved: (t, triangle) per receiver.
+
+        Each layer holds, per pixel, the triangle seen there; a receiver's ray is tested exactly against
+        the triangles of the four pixel centres around it and their edge neighbours (`_exact`), the nearest
+        that counts being its hit in that layer. So coverage is wrong only where the triangle the ray
+        meets is neither seen at those centres nor next to one that is (triangles much smaller than a
+        pixel, features thinner than one), not wherever a ray passes within a pixel of an edge; and the
+        receiver's own and adjacent faces, on whose silhouette a vertex receiver always lies, are judged
+        exactly. A receiver
+        is resolved at its first layer with a hit, or once its four pixels have no further layer."""
         ctx, prog = _GL["ctx"], _GL["program"]
         width, height = size
         layers, floor = _targets(width, height)
-        for name, value in (("axis_u", u), ("axis_v", v), ("axis_w", w)):
+        for name, value in zip(("axis_u", "axis_v", "axis_w"), axes):
             prog[name].value = tuple(float(x) for x in value)
         prog["lo"].value = (float(origin[0]), float(origin[1]))
         prog["extent"].value = (float(width * h), float(height * h))
         prog["depth"].value = tuple(float(x) for x in depth_range)
         prog["previous"].value = 0
-        t = np.full(len(px), cap, np.float32)
-        prim = np.full(len(px), -1, np.int32)
-        open_ = np.arange(len(px))
+        self._eps0 = eps0
+        x0 = np.clip(np.floor(fx - 0.5).astype(np.int64), 0, width - 1)
+        y0 = np.clip(np.floor(fy - 0.5).astype(np.int64), 0, height - 1)
+        block_x = np.stack([x0, np.minimum(x0 + 1, width - 1)] * 2, axis=1)
+        block_y = np.repeat(np.stack([y0, np.minimum(y0 + 1, height - 1)], axis=1), 2, axis=1)
+        # Which of the four is the receiver's own pixel.
+        own_k = 2 * np.clip(np.floor(fy).astype(np.int64) - y0, 0, 1) + np.clip(np.floor(fx).astype(np.int64) - x0, 0, 1)
+        t = np.full(len(fx), cap, np.float32)
+        prim = np.full(len(fx), -1, np.int32)
+        open_ = np.arange(len(fx))
         previous = floor
         ctx.enable(ctx.DEPTH_TEST)
         ctx.disable(ctx.CULL_FACE)
@@ -255,20 +316,67 @@ class Engine:
             self.vao.render()
             drawn += 1
             layer = np.frombuffer(dtex.read(), np.float32).reshape(height, width)
-            at = layer[py[open_], px[open_]]
-            empty = at >= _EMPTY / 2
-            found = (at > depth[open_] + bias_p[open_]) & ~empty
-            if found.any():
-                tri = np.frombuffer(ptex.read(), np.float32).reshape(height, width)
-                hit = open_[found]
-                dist = (at[found] - depth[hit]).astype(np.float32)
-                within = dist < cap
-                t[hit[within]] = dist[within]
-                prim[hit[within]] = tri[py[hit[within]], px[hit[within]]].astype(np.int32)
-            open_ = open_[~(found | empty)]
+            tri = np.frombuffer(ptex.read(), np.float32).reshape(height, width)
+            bx, by = block_x[open_], block_y[open_]
+            empty = layer[by, bx] >= _EMPTY / 2
+            seen = np.where(empty, -1, np.where(empty, 0.0, tri[by, bx]).astype(np.int64))  # cleared: 3e38
+            # The seen triangles and their edge neighbours: on a tessellated surface whose triangles are
+            # about a pixel, the one the ray passes through is seldom seen at a pixel centre, but it is next
+            # to one that is.
+            ring = np.where(seen[:, :, None] >= 0, self.neighbours[np.maximum(seen, 0)], -1)
+            cand = np.concatenate([seen, ring.reshape(len(seen), -1)], axis=1)
+            k = cand.shape[1]
+            dist, hit = self._exact(cand.ravel(), np.repeat(points[open_], k, axis=0), axes)
+            dist, hit = dist.reshape(-1, k), hit.reshape(-1, k)
+            # No exact hit: a surface a pixel or more ahead at the receiver's own pixel centre still counts,
+            # its distance taken on that triangle's plane (the ray's own triangle two or more away from
+            # those seen: triangles smaller than a pixel). Nearer ones must be exact (a box's corner
+            # receiver sees its neighbouring face through itself).
+            ok_ = own_k[open_]
+            centre = cand[np.arange(len(open_)), ok_]
+            plane, _ = self._exact(centre, points[open_], axes, plane_only=True)
+            ahead = np.flatnonzero(~hit.any(axis=1) & (centre >= 0) & (plane > h) & np.isfinite(plane))
+            dist[ahead, ok_[ahead]], hit[ahead, ok_[ahead]] = plane[ahead], True
+            best = np.argmin(dist, axis=1)
+            found = hit.any(axis=1)
+            rows = np.flatnonzero(found)
+            near = dist[rows, best[rows]].astype(np.float32)
+            within = near < cap
+            t[open_[rows[within]]] = near[within]
+            prim[open_[rows[within]]] = cand[rows[within], best[rows[within]]]
+            open_ = open_[~(found | empty.all(axis=1))]
             previous = dtex
         self.layers += drawn
         return t, prim
+
+
+def edge_neighbours(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Per face (m, 3) and edge k (corners k, k + 1): another face sharing that edge's two positions (-1 at a
+    border; at an edge of more than two faces, the next one in face order, cyclically)."""
+    from .geometry import positions
+
+    m = len(faces)
+    corner = positions(vertices)[faces] if m else np.zeros((0, 3), np.int64)
+    a, b = corner, np.roll(corner, -1, axis=1)
+    key = (np.minimum(a, b) * np.int64(max(len(vertices), 1)) + np.maximum(a, b)).ravel()
+    order = np.argsort(key, kind="stable")
+    sorted_key = key[order]
+    start = np.r_[True, sorted_key[1:] != sorted_key[:-1]] if len(key) else np.zeros(0, bool)
+    group = np.cumsum(start) - 1
+    first = np.flatnonzero(start)
+    size = np.diff(np.r_[first, len(key)])
+    # Each edge use's next use in its group, cyclically: for the usual two, the other face.
+    pos = np.arange(len(key)) - first[group]
+    nxt = first[group] + (pos + 1) % size[group]
+    out = np.full(len(key), -1, np.int64)
+    shared = size[group] > 1
+    out[order[shared]] = order[nxt[shared]] // 3
+    return out.reshape(m, 3)
+
+
+def _edge(p: np.ndarray, q: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """2D edge function of points x (n, 2) against edges p -> q (n, 2): > 0 left of it."""
+    return (q[:, 0] - p[:, 0]) * (x[:, 1] - p[:, 1]) - (q[:, 1] - p[:, 1]) * (x[:, 0] - p[:, 0])
 
 
 def _free(*objects) -> None:

@@ -227,7 +227,7 @@ def run(plan: Plan, jobs: int = 1, progress: Callable[[str, int], Callable[[int]
     stats = {name: report.stage_stats(STAGES[name], rows) for name, rows in results.items()}
     rep = report.build(plan, results, walls, jobs, time.perf_counter() - start, stats, entries)
     files["report.json"] = canonical_json(rep)
-    files["report.html"] = report.html_bytes(rep).encode()
+    files["report.html"] = report.html_bytes(rep, report.study_pictures(out)).encode()
     for name, data in files.items():
         atomic_write(out / name, data)
     prune_cache(plan)

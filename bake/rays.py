@@ -123,20 +123,23 @@ def build_scene(parts: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]], back
     return RayScene(engine, centre, len(faces), front, piece, bounds, local, faces)
 
 
-#: Backends that answer receivers along shared directions only (`hits_along`), built on demand from a
-#: scene's triangles: the depth-peel baker (`bake.peel`). "ray" is the scene's own engine.
-ALONG = ("ray", "peel")
+#: The AO backends a stage can name (`estimator.RaySettings.backend`): "ray", the scene's own engine on
+#: independent rays per receiver; "ray-shared", the same engine on the peel's shared directions (to compare
+#: the two direction by direction); "peel", the depth-peel baker (`bake.peel`), built on demand from the
+#: scene's triangles, which answers shared directions only (`hits_along`).
+ALONG = ("ray", "ray-shared", "peel")
 
 
 def along_engine(scene: RayScene, backend: str = "ray", resolution: int | None = None):
-    """The engine answering `scene`'s shared-direction queries: its own (`ray`), or a depth-peel engine of
+    """The engine answering `scene`'s shared-direction queries: its own (`ray`, `ray-shared`), or a depth-peel engine of
     its triangles at `resolution` pixels across the receivers (None: `bake.peel.pixel_size`), built once."""
-    if backend == "ray":
+    if backend != "peel":
         return scene.engine
     if (backend, resolution) not in scene.engines:
         from . import peel
 
-        scene.engines[(backend, resolution)] = peel.Engine(scene.vertices, scene.faces, resolution)
+        scene.engines[(backend, resolution)] = peel.Engine(scene.vertices, scene.faces, resolution,
+                                                           front=scene.front)
     return scene.engines[(backend, resolution)]
 
 

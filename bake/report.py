@@ -158,3 +158,11 @@ def html_bytes(report: dict, pictures: list[tuple[str, bytes]] = ()) -> str:
         parts.append(f"<figure style='display:inline-block'><img src='data:image/png;base64,{data}'>"
                      f"<figcaption>{esc(caption)}</figcaption></figure>")
     return "\n".join(parts) + "\n"
+
+
+def study_pictures(out) -> list[tuple[str, bytes]]:
+    """`bake study`'s plot (OUT/study.png) as a report picture when a study ran in OUT."""
+    from pathlib import Path
+
+    png = Path(out) / "study.png"
+    return [("bake study: error against seconds", png.read_bytes())] if png.is_file() else []

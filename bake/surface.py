@@ -4,6 +4,8 @@ sees: the baked value interpolated there against AO traced there, REFERENCES.md 
 baking")."""
 from __future__ import annotations
 
+import dataclasses
+
 from dataclasses import dataclass
 from typing import Callable
 
@@ -67,10 +69,12 @@ def held_out_error(scene: rays.RayScene, vertices: np.ndarray, faces: np.ndarray
     """The representation error a user sees: the baked values `read` at `count` held-out points spread
     over object `name`'s surface (points and rays of their own, `seeds`, independent of anything fitted)
     against the AO traced there with `settings` (buried points not moved: one inside geometry is not
-    visible surface and is left out). (`bake.stage.error_figures`, rays)."""
+    visible surface and is left out), always by the ray backend: with `backend: peel` the error a user
+    sees includes the peel's discretisation. (`bake.stage.error_figures`, rays)."""
     seed, key = seeds(settings.seed, name, "held-out points")
     pts = spread(vertices, faces, normals, count, seed)
-    est = estimator.estimate(scene, pts.positions, pts.normals, key, settings, jobs, progress)
+    est = estimator.estimate(scene, pts.positions, pts.normals, key, dataclasses.replace(settings, backend="ray"),
+                             jobs, progress)
     ok = ~est.inside
     keep = Points(pts.face[ok], pts.bary[ok], pts.positions[ok], pts.normals[ok], pts.weight[ok])
     return error_figures(read(keep) - est.ao[ok], est.se[ok]), est.rays

@@ -278,5 +278,42 @@ def ellipsoids(level: Path, name: str, png: Path, config_path, sets, size: int) 
     click.echo(f"{png}: {len(ells)} ellipsoids ({', '.join(e.bone for e in ells)})")
 
 
+@main.command()
+@click.argument("level", required=False, type=click.Path(path_type=Path))
+@click.option("--scene", "scene_name", type=click.Choice(["sphere-plane", "table", "market"]), default=None,
+              help="A built-in scene with an exact reference (market: assets/market/market.glb, traced reference).")
+@click.option("-o", "--out", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Where study.json and study.png go (default: build/study-<scene>; a baked OUT's report.html "
+                   "then shows the plot).")
+@click.option("--receivers", default=10000, show_default=True, help="Receivers sampled from the scene.")
+@click.option("--no-peel", is_flag=True, help="Leave out the depth-peel backend (no OpenGL needed).")
+@click.option("--jobs", "-j", type=click.IntRange(min=1), default=None, help="Threads (default: all cores).")
+def study(level: Path | None, scene_name: str | None, out: Path | None, receivers: int, no_peel: bool,
+          jobs: int | None) -> None:
+    """Error against run time per backend and sampler (`bake.study`): LEVEL's vertices or a --scene."""
+    from bake import study as study_mod
+    from bake.scene import load_level
+
+    if (level is None) == (scene_name is None):
+        _fail("study: give a LEVEL or --scene (one of them)")
+    try:
+        if scene_name in study_mod.SCENES:
+            sc = study_mod.analytic_scene(scene_name, receivers)
+        else:
+            path = level or Path(__file__).resolve().parent.parent / "assets" / "market" / "market.glb"
+            sc = study_mod.level_scene(load_level(path), receivers)
+
+        def said(label: str, run: dict) -> None:
+            click.echo(f"{label}: {run['samples']} samples, {run['seconds']:.3f} s, RMS error {run['rms_error']:.5f}",
+                       err=True)
+
+        result = study_mod.run(sc, jobs or os.cpu_count() or 1, peel=not no_peel, progress=said)
+        paths = study_mod.write(result, out or Path("build") / f"study-{sc.name}")
+    except BakeError as e:
+        _fail(str(e))
+    click.echo(study_mod.table(result))
+    click.echo(f"wrote {paths[0]} and {paths[1]}")
+
+
 if __name__ == "__main__":
     main()

@@ -40,7 +40,8 @@ def _bound(points, dirs, centre, r, r_in, resolution, scene) -> np.ndarray:
     (1) coverage judged at the pixel centre, up to delta = h / sqrt 2 from the ray: the ray passes the centre
     at rho in [r_in - delta, r + delta] (the tessellated sphere lies between the balls r_in and r); (2) the
     bias: the r-ball's entry distance at offset rho + delta (the nearest the sphere's near side can be at
-    the pixel centre) within eps0 + delta tan(theta)."""
+    the pixel centre) within eps0: nearer hits are not counted (distances are exact on the plane of the
+    triangle seen, so the receiver's own ground needs no slope bias)."""
     reps = dirs.shape[0]
     out = np.zeros(len(points))
     local = scene.to_local(points).astype(np.float64)
@@ -58,7 +59,7 @@ def _bound(points, dirs, centre, r, r_in, resolution, scene) -> np.ndarray:
             band = (rho >= r_in - delta) & (rho <= r + delta)
             edge = np.minimum(rho + delta, r)
             entry = along - np.sqrt(np.maximum(r * r - edge * edge, 0.0))
-            near = (rho < r + delta) & (entry < peel.bias(2 * delta / math.sqrt(2.0), eps0, np.array([[0, 0, 1.0]]), w))
+            near = (rho < r + delta) & (entry < eps0)
             amb[:, j] = band | near
         out += (amb * cos).sum(axis=1) / cos.sum()
     return out / reps
@@ -132,6 +133,27 @@ def test_receivers_on_an_occluder_and_coplanar_layers():
     assert np.all(prim[beside] == -1)
 
 
+def test_a_receiver_on_another_surface():
+    """A box standing on the floor: receivers on its side faces at the floor lie on the floor's plane. The
+    peel occludes the directions entering the floor's front (below it) and not those leaving it (Embree,
+    like Cycles, reports t = 0 hits for both); receivers at the box's top corners lie just off the
+    neighbouring top face, which occludes nothing (the exact inside test, not the pixel centre's)."""
+    floor = quad((-3, -3, 0), (3, -3, 0), (3, 3, 0), (-3, 3, 0))
+    crate = trimesh.creation.box((1.0, 1.0, 1.0))
+    crate.apply_translation((0.0, 0.0, 0.5))
+    parts = [(floor[0], floor[1], np.tile([0, 0, 1.0], (4, 1))), (crate.vertices, crate.faces, crate.vertex_normals)]
+    ys = np.linspace(-0.45, 0.45, 10)
+    pts = np.r_[np.c_[np.full(10, 0.5), ys, np.zeros(10)], np.c_[np.full(10, 0.5), ys, np.ones(10)]]
+    nrm = np.tile([1.0, 0.0, 0.0], (20, 1))
+    dirs = np.array([[0.6, 0.0, -0.8], [0.6, 0.0, 0.8], [0.8, 0.6, 0.0]], np.float32)
+    (t, prim), _ = _engine_answers(parts, pts, dirs, nrm)
+    floor_hit = prim[:10] >= 0
+    assert np.all(floor_hit[:, 0]) and np.all(t[:10, 0] < 1e-4), "below the floor: occluded at t = 0"
+    assert not floor_hit[:, 1:].any(), "leaving the floor's plane upward or level: free"
+    assert np.all(prim[10:, 1:] == -1), "just off the top face's edge: nothing occludes"
+    np.testing.assert_allclose(t[10:, 0], 1.25, atol=1e-4)  # down and out: the floor, 1.25 away
+
+
 def test_a_direction_grazing_a_wall():
     """Receivers on a wall (normal +x) along a direction 0.06 degrees off its plane: the wall does not
     occlude itself (the bias grows as tan(theta), capped at 1e3, and the cosine weight is 1e-3); a post
@@ -185,3 +207,60 @@ def test_a_scene_larger_than_the_largest_texture_is_tiled():
     np.testing.assert_array_equal(p_one, p_tiles)
     np.testing.assert_allclose(t_one, t_tiles, atol=1e-5)  # the same surfaces; depths interpolated in another viewport
     assert (p_one >= 0).mean() > 0.02
+
+
+def _bake_all(level_path, out, jobs: int, **ray):
+    """The three ray stages with `ray` settings (64 samples), through the pipeline."""
+    from bake import config, pipeline
+    from bake.scene import load_level
+
+    common = {"samples": 64, **ray}
+    cfg = config.Config(stages={"vertex_ao": {"receivers": ["rigid"], "coarse": "warn", "method": "point", **common},
+                                "lightmap_ao": {"texels_per_unit": 8.0, **common},
+                                "ao_fields": {"voxel_size": 0.2, **common},
+                                "character_ao": {"receivers": []}, "occluders": {"sources": []}})
+    plan = pipeline.make_plan(load_level(level_path, cfg.tags), cfg, out)
+    pipeline.run(plan, jobs)
+    return plan
+
+
+def test_peel_backend_through_the_pipeline(tmp_path):
+    """`backend: peel` for vertex_ao, lightmap_ao and ao_fields through `bake level`: the outputs do not
+    depend on the thread count (byte for byte), and each stage's values converge to Embree's on the same
+    directions (`ray-shared`) as the resolution rises (the mean difference does not grow at 4x the
+    resolution, and is under 0.01 there: the crate's own faces are judged exactly, so its vertex AO equals
+    Embree's)."""
+    from bake.files import sha256_file
+    from bake.lightmaps import stage as lightmap_ao
+    from bake import pipeline, vertex_ao
+    from bake.fields import stage as ao_fields
+    from conftest import box, write_level
+
+    floor = quad((-3, -3, 0), (3, -3, 0), (3, 3, 0), (-3, 3, 0))
+    wall = quad((-3, 2, 0), (3, 2, 0), (3, 2, 1.5), (-3, 2, 1.5))
+    # Lifted off the floor: a receiver lying on another surface is where the backends differ by rule, not
+    # by resolution (`test_a_receiver_on_another_surface`).
+    crate_v, crate_f = box((-0.4, -0.4, 0.3), (0.4, 0.4, 1.1))
+    level = write_level(tmp_path / "level.glb", [
+        {"name": "floor", "vertices": floor[0], "faces": floor[1], "tags": ["structural"]},
+        {"name": "wall", "vertices": wall[0], "faces": wall[1], "tags": ["structural"]},
+        {"name": "crate", "vertices": crate_v, "faces": crate_f, "tags": ["rigid", "field"]}])
+    ref = _bake_all(level, tmp_path / "ref", 2, backend="ray-shared")
+    plans = {res: _bake_all(level, tmp_path / f"p{res}", 2, backend="peel", peel_resolution=res) for res in (64, 256)}
+    _bake_all(level, tmp_path / "p64j1", 1, backend="peel", peel_resolution=64)
+    hashes = [{p.relative_to(d).as_posix(): sha256_file(p) for p in sorted(d.rglob("*")) if p.is_file()
+               and p.name not in ("report.json", "report.html")} for d in (tmp_path / "p64", tmp_path / "p64j1")]
+    assert hashes[0] == hashes[1] and any(k.startswith("lightmaps/") for k in hashes[0])
+
+    def results(plan, name, module):
+        sp = next(s for s in plan.stages if s.name == name)
+        return [module.load_result(t, pipeline.cache_path(plan.out, name, t.key).read_bytes()) for t in sp.tasks]
+
+    readers = {"vertex_ao": (vertex_ao, lambda r: r.ao), "lightmap_ao": (lightmap_ao, lambda r: r.image.ravel()[r.texels]),
+               "ao_fields": (ao_fields, lambda r: r.values.ravel())}
+    for name, (module, read) in readers.items():
+        base = np.concatenate([read(r) for r in results(ref, name, module)]).astype(np.float64)
+        diffs = [np.abs(np.concatenate([read(r) for r in results(plans[res], name, module)]) - base).mean()
+                 for res in (64, 256)]
+        print(name, diffs)
+        assert diffs[1] <= diffs[0] and diffs[1] < 0.01, name
