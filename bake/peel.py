@@ -40,6 +40,7 @@ import weakref
 
 import numpy as np
 
+from .compiled import compiled
 from .files import BakeError
 
 #: Pixels of one render's side at most (tiles beyond it); GL_MAX_TEXTURE_SIZE caps it further.
@@ -244,34 +245,6 @@ class Engine:
                                            tfx, tfy, points[idx], eps0, cap)
         return t, prim
 
-    def _exact(self, tri: np.ndarray, points: np.ndarray, axes, plane_only: bool = False
-               ) -> tuple[np.ndarray, np.ndarray]:
-        """Each point's ray along w against one triangle each (-1: none): (distance along w to the
-        triangle's plane, float64, inf where it does not count; whether it counts as the ray's hit).
-
-        It counts where the ray passes inside the triangle (exact, in the image plane) and the plane lies
-        ahead (distance > eps0 / 16), or through the point (|distance| <= eps0 / 16) with the ray entering
-        the triangle's front (a column's base vertex on the floor: below the floor is occluded, above not).
-        plane_only: (the plane distances wherever the triangle is given, whether the ray passes inside or not)."""
-        u, v, w = axes
-        ok = tri >= 0
-        tri = np.where(ok, tri, 0)
-        a, b, c = (self.vertices[self.faces[tri, k]].astype(np.float64) for k in range(3))
-        n = np.cross(b - a, c - a)
-        cos = n @ w
-        with np.errstate(divide="ignore", invalid="ignore"):
-            dist = np.einsum("ij,ij->i", a - points, n) / cos
-        if plane_only:
-            return np.where(ok, dist, np.inf), ok
-        q = np.stack([points @ u, points @ v], axis=1)
-        corners = [np.stack([x @ u, x @ v], axis=1) for x in (a, b, c)]
-        sides = np.stack([_edge(corners[i], corners[(i + 1) % 3], q) for i in range(3)], axis=1)
-        inside = (np.all(sides >= 0, axis=1) | np.all(sides <= 0, axis=1)) & np.any(sides != 0, axis=1)
-        front = n if self.front is None else self.front[tri].astype(np.float64)
-        tol = self._eps0 / 16
-        hit = ok & inside & np.isfinite(dist) & ((dist > tol) | ((dist > -tol) & (front @ w < 0)))
-        return np.where(hit, np.maximum(dist, 0.0), np.inf), hit
-
     def _peel(self, axes, origin, h, size, depth_range, fx, fy, points, eps0, cap):
         """Peel one tile until its receivers are resolved: (t, triangle) per receiver.
 
@@ -292,7 +265,7 @@ class Engine:
         prog["extent"].value = (float(width * h), float(height * h))
         prog["depth"].value = tuple(float(x) for x in depth_range)
         prog["previous"].value = 0
-        self._eps0 = eps0
+        self.front_w = None if self.front is None else np.ascontiguousarray(self.front, np.float64)
         x0 = np.clip(np.floor(fx - 0.5).astype(np.int64), 0, width - 1)
         y0 = np.clip(np.floor(fy - 0.5).astype(np.int64), 0, height - 1)
         block_x = np.stack([x0, np.minimum(x0 + 1, width - 1)] * 2, axis=1)
@@ -324,30 +297,85 @@ class Engine:
             # about a pixel, the one the ray passes through is seldom seen at a pixel centre, but it is next
             # to one that is.
             ring = np.where(seen[:, :, None] >= 0, self.neighbours[np.maximum(seen, 0)], -1)
-            cand = np.concatenate([seen, ring.reshape(len(seen), -1)], axis=1)
-            k = cand.shape[1]
-            dist, hit = self._exact(cand.ravel(), np.repeat(points[open_], k, axis=0), axes)
-            dist, hit = dist.reshape(-1, k), hit.reshape(-1, k)
-            # No exact hit: a surface a pixel or more ahead at the receiver's own pixel centre still counts,
-            # its distance taken on that triangle's plane (the ray's own triangle two or more away from
-            # those seen: triangles smaller than a pixel). Nearer ones must be exact (a box's corner
-            # receiver sees its neighbouring face through itself).
-            ok_ = own_k[open_]
-            centre = cand[np.arange(len(open_)), ok_]
-            plane, _ = self._exact(centre, points[open_], axes, plane_only=True)
-            ahead = np.flatnonzero(~hit.any(axis=1) & (centre >= 0) & (plane > h) & np.isfinite(plane))
-            dist[ahead, ok_[ahead]], hit[ahead, ok_[ahead]] = plane[ahead], True
-            best = np.argmin(dist, axis=1)
-            found = hit.any(axis=1)
+            cand = np.ascontiguousarray(np.concatenate([seen, ring.reshape(len(seen), -1)], axis=1))
+            dist = np.empty(len(open_))
+            best = np.empty(len(open_), np.int64)
+            _resolve(cand, own_k[open_], np.ascontiguousarray(points[open_]), axes[0], axes[1], axes[2],
+                     self.vertices, self.faces, self.front_w if self.front is not None else self.faces[:0, :1],
+                     eps0 / 16, h, dist, best)
+            found = best >= 0
             rows = np.flatnonzero(found)
-            near = dist[rows, best[rows]].astype(np.float32)
+            near = dist[rows].astype(np.float32)
             within = near < cap
             t[open_[rows[within]]] = near[within]
-            prim[open_[rows[within]]] = cand[rows[within], best[rows[within]]]
+            prim[open_[rows[within]]] = best[rows[within]]
             open_ = open_[~(found | empty.all(axis=1))]
             previous = dtex
         self.layers += drawn
         return t, prim
+
+
+@compiled
+def _resolve(cand, own_k, points, u, v, w, vertices, faces, front, tol, h, dist, best):  # pragma: no cover
+    """Per receiver (row of cand: triangle indices, -1 none), its ray along w from `points` against each
+    candidate: it counts where the ray passes inside the triangle (exact, in the image plane of u, v) and
+    the plane lies ahead (distance > tol), or through the point (|distance| <= tol) with the ray entering
+    the triangle's front (`front`, per triangle, or the winding's where it has no rows). The nearest that
+    counts is the hit (dist, best = the triangle); with none, a candidate seen at the receiver's own pixel
+    (column own_k) whose plane lies a pixel h or more ahead counts (the ray's own triangle smaller than a
+    pixel). best = -1: no hit."""
+    n, k = cand.shape
+    for r in range(n):
+        px, py, pz = points[r, 0], points[r, 1], points[r, 2]
+        qu = px * u[0] + py * u[1] + pz * u[2]
+        qv = px * v[0] + py * v[1] + pz * v[2]
+        best[r] = -1
+        dist[r] = np.inf
+        fallback = np.inf
+        fallback_tri = -1
+        for j in range(k):
+            tri = cand[r, j]
+            if tri < 0:
+                continue
+            a = vertices[faces[tri, 0]]
+            b = vertices[faces[tri, 1]]
+            c = vertices[faces[tri, 2]]
+            e1 = (np.float64(b[0]) - a[0], np.float64(b[1]) - a[1], np.float64(b[2]) - a[2])
+            e2 = (np.float64(c[0]) - a[0], np.float64(c[1]) - a[1], np.float64(c[2]) - a[2])
+            nx = e1[1] * e2[2] - e1[2] * e2[1]
+            ny = e1[2] * e2[0] - e1[0] * e2[2]
+            nz = e1[0] * e2[1] - e1[1] * e2[0]
+            cos = nx * w[0] + ny * w[1] + nz * w[2]
+            if cos == 0.0:
+                continue
+            d = ((a[0] - px) * nx + (a[1] - py) * ny + (a[2] - pz) * nz) / cos
+            if j == own_k[r] and d > h and d < fallback:
+                fallback, fallback_tri = d, tri
+            if d <= -tol or d >= dist[r]:
+                continue
+            if front.shape[0]:
+                fw = front[tri, 0] * w[0] + front[tri, 1] * w[1] + front[tri, 2] * w[2]
+            else:
+                fw = cos
+            if d <= tol and fw >= 0.0:
+                continue
+            au = a[0] * u[0] + a[1] * u[1] + a[2] * u[2]
+            av = a[0] * v[0] + a[1] * v[1] + a[2] * v[2]
+            bu = b[0] * u[0] + b[1] * u[1] + b[2] * u[2]
+            bv = b[0] * v[0] + b[1] * v[1] + b[2] * v[2]
+            cu = c[0] * u[0] + c[1] * u[1] + c[2] * u[2]
+            cv = c[0] * v[0] + c[1] * v[1] + c[2] * v[2]
+            s0 = (bu - au) * (qv - av) - (bv - av) * (qu - au)
+            s1 = (cu - bu) * (qv - bv) - (cv - bv) * (qu - bu)
+            s2 = (au - cu) * (qv - cv) - (av - cv) * (qu - cu)
+            if s0 == 0.0 and s1 == 0.0 and s2 == 0.0:
+                continue
+            if (s0 >= 0.0 and s1 >= 0.0 and s2 >= 0.0) or (s0 <= 0.0 and s1 <= 0.0 and s2 <= 0.0):
+                dist[r] = max(d, 0.0)
+                best[r] = tri
+        if best[r] < 0 and fallback_tri >= 0:
+            dist[r] = fallback
+            best[r] = fallback_tri
 
 
 def edge_neighbours(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -372,11 +400,6 @@ def edge_neighbours(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     shared = size[group] > 1
     out[order[shared]] = order[nxt[shared]] // 3
     return out.reshape(m, 3)
-
-
-def _edge(p: np.ndarray, q: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """2D edge function of points x (n, 2) against edges p -> q (n, 2): > 0 left of it."""
-    return (q[:, 0] - p[:, 0]) * (x[:, 1] - p[:, 1]) - (q[:, 1] - p[:, 1]) * (x[:, 0] - p[:, 0])
 
 
 def _free(*objects) -> None:
