@@ -5,6 +5,10 @@ with `backend: ray-shared` (Embree answering the peel's shared directions) and w
 resolutions; the outputs differ by the peel's discretisation only. Prints per stage and resolution the RMS
 and mean absolute difference of the baked values (vertex AO; covered lightmap texels; the fields' four
 channels), the seconds and the time per million ray-equivalents (receiver-direction pairs) of each backend.
+Then, for the vertex tasks' receivers and one replicate's directions, the receiver-direction pairs each
+backend calls occluded and the other not, split by Embree's hit distance: at t = 0 (a receiver lying on
+another surface, where Embree reports hits for rays leaving it and the peel does not: a rule, constant in
+resolution) and beyond (the peel's discretisation, falling as the resolution rises).
 Usage: PYTHONPATH=. python benchmarks/peel_vs_embree.py [--level assets/market/market.glb] [-c pipeline.yaml]
        [--samples 64] [--tasks 3] [--resolutions 256 1024] [--jobs 2]
 """
@@ -18,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bake import config, pipeline, registry
+from bake import config, estimator, pipeline, rays, registry, tasks as tasks_mod
 from bake.preview import gl
 from bake.scene import load_level
 
@@ -76,6 +80,29 @@ def main() -> None:
                 d = v - ref
                 print(f"  {label} - ray-shared: RMS {np.sqrt(np.mean(d ** 2)):.5f}, mean |d| {np.abs(d).mean():.5f}, "
                       f"max |d| {np.abs(d).max():.4f} over {len(d):,} values")
+        if sp.name == "vertex_ao":
+            pairs(todo, args.samples, args.resolutions)
+
+
+def pairs(todo, samples: int, resolutions) -> None:
+    """The pair counts of the module docstring for vertex tasks `todo`."""
+    for task in todo:
+        scene = tasks_mod.occluder_scene(task.scene_objects)
+        first, _ = task.receivers
+        nrm = task.subject.normals[first]
+        org = rays.offset_origins(scene.to_local(task.subject.vertices[first]), nrm)
+        s = dataclasses.replace(task.settings, samples=samples)
+        dirs = estimator.shared_directions(s, np.uint64(1), np.arange(1))[0]
+        up = (nrm @ dirs.T) > 0
+        t0, _ = scene.engine.intersect_along(org, dirs, s.distance)
+        hit0 = (t0 < s.distance) & up
+        contact = hit0 & (t0 <= rays.offset_step(np.abs(org).max(axis=1))[:, None])
+        for r in resolutions:
+            t1, _ = rays.along_engine(scene, "peel", r).intersect_along(org, dirs, s.distance, nrm)
+            hit1 = (t1 < s.distance) & up
+            print(f"  {task.name} peel {r}: {int(up.sum()):,} pairs; Embree only at t = 0: "
+                  f"{int((contact & ~hit1).sum()):,}, Embree only beyond: {int((hit0 & ~contact & ~hit1).sum()):,}, "
+                  f"peel only: {int((hit1 & ~hit0).sum()):,}")
 
 
 if __name__ == "__main__":
