@@ -22,7 +22,7 @@ stages:
                         # errors per receiver; fewer: less noise for the same rays)
     distance: 4.0       # cutoff D, world units (metres in the sample level); a number or inf
     falloff: 1.0        # exponent p of (1 - t/D)^p; 0 = binary occlusion within D
-    target_error: null  # adaptive, per receiver: keep adding passes to receivers whose standard error exceeds this
+    target_error: null  # adaptive, per receiver: keep adding passes to receivers whose standard error (3/N where all replicates agree) exceeds this
     target_rms_error: null  # adaptive, per object: passes for the noisiest receivers until the RMS of the
                             # standard errors over the object is at most this (cheaper for the same RMS)
     max_samples: 1024   # adaptive: cap on rays per receiver

@@ -180,11 +180,14 @@ def _thread_safe(tick: Callable[[int], None]) -> Callable[[int], None]:
     return locked
 
 
-def run(plan: Plan, jobs: int = 1, progress: Callable[[str, int], Callable[[int], None]] | None = None) -> dict:
+def run(plan: Plan, jobs: int = 1, progress: Callable[[str, int], Callable[[int], None]] | None = None,
+        farm=None) -> dict:
     """Run the plan's stages, write OUT (cache, every stage's outputs, level.glb, report, manifest), return
     the report dict. The manifest lists exactly the files this run wrote, the reports (timings) left out.
 
-    progress(stage, total_rays) returns a callback taking rays done; None runs silently.
+    progress(stage, total_rays) returns a callback taking rays done; None runs silently. farm: a
+    `bake.farm.Farm` whose workers bake the uncached tasks instead of this process's `jobs` threads
+    (the same bytes).
     """
     start = time.perf_counter()
     check_memory(plan, jobs)
@@ -207,7 +210,13 @@ def run(plan: Plan, jobs: int = 1, progress: Callable[[str, int], Callable[[int]
         fresh = [t for t in sp.tasks if not sp.cached[t.name]]
         total = sum(stage.estimate_rays(t) for t in fresh) if progress else 0
         tick = _thread_safe(progress(sp.name, total)) if progress and fresh else None
-        baked = dict(zip((t.name for t in fresh), stage.bake(fresh, jobs, tick)))
+        if farm is not None and fresh:
+            from . import farm as farm_mod
+
+            done = farm_mod.bake(farm, stage, fresh, tick)
+        else:
+            done = stage.bake(fresh, jobs, tick)
+        baked = dict(zip((t.name for t in fresh), done))
         results[sp.name] = _rows(out, sp, stage, baked)
         walls[sp.name] = time.perf_counter() - stage_start
     settings = {sp.name: sp.settings for sp in plan.stages}

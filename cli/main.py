@@ -106,20 +106,31 @@ def main(debug: bool) -> None:
 @click.option("--jobs", "-j", type=click.IntRange(min=1), default=None,
               help="Threads for ray queries (default: all cores). Results do not depend on it.")
 @click.option("--json", "as_json", is_flag=True, help="Print the report as JSON on stdout instead of a table.")
-def level(level: Path, config_path, out, sets, only, jobs, as_json) -> None:
+@click.option("--scheduler", envvar="BAKE_SCHEDULER", default=None, metavar="tcp://HOST:PORT|local:N",
+              help="Bake the tasks on a Dask cluster (env BAKE_SCHEDULER); local:N starts N worker processes "
+                   "here. The same bytes as without it.")
+def level(level: Path, config_path, out, sets, only, jobs, as_json, scheduler) -> None:
     """Bake LEVEL (.gltf, .glb or .obj) into a baked level directory."""
+    farm = None
     try:
         the_plan = _plan(level, config_path, out, sets, only)
         for w in the_plan.level.warnings:
             click.echo(f"warning: {w}", err=True)
+        if scheduler:
+            from bake import farm as farm_mod
+
+            farm = farm_mod.connect(scheduler)
         bars = _ProgressBars() if sys.stderr.isatty() and not as_json else None
-        rep = pipeline.run(the_plan, jobs or os.cpu_count() or 1, bars)
+        rep = pipeline.run(the_plan, jobs or os.cpu_count() or 1, bars, farm)
         if bars:
             bars.close()
         for w in rep["warnings"][len(the_plan.level.warnings):]:  # the stages' own (a clamped lightmap)
             click.echo(f"warning: {w}", err=True)
     except BakeError as e:
         _fail(str(e))
+    finally:
+        if farm is not None:
+            farm.close()
     if as_json:
         click.echo(canonical_json(rep).decode(), nl=False)
     else:

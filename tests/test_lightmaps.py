@@ -535,8 +535,8 @@ def test_fallback_from_existing_uvs_keeps_the_input_uv1(tmp_path):
 
 @pytest.mark.parametrize("target", ["target_error", "target_rms_error"])
 def test_adaptive_passes_reach_the_target_and_stay_exact(tmp_path, target):
-    """target_error: passes go on until a texel's SE is at most the target or another pass would pass
-    max_samples (some texels get more, some none); target_rms_error: passes go to all the floor's texels
+    """target_error: passes go on until a texel's SE is at most the target (its rule-of-three bound when its
+    replicates all agree) or another pass would pass max_samples (some texels get more than others); target_rms_error: passes go to all the floor's texels
     until the RMS of their SEs is at most the target (no texel's samples depend on its own values). Either
     way the values agree with the exact table-top AO within their (smaller) errors."""
     v, f, n = grid(8, -3.0, 3.0, -3.0, 3.0)
@@ -550,7 +550,9 @@ def test_adaptive_passes_reach_the_target_and_stay_exact(tmp_path, target):
     se, samples = floor.se[valid], floor.samples[valid]
     if target == "target_error":
         done = (se <= 0.006) | (samples + 64 > 512)
-        assert done.all() and (samples > 64).any() and (samples == 64).any()
+        # Texels whose replicates all agree (SE 0) go on until the rule of three, 3 / N, is under the target.
+        assert done.all() and np.all((samples[se == 0] >= 3 / 0.006) | (samples[se == 0] + 64 > 512))
+        assert samples.min() < samples.max()
     else:
         assert np.sqrt(np.mean(se ** 2)) <= 0.006 or samples.min() + 64 > 512
         assert samples.min() > 64 and len(np.unique(samples)) == 1  # open shells: no ray starts inside

@@ -193,14 +193,17 @@ def test_vertices_sharing_position_and_normal_get_one_value(tmp_path):
 
 
 def test_adaptive_passes_reach_the_target_or_the_cap(tmp_path):
-    """target_error: every receiver ends with SE <= target or with max_samples rays; cheaper ones stop early."""
+    """target_error: every receiver ends with SE <= target or with max_samples rays; cheaper ones stop
+    earlier. One whose replicates all agree (SE 0: no ray hit) is not done before the rule of three bounds
+    its error (3 / N <= target: 300 rays for 0.01), or its first pass would end it at any target."""
     objs = _scene()[:2]
     base = bake_objects(tmp_path / "base", objs, samples=64, method="point")["floor"]
     adapt = bake_objects(tmp_path / "adapt", objs, samples=64, target_error=0.01, max_samples=1024,
                          method="point")["floor"]
     per_pass = sampling.REPLICATES * 4
     assert np.all((adapt.se <= 0.01) | (adapt.samples + per_pass > 1024))
-    assert adapt.samples.min() == 64 and adapt.samples.max() > 64
+    assert np.all(adapt.samples[adapt.se == 0] >= 300)
+    assert adapt.samples.min() < adapt.samples.max() and adapt.samples.max() > 64
     assert adapt.se.mean() < base.se.mean()
 
 
