@@ -20,6 +20,8 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any, Callable
 
+import numpy as np
+
 from .files import BakeError
 
 
@@ -62,43 +64,52 @@ def connect(address: str) -> Farm:
         raise BakeError(f"--scheduler {address}: cannot connect ({type(e).__name__}: {e})") from None
 
 
-def _remote(stage_name: str, task, occluders: list) -> tuple[bytes, int, float, dict]:
-    """On a worker: bake one task (its occluders given apart, scattered once per worker) with the worker's
-    threads; (cache bytes, rays, seconds, phase times)."""
+def _remote(stage_name: str, tasks: list, occluders: list) -> list[tuple[bytes, int, float, dict]]:
+    """On a worker: bake tasks sharing one occluder set (given apart, scattered once per worker; the stage
+    builds its scene once for them all) with the worker's threads; per task (cache bytes, rays, seconds,
+    phase times)."""
     from distributed import get_worker
 
     from .registry import STAGES
 
     stage = STAGES[stage_name]
     threads = max(1, get_worker().state.nthreads)
-    result = stage.bake([dataclasses.replace(task, occluders=occluders)], threads)[0]
-    return stage.encode(result), int(result.rays), float(result.seconds), dict(getattr(result, "phases", {}) or {})
+    results = stage.bake([dataclasses.replace(t, occluders=occluders) for t in tasks], threads)
+    return [(stage.encode(r), int(r.rays), float(r.seconds), dict(getattr(r, "phases", {}) or {})) for r in results]
 
 
 def bake(farm: Farm, stage, tasks: list, progress: Callable[[int], None] | None = None) -> list:
     """Bake `tasks` of `stage` on the farm; results in task order, as `stage.bake` would give them (decoded
-    from the workers' cache bytes, with this run's rays, seconds and phases)."""
+    from the workers' cache bytes, with this run's rays, seconds and phases).
+
+    Structural tasks sharing an occluder set go in chunks, about two per worker, each one submission whose
+    worker builds the set's scene once (the market tiled 10 times shares one 330k-triangle set among 117
+    vertex tasks: built per task, it made the farm 3.6x slower than threads); self-AO tasks go one each."""
     from distributed import as_completed
 
     client = farm.client
-    shared: dict[tuple, Any] = {}
-    futures = {}
+    workers = max(1, len(client.scheduler_info().get("workers", {})))
+    groups: dict[tuple, list[int]] = {}
     for i, task in enumerate(tasks):
-        key = tuple(o.node for o in task.occluders)
-        if key and key not in shared:  # one copy per worker of each occluder set, not one per task
-            shared[key] = client.scatter(list(task.occluders), broadcast=True, hash=False)
-        light = dataclasses.replace(task, occluders=[])
-        futures[client.submit(_remote, stage.name, light, shared[key] if key else [], pure=False,
-                              key=f"{stage.name}-{i}-{task.key[:16]}")] = i
+        groups.setdefault(tuple(o.node for o in task.occluders), []).append(i)
+    futures = {}
+    for key, members in groups.items():
+        # One copy per worker of each occluder set, not one per task.
+        occ = client.scatter(list(tasks[members[0]].occluders), broadcast=True, hash=False) if key else []
+        chunks = [[i] for i in members] if not key else np.array_split(members, min(len(members), 2 * workers))
+        for chunk in chunks:
+            light = [dataclasses.replace(tasks[i], occluders=[]) for i in chunk]
+            future = client.submit(_remote, stage.name, light, occ, pure=False,
+                                   key=f"{stage.name}-{int(chunk[0])}-{tasks[int(chunk[0])].key[:16]}")
+            futures[future] = [int(i) for i in chunk]
     out: list = [None] * len(tasks)
     for future in as_completed(futures):
-        i = futures[future]
-        data, rays, seconds, phases = future.result()
-        result = stage.decode(tasks[i], data)
-        result.cached, result.rays, result.seconds = False, rays, seconds
-        if hasattr(result, "phases"):
-            result.phases = phases
-        out[i] = result
-        if progress:
-            progress(rays)
+        for i, (data, rays, seconds, phases) in zip(futures[future], future.result()):
+            result = stage.decode(tasks[i], data)
+            result.cached, result.rays, result.seconds = False, rays, seconds
+            if hasattr(result, "phases"):
+                result.phases = phases
+            out[i] = result
+            if progress:
+                progress(rays)
     return out
