@@ -84,7 +84,7 @@ class RaySettings:
     #: directions shared by every receiver, each one orthographic depth-peeled render; `run_along`), or
     #: "ray-shared" (Embree on the peel's directions: the two then differ by the peel's discretisation only).
     backend: str = "ray"
-    #: Peel: pixels across the receivers' extent per direction (None: h = D / 16, or 1024 when D is infinite).
+    #: Peel: pixels across the scene's largest side (None: h = D / 16, or 1024 pixels when D is infinite).
     peel_resolution: int | None = None
     #: "sobol" (Owen-scrambled Sobol blocks, RQMC) or "random" (plain Monte Carlo points; for `bake study`).
     sampler: str = "sobol"
@@ -354,7 +354,7 @@ def run_along(scene: rays.RayScene, n: int, origins: np.ndarray, normals: np.nda
             def answer(chunk: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
                 nrm = None if normals is None else normals[active[chunk]]
                 return rays.hits_along(scene, origins[active[chunk]], dirs[r], limit, nrm, settings.backend,
-                                       settings.peel_resolution)
+                                       settings.peel_resolution, settings.distance)
 
             chunks = np.array_split(np.arange(len(active)), blocks)
             parts = rays.parallel_map(answer, chunks, blocks)
@@ -455,8 +455,8 @@ def estimate(scene: rays.RayScene, points: np.ndarray, normals: np.ndarray, key:
             free = idx[fraction <= settings.inside_threshold / 2]
             probe_rays += cast
             origins[free], normals[free], inside[free], moved[free] = trial[free], trial_n[free], False, True
-    net = settings.sequence()
     if settings.backend == "ray":
+        net = settings.sequence()
         acc = run_passes(scene, n, lambda chunk, reps: block_rays(origins, normals, net, key, chunk, reps),
                          np.flatnonzero(~inside), settings, jobs, progress, keep_replicates=replicates)
     else:

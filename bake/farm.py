@@ -17,12 +17,13 @@ unchanged.
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from dataclasses import dataclass
 from typing import Any, Callable
 
 import numpy as np
 
-from .files import BakeError
+from .files import BakeError, sha256_bytes
 
 
 @dataclass
@@ -35,9 +36,11 @@ class Farm:
 
     def close(self) -> None:
         """Disconnect, and stop the cluster this farm started."""
-        self.client.close()
-        if self.cluster is not None:
-            self.cluster.close()
+        try:
+            self.client.close()
+        finally:
+            if self.cluster is not None:
+                self.cluster.close()
 
 
 def connect(address: str) -> Farm:
@@ -56,7 +59,11 @@ def connect(address: str) -> Farm:
             if n < 1:
                 raise BakeError(f"--scheduler {address}: 'local:N' needs a worker count N >= 1")
             cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None)
-            return Farm(Client(cluster), cluster, address)
+            try:
+                return Farm(Client(cluster), cluster, address)
+            except Exception:
+                cluster.close()
+                raise
         return Farm(Client(address, timeout=30), None, address)
     except BakeError:
         raise
@@ -64,17 +71,19 @@ def connect(address: str) -> Farm:
         raise BakeError(f"--scheduler {address}: cannot connect ({type(e).__name__}: {e})") from None
 
 
-def _remote(stage_name: str, tasks: list, occluders: list) -> list[tuple[bytes, int, float, dict]]:
-    """On a worker: bake tasks sharing one occluder set (given apart, scattered once per worker; the stage
-    builds its scene once for them all) with the worker's threads; per task (cache bytes, rays, seconds,
-    phase times)."""
+def _remote(stage_name: str, tasks: list, occluders: list | None) -> list[tuple[bytes, int, float, dict]]:
+    """On a worker: bake tasks with the worker's threads; structural ones sharing one occluder set get it
+    apart (`occluders`, scattered once per worker; the stage builds its scene once for them all), self-AO
+    ones (None) keep their own. Per task (cache bytes, rays, seconds, phase times)."""
     from distributed import get_worker
 
     from .registry import STAGES
 
     stage = STAGES[stage_name]
     threads = max(1, get_worker().state.nthreads)
-    results = stage.bake([dataclasses.replace(t, occluders=occluders) for t in tasks], threads)
+    if occluders is not None:
+        tasks = [dataclasses.replace(t, occluders=occluders) for t in tasks]
+    results = stage.bake(tasks, threads)
     return [(stage.encode(r), int(r.rays), float(r.seconds), dict(getattr(r, "phases", {}) or {})) for r in results]
 
 
@@ -90,21 +99,36 @@ def bake(farm: Farm, stage, tasks: list, progress: Callable[[int], None] | None 
     client = farm.client
     workers = max(1, len(client.scheduler_info().get("workers", {})))
     groups: dict[tuple, list[int]] = {}
-    for i, task in enumerate(tasks):
-        groups.setdefault(tuple(o.node for o in task.occluders), []).append(i)
+    for i, task in enumerate(tasks):  # self-AO tasks' only occluder is their own object: nothing to share
+        groups.setdefault(tuple(o.node for o in task.occluders) if task.structural else (), []).append(i)
     futures = {}
     for key, members in groups.items():
         # One copy per worker of each occluder set, not one per task.
-        occ = client.scatter(list(tasks[members[0]].occluders), broadcast=True, hash=False) if key else []
+        occ = client.scatter(list(tasks[members[0]].occluders), broadcast=True, hash=False) if key else None
         chunks = [[i] for i in members] if not key else np.array_split(members, min(len(members), 2 * workers))
         for chunk in chunks:
-            light = [dataclasses.replace(tasks[i], occluders=[]) for i in chunk]
-            future = client.submit(_remote, stage.name, light, occ, pure=False,
-                                   key=f"{stage.name}-{int(chunk[0])}-{tasks[int(chunk[0])].key[:16]}")
-            futures[future] = [int(i) for i in chunk]
+            chunk = [int(i) for i in chunk]
+            # The chunk's own inputs (receivers, settings; a self-AO task keeps its occluders) travel in the
+            # task graph, held by the scheduler: a task retried after its worker died needs them (data
+            # scattered to that one worker would be lost with it). Dask's advice against graphs of
+            # megabytes does not apply to inputs that are needed once each.
+            light = [dataclasses.replace(tasks[i], occluders=[]) if key else tasks[i] for i in chunk]
+            # A key naming every member (and this client): two bakes on one scheduler never share results.
+            name = sha256_bytes("\0".join([client.id] + [tasks[i].key for i in chunk]).encode())[:24]
+            with warnings.catch_warnings():
+                warnings.filterwarnings("ignore", "Sending large graph", UserWarning)
+                future = client.submit(_remote, stage.name, light, occ, pure=False, key=f"{stage.name}-{name}")
+            futures[future] = chunk
     out: list = [None] * len(tasks)
     for future in as_completed(futures):
-        for i, (data, rays, seconds, phases) in zip(futures[future], future.result()):
+        try:
+            done = future.result()
+        except BakeError:
+            raise
+        except Exception as e:  # KilledWorker after the allowed failures, a lost scheduler, a worker's error
+            names = ", ".join(tasks[i].name for i in futures[future])
+            raise BakeError(f"{names}: farm task failed ({type(e).__name__}: {e})") from None
+        for i, (data, rays, seconds, phases) in zip(futures[future], done):
             result = stage.decode(tasks[i], data)
             result.cached, result.rays, result.seconds = False, rays, seconds
             if hasattr(result, "phases"):

@@ -85,22 +85,26 @@ void main() {
 """
 
 
-def pixel_size(extent: float, limit: float, resolution: int | None) -> float:
-    """The pixel side h (world units) for receivers spanning `extent`: extent / resolution when set, else
-    D / PIXELS_PER_D for a finite cutoff D = `limit` (h <= D / 16), else extent / DEFAULT_PIXELS."""
+def pixel_size(extent: float, distance: float, resolution: int | None, eps0: float = 0.0) -> float:
+    """The pixel side h (world units) of a scene whose largest side is `extent`: extent / resolution when
+    set, else D / PIXELS_PER_D for a finite cutoff D = `distance` (h <= D / 16), else extent /
+    DEFAULT_PIXELS; at least 64 eps0 (float32 depths). One h for every direction and receiver, so a
+    receiver's answer does not depend on which other receivers share the call."""
     extent = max(float(extent), 1e-6)
     if resolution is not None:
-        return extent / resolution
-    if math.isfinite(limit) and limit > 0:
-        return min(limit / PIXELS_PER_D, extent / 2)
-    return extent / DEFAULT_PIXELS
+        h = extent / resolution
+    elif math.isfinite(distance) and distance > 0:
+        h = distance / PIXELS_PER_D
+    else:
+        h = extent / DEFAULT_PIXELS
+    return max(h, 64.0 * eps0)
 
 
 def bias(h: float, eps0: float, normals: np.ndarray | None, w: np.ndarray) -> np.ndarray | float:
-    """Slope bias per receiver along w: eps0 + (h / sqrt 2) tan(theta), theta between w and the receiver's
-    unit normal (module docstring): how far its own surface's depth at a pixel centre can be from its own;
-    eps0 alone without normals. tan is capped at 1e3 (a grazing direction,
-    whose cosine weight is then below 1e-3)."""
+    """Slope margin per receiver along w: eps0 + (h / sqrt 2) tan(theta), theta between w and the
+    receiver's unit normal: how far its own surface's depth at a pixel centre can be from its own (module
+    docstring); it only places the near clip plane. eps0 alone without normals. tan is capped at 1e3 (a
+    grazing direction, whose cosine weight is then below 1e-3)."""
     if normals is None:
         return eps0
     c = np.clip(np.abs(normals @ w), 1e-3, 1.0)
@@ -121,60 +125,64 @@ _LOCK = threading.RLock()
 
 
 def _context():
-    """The process's peel context and its layer targets by size (made on first use, under _LOCK)."""
+    """The process's peel context and its program (made on first use, under _LOCK; every GL call then runs
+    inside `with ctx`, so no thread keeps it current)."""
     if "ctx" not in _GL:
         from .preview import gl
 
-        ctx = gl.context()
-        _GL.update(ctx=ctx, program=ctx.program(vertex_shader=_VERTEX, fragment_shader=_FRAGMENT), targets={})
+        ctx = gl.context(what="peel backend")
+        with ctx:
+            _GL.update(ctx=ctx, program=ctx.program(vertex_shader=_VERTEX, fragment_shader=_FRAGMENT),
+                       max_side=int(ctx.info["GL_MAX_TEXTURE_SIZE"]), targets=None)
     return _GL["ctx"]
 
 
 def _targets(width: int, height: int):
-    """Two ping-pong layers (depth R32F, triangle R32F, depth buffer) and the first layer's floor (-inf):
-    the last size's kept (a bake's renders mostly share one)."""
-    ctx, targets = _GL["ctx"], _GL["targets"]
-    if (width, height) not in targets:
-        for old in targets.values():
-            for obj in old:
-                obj.release()
-        targets.clear()
+    """Two ping-pong layers (depth R32F, triangle R32F, depth buffer) and the first layer's floor (-inf), at
+    least (width, height): grown to powers of two and kept, renders use their lower-left corner (a
+    viewport), so directions of other window sizes reuse them."""
+    ctx, made = _GL["ctx"], _GL["targets"]
+    have = made[0].size if made else (0, 0)
+    if width > have[0] or height > have[1]:
+        for obj in made or ():
+            obj.release()
+        size = tuple(max(h, 1 << max(0, math.ceil(math.log2(n)))) for h, n in zip(have, (width, height)))
         made = []
         for _ in range(2):
-            d, p = ctx.texture((width, height), 1, dtype="f4"), ctx.texture((width, height), 1, dtype="f4")
-            rb = ctx.depth_renderbuffer((width, height))
+            d, p = ctx.texture(size, 1, dtype="f4"), ctx.texture(size, 1, dtype="f4")
+            rb = ctx.depth_renderbuffer(size)
             made += [d, p, rb, ctx.framebuffer([d, p], rb)]
-        made.append(ctx.texture((width, height), 1, np.full(width * height, -_EMPTY, np.float32).tobytes(),
-                                dtype="f4"))
+        made.append(ctx.texture(size, 1, np.full(size[0] * size[1], -_EMPTY, np.float32).tobytes(), dtype="f4"))
         for tex in made[0], made[1], made[4], made[5], made[8]:
             tex.filter = (ctx.NEAREST, ctx.NEAREST)
-        targets[(width, height)] = made
-    made = targets[(width, height)]
+        _GL["targets"] = made
     return [(made[0], made[1], made[3]), (made[4], made[5], made[7])], made[8]
 
 
 class Engine:
     """Depth-peel answers for one scene's triangles (vertices (n, 3) float32, faces (m, 3) int32, the scene's
     frame), on the process's OpenGL 4.3 context (`bake.preview.gl.context`: a GPU's EGL device, else Mesa
-    llvmpipe). `resolution`: pixels across the receivers' extent per direction (None: `pixel_size`);
-    `max_side`: largest render side (tiles beyond); `front`: per triangle its front direction
-    (`rays.RayScene.front`; None: its winding's). `layers` and `renders` count what was drawn."""
+    llvmpipe). `resolution`: pixels across the scene's largest side, or `distance` D for h = D / 16
+    (`pixel_size`); `max_side`: largest render side (tiles beyond); `front`: per triangle its front
+    direction (`rays.RayScene.front`; None: its winding's). `layers` and `renders` count what was drawn."""
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray, resolution: int | None = None,
-                 max_side: int = MAX_SIDE, front: np.ndarray | None = None):
+                 max_side: int = MAX_SIDE, front: np.ndarray | None = None, distance: float = math.inf):
         if len(faces) >= MAX_TRIANGLES:
             raise BakeError(f"peel backend: {len(faces)} triangles, at most {MAX_TRIANGLES - 1} "
                             f"(triangle indices are stored as float32)")
-        self.resolution = resolution
         self.vertices = np.ascontiguousarray(vertices, np.float32)
         self.faces = np.ascontiguousarray(faces, np.int32)
         self.front = front
+        self.front_w = None if front is None else np.ascontiguousarray(front, np.float64)
         self.neighbours = edge_neighbours(self.vertices, self.faces)
         self.eps0 = _offset_step(float(np.abs(self.vertices).max(initial=0.0)))
+        span = np.ptp(self.vertices, axis=0).max() if len(self.vertices) else 0.0
+        self.h = pixel_size(float(span), distance, resolution, self.eps0)
         self.vao = None
         with _LOCK:
             ctx = _context()
-            self.max_side = int(min(max_side, ctx.info["GL_MAX_TEXTURE_SIZE"]))
+            self.max_side = int(min(max_side, _GL["max_side"]))
             if len(faces):
                 with ctx:
                     vbo = ctx.buffer(self.vertices.tobytes())
@@ -189,7 +197,7 @@ class Engine:
                         normals: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """First hit of each point (n, 3) along each shared direction (k, 3): (t (n, k) float32, triangle
         (n, k) int32; t = min(limit, MISS) and -1 where none is within `limit`). normals: the receivers' unit
-        normals, for the bias; with them, directions below a receiver's horizon (n . w <= 0) are not
+        normals, for the near plane's slope margin; with them, directions below a receiver's horizon (n . w <= 0) are not
         resolved for it (a miss: its cosine weight is 0). None: points off any surface."""
         from .rays import MISS
 
@@ -217,8 +225,7 @@ class Engine:
 
         u, v = frame(w)
         a, b, d = points @ u, points @ v, points @ w
-        extent = max(a.max() - a.min(), b.max() - b.min())
-        h = pixel_size(extent, limit, self.resolution)
+        h = self.h
         bias_p = np.broadcast_to(bias(h, eps0, normals, w), (len(points),))
         # The pixel grid: origin half a pixel below the lowest receiver; fx, fy in pixels.
         lo = np.array([a.min() - 0.5 * h, b.min() - 0.5 * h])
@@ -242,20 +249,21 @@ class Engine:
             if far <= near:  # every surface is behind every receiver: nothing to peel
                 continue
             t[idx], prim[idx] = self._peel((u, v, w), lo + np.array([gx, gy]) * h, h, size, (near, far),
-                                           tfx, tfy, points[idx], eps0, cap)
+                                           tfx, tfy, points[idx], d[idx], eps0, cap)
         return t, prim
 
-    def _peel(self, axes, origin, h, size, depth_range, fx, fy, points, eps0, cap):
+    def _peel(self, axes, origin, h, size, depth_range, fx, fy, points, depth, eps0, cap):
         """Peel one tile until its receivers are resolved: (t, triangle) per receiver.
 
         Each layer holds, per pixel, the triangle seen there; a receiver's ray is tested exactly against
-        the triangles of the four pixel centres around it and their edge neighbours (`_exact`), the nearest
-        that counts being its hit in that layer. So coverage is wrong only where the triangle the ray
-        meets is neither seen at those centres nor next to one that is (triangles much smaller than a
-        pixel, features thinner than one), not wherever a ray passes within a pixel of an edge; and the
-        receiver's own and adjacent faces, on whose silhouette a vertex receiver always lies, are judged
-        exactly. A receiver
-        is resolved at its first layer with a hit, or once its four pixels have no further layer."""
+        the triangles of the four pixel centres around it and their edge neighbours (`_resolve`), keeping
+        the nearest hit over the layers. So coverage is wrong only where the triangle the ray meets is
+        neither seen at those centres nor next to one that is (triangles much smaller than a pixel, features
+        thinner than one), not wherever a ray passes within a pixel of an edge; and the receiver's own and
+        adjacent faces, on whose silhouette a vertex receiver always lies, are judged exactly. An edge
+        neighbour may lie anywhere along the ray (a wall next to a floor), so a receiver is resolved only
+        once the layer at its four pixels lies beyond its nearest hit so far (less a pixel: the pixel
+        centres' depths are not the ray's), or once those pixels have no further layer."""
         ctx, prog = _GL["ctx"], _GL["program"]
         width, height = size
         layers, floor = _targets(width, height)
@@ -265,33 +273,36 @@ class Engine:
         prog["extent"].value = (float(width * h), float(height * h))
         prog["depth"].value = tuple(float(x) for x in depth_range)
         prog["previous"].value = 0
-        self.front_w = None if self.front is None else np.ascontiguousarray(self.front, np.float64)
         x0 = np.clip(np.floor(fx - 0.5).astype(np.int64), 0, width - 1)
         y0 = np.clip(np.floor(fy - 0.5).astype(np.int64), 0, height - 1)
         block_x = np.stack([x0, np.minimum(x0 + 1, width - 1)] * 2, axis=1)
         block_y = np.repeat(np.stack([y0, np.minimum(y0 + 1, height - 1)], axis=1), 2, axis=1)
         # Which of the four is the receiver's own pixel.
-        own_k = 2 * np.clip(np.floor(fy).astype(np.int64) - y0, 0, 1) + np.clip(np.floor(fx).astype(np.int64) - x0, 0, 1)
-        t = np.full(len(fx), cap, np.float32)
-        prim = np.full(len(fx), -1, np.int32)
+        own_k = (2 * np.clip(np.floor(fy).astype(np.int64) - y0, 0, 1)
+                 + np.clip(np.floor(fx).astype(np.int64) - x0, 0, 1))
+        front = self.front_w if self.front_w is not None else np.zeros((0, 3))
+        best_d = np.full(len(fx), np.inf)
+        best_p = np.full(len(fx), -1, np.int64)
         open_ = np.arange(len(fx))
         previous = floor
         ctx.enable(ctx.DEPTH_TEST)
         ctx.disable(ctx.CULL_FACE)
         self.renders += 1
         drawn = 0
+        view = (0, 0, width, height)
         while len(open_):
             dtex, ptex, fbo = layers[drawn % 2]
             fbo.use()
-            fbo.viewport = (0, 0, width, height)
-            fbo.clear(float(_EMPTY), 0.0, 0.0, 0.0, depth=1.0)
+            fbo.viewport = view
+            fbo.clear(float(_EMPTY), 0.0, 0.0, 0.0, depth=1.0, viewport=view)
             previous.use(0)
             self.vao.render()
             drawn += 1
-            layer = np.frombuffer(dtex.read(), np.float32).reshape(height, width)
-            tri = np.frombuffer(ptex.read(), np.float32).reshape(height, width)
+            layer = np.frombuffer(fbo.read(view, 1, attachment=0, dtype="f4"), np.float32).reshape(height, width)
+            tri = np.frombuffer(fbo.read(view, 1, attachment=1, dtype="f4"), np.float32).reshape(height, width)
             bx, by = block_x[open_], block_y[open_]
-            empty = layer[by, bx] >= _EMPTY / 2
+            at = layer[by, bx]
+            empty = at >= _EMPTY / 2
             seen = np.where(empty, -1, np.where(empty, 0.0, tri[by, bx]).astype(np.int64))  # cleared: 3e38
             # The seen triangles and their edge neighbours: on a tessellated surface whose triangles are
             # about a pixel, the one the ray passes through is seldom seen at a pixel centre, but it is next
@@ -299,20 +310,18 @@ class Engine:
             ring = np.where(seen[:, :, None] >= 0, self.neighbours[np.maximum(seen, 0)], -1)
             cand = np.ascontiguousarray(np.concatenate([seen, ring.reshape(len(seen), -1)], axis=1))
             dist = np.empty(len(open_))
-            best = np.empty(len(open_), np.int64)
+            hit = np.empty(len(open_), np.int64)
             _resolve(cand, own_k[open_], np.ascontiguousarray(points[open_]), axes[0], axes[1], axes[2],
-                     self.vertices, self.faces, self.front_w if self.front is not None else self.faces[:0, :1],
-                     eps0 / 16, h, dist, best)
-            found = best >= 0
-            rows = np.flatnonzero(found)
-            near = dist[rows].astype(np.float32)
-            within = near < cap
-            t[open_[rows[within]]] = near[within]
-            prim[open_[rows[within]]] = best[rows[within]]
-            open_ = open_[~(found | empty.all(axis=1))]
+                     self.vertices, self.faces, front, eps0 / 16, h, dist, hit)
+            nearer = (hit >= 0) & (dist < best_d[open_])
+            best_d[open_[nearer]], best_p[open_[nearer]] = dist[nearer], hit[nearer]
+            beyond = at.min(axis=1) - depth[open_] > best_d[open_] - h
+            open_ = open_[~(beyond | empty.all(axis=1))]
             previous = dtex
         self.layers += drawn
-        return t, prim
+        within = best_d < cap
+        return (np.where(within, best_d, cap).astype(np.float32),
+                np.where(within, best_p, -1).astype(np.int32))
 
 
 @compiled

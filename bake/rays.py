@@ -11,6 +11,7 @@ coordinate's magnitude, unlike a constant epsilon.
 """
 from __future__ import annotations
 
+import math
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Callable, Iterable, Protocol, TypeVar
@@ -130,17 +131,20 @@ def build_scene(parts: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]], back
 ALONG = ("ray", "ray-shared", "peel")
 
 
-def along_engine(scene: RayScene, backend: str = "ray", resolution: int | None = None):
-    """The engine answering `scene`'s shared-direction queries: its own (`ray`, `ray-shared`), or a depth-peel engine of
-    its triangles at `resolution` pixels across the receivers (None: `bake.peel.pixel_size`), built once."""
+def along_engine(scene: RayScene, backend: str = "ray", resolution: int | None = None,
+                 distance: float = math.inf):
+    """The engine answering `scene`'s shared-direction queries: its own (`ray`, `ray-shared`), or a
+    depth-peel engine of its triangles (`bake.peel.Engine`: `resolution` pixels across the scene's largest
+    side, else h = D / 16 for the stage's cutoff `distance`), built once per (resolution, distance)."""
     if backend != "peel":
         return scene.engine
-    if (backend, resolution) not in scene.engines:
+    key = (backend, resolution, distance)
+    if key not in scene.engines:
         from . import peel
 
-        scene.engines[(backend, resolution)] = peel.Engine(scene.vertices, scene.faces, resolution,
-                                                           front=scene.front)
-    return scene.engines[(backend, resolution)]
+        scene.engines[key] = peel.Engine(scene.vertices, scene.faces, resolution, front=scene.front,
+                                         distance=distance)
+    return scene.engines[key]
 
 
 def _front(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray) -> np.ndarray:
@@ -241,12 +245,12 @@ def hits(scene: RayScene, origins: np.ndarray, dirs: np.ndarray, limit: float) -
 
 
 def hits_along(scene: RayScene, points: np.ndarray, dirs: np.ndarray, limit: float,
-               normals: np.ndarray | None = None, backend: str = "ray", resolution: int | None = None
-               ) -> tuple[np.ndarray, np.ndarray]:
+               normals: np.ndarray | None = None, backend: str = "ray", resolution: int | None = None,
+               distance: float = math.inf) -> tuple[np.ndarray, np.ndarray]:
     """`hits` of each point (n, 3) (scene frame) along each shared direction (k, 3): (t, back), each (n, k),
-    answered by `along_engine(scene, backend, resolution)`. normals (n, 3): the receivers' surface normals
-    (a rasterising backend's bias; it may leave directions below a receiver's horizon unresolved)."""
-    t, prim = along_engine(scene, backend, resolution).intersect_along(points, dirs, limit, normals)
+    answered by `along_engine(scene, backend, resolution, distance)`. normals (n, 3): the receivers' surface
+    normals (a rasterising backend may leave directions below a receiver's horizon unresolved)."""
+    t, prim = along_engine(scene, backend, resolution, distance).intersect_along(points, dirs, limit, normals)
     return t, back_faces(scene, np.broadcast_to(np.asarray(dirs, np.float32), prim.shape + (3,)), prim)
 
 

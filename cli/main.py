@@ -296,7 +296,8 @@ def ellipsoids(level: Path, name: str, png: Path, config_path, sets, size: int) 
 @click.option("-o", "--out", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Where study.json and study.png go (default: build/study-<scene>; a baked OUT's report.html "
                    "then shows the plot).")
-@click.option("--receivers", default=10000, show_default=True, help="Receivers sampled from the scene.")
+@click.option("--receivers", type=click.IntRange(min=16, max=1 << 20), default=10000, show_default=True,
+              help="Receivers sampled from the scene.")
 @click.option("--no-peel", is_flag=True, help="Leave out the depth-peel backend (no OpenGL needed).")
 @click.option("--jobs", "-j", type=click.IntRange(min=1), default=None, help="Threads (default: all cores).")
 def study(level: Path | None, scene_name: str | None, out: Path | None, receivers: int, no_peel: bool,

@@ -28,16 +28,11 @@ def _receivers(n: int = 1500, seed: int = 5):
     return np.c_[xy, np.zeros(len(xy))], np.tile([0.0, 0.0, 1.0], (len(xy), 1))
 
 
-def _delta(local: np.ndarray, w: np.ndarray, resolution: int | None, limit: float = math.inf) -> float:
-    """h / sqrt 2 for receivers (scene frame) along w: the farthest a pixel centre is from a receiver's ray."""
-    u, v = peel.frame(w)
-    return peel.pixel_size(max(np.ptp(local @ u), np.ptp(local @ v)), limit, resolution) / math.sqrt(2.0)
-
-
-def _bound(points, dirs, centre, r, r_in, resolution, scene) -> np.ndarray:
+def _bound(points, dirs, centre, r, r_in, h, scene) -> np.ndarray:
     """Per receiver, the cosine-weighted share of the shared directions whose peel answer may differ from
     the ray's (module `bake.peel`'s two error sources), averaged over replicates as the estimate is:
-    (1) coverage judged at the pixel centre, up to delta = h / sqrt 2 from the ray: the ray passes the centre
+    (1) coverage judged at pixel centres, up to delta = h / sqrt 2 from the ray (h the engine's pixel; the
+    triangles tested exactly are those seen there and their neighbours, so this is a superset): the ray passes the centre
     at rho in [r_in - delta, r + delta] (the tessellated sphere lies between the balls r_in and r); (2) the
     bias: the r-ball's entry distance at offset rho + delta (the nearest the sphere's near side can be at
     the pixel centre) within eps0: nearer hits are not counted (distances are exact on the plane of the
@@ -52,7 +47,7 @@ def _bound(points, dirs, centre, r, r_in, resolution, scene) -> np.ndarray:
         for j, w in enumerate(dirs[r_].astype(np.float64)):
             if cos[j] <= 0:
                 continue
-            delta = _delta(local, w, resolution)
+            delta = h / math.sqrt(2.0)
             to_c = centre - points
             along = to_c @ w
             rho = np.linalg.norm(to_c - along[:, None] * w, axis=1)
@@ -88,7 +83,7 @@ def test_sphere_over_plane_peel_within_its_derived_bound(height):
     for res in (128, 512):
         peeled = dataclasses.replace(settings, backend="peel", peel_resolution=res)
         ao, se, samples = estimator.run_along(scene, len(points), org, normals, idx, peeled, key).finish()
-        bound = _bound(points, dirs, centre, 1.0, r_in, res, scene)
+        bound = _bound(points, dirs, centre, 1.0, r_in, rays.along_engine(scene, "peel", res).h, scene)
         diff = np.abs(ao - ray)
         assert np.all(diff <= bound + 1e-9), f"res {res}: {np.count_nonzero(diff > bound + 1e-9)} receivers beyond"
         assert_within_error(ao, se, samples, lo - bound, hi + bound, f"peel {res}, h={height}")
@@ -109,7 +104,7 @@ def _engine_answers(parts, points, dirs, normals=None, **kw):
 
 def test_receivers_on_an_occluder_and_coplanar_layers():
     """A receiver lying on another surface (t = 0: a decal quad exactly on the ground) is not occluded by
-    it (within the bias, as the ray backend's offset origin leaves it behind); two coincident overhead
+    it (it lies behind the receiver's offset origin, as with the ray backend); two coincident overhead
     quads peel as one layer and give Embree's hit distance."""
     ground = quad((-2, -2, 0), (2, -2, 0), (2, 2, 0), (-2, 2, 0))
     decal = quad((-1, -1, 0), (1, -1, 0), (1, 1, 0), (-1, 1, 0))
@@ -123,14 +118,31 @@ def test_receivers_on_an_occluder_and_coplanar_layers():
     (t, prim), _ = _engine_answers(parts, pts, dirs, nrm)
     ahead = pts[:, None, :2] + dirs[None, :, :2] / dirs[None, :, 2:3]  # where each ray meets z = 1
     under = np.all(np.abs(ahead) < 0.99, axis=2)
-    # The top's depth is read at the pixel centre, up to delta from the ray: off by delta tan(theta) at most.
-    local = pts - pts.mean(axis=0)
-    slack = np.array([_delta(local, w.astype(np.float64), None) * math.tan(math.acos(w[2])) for w in dirs])
+    # Distances are exact on the triangle met (not the pixel centre's depth): to the origin offset, 1.5e-5.
     col = np.nonzero(under)[1]
-    assert np.all(np.abs(t[under] - 1.0 / dirs[col, 2]) <= slack[col] + 1e-4)  # + the origin offset, 1.5e-5
+    assert np.all(np.abs(t[under] - 1.0 / dirs[col, 2]) <= 1e-4)
     assert np.all(prim[under] >= 4), "the decal and the ground at t = 0 must not count"
     beside = np.any(np.abs(ahead) > 1.01, axis=2)  # within a pixel of the top's edge: either answer
     assert np.all(prim[beside] == -1)
+
+
+def test_an_edge_neighbour_behind_a_nearer_occluder():
+    """A floor of two triangles sharing an edge with a far wall, a column between the receiver and the
+    wall: the wall, an edge neighbour of the floor triangle seen at the receiver's pixel, is met first in
+    the layer order but lies farther along the ray; the column is the hit (Embree's distance and
+    triangle), so a cutoff D between the two still finds the ray occluded."""
+    floor = (np.array([[-1, -1, 0], [6, -1, 0], [6, 1, 0], [-1, 1, 0]], float), np.array([[0, 1, 2], [0, 2, 3]]))
+    wall = (np.array([[6, -1, 0], [6, 1, 0], [6, 1, 4], [6, -1, 4]], float), np.array([[0, 1, 2], [0, 2, 3]]))
+    column = trimesh.creation.box((0.4, 0.4, 4.0))
+    column.apply_translation((2.0, 0.0, 2.0))
+    parts = [(floor[0], floor[1], np.tile([0, 0, 1.0], (4, 1))), (wall[0], wall[1], np.tile([-1.0, 0, 0], (4, 1))),
+             (column.vertices, column.faces, column.vertex_normals)]
+    pts = np.array([[0.0, 0.0, 0.0]])
+    nrm = np.array([[0.0, 0.0, 1.0]])
+    w = np.array([[1.0, 0.0, 0.5]], np.float32) / np.float32(math.sqrt(1.25))
+    (t, prim), (t_ray, prim_ray) = _engine_answers(parts, pts, w, nrm)
+    np.testing.assert_allclose(t, t_ray, atol=1e-4)
+    assert prim[0, 0] == prim_ray[0, 0] and prim[0, 0] >= 4
 
 
 def test_a_receiver_on_another_surface():

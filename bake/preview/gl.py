@@ -12,10 +12,10 @@ REQUIRE = 430
 _DEVICES = 8
 
 
-def context(device: int | None = None):
+def context(device: int | None = None, what: str = "preview"):
     """A standalone moderngl context (EGL, OpenGL >= 4.3). device: the EGL device index to use (also
     GLCONTEXT_DEVICE_INDEX); None picks the first hardware device, else the first that works (llvmpipe).
-    Raises BakeError with the reason when none can be created (no libEGL, no GL 4.3)."""
+    Raises BakeError naming `what` needs it, with the reason, when none can be created (no libEGL, no GL 4.3)."""
     import moderngl
 
     if device is None and "GLCONTEXT_DEVICE_INDEX" in os.environ:
@@ -37,7 +37,7 @@ def context(device: int | None = None):
             ctx.release()
     if fallback is not None:
         return fallback
-    raise BakeError(f"preview: no OpenGL {REQUIRE // 100}.{REQUIRE % 100 // 10} context through EGL "
+    raise BakeError(f"{what}: no OpenGL {REQUIRE // 100}.{REQUIRE % 100 // 10} context through EGL "
                     f"(install libegl1 libgl1-mesa-dri): {error}")
 
 
