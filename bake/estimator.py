@@ -207,6 +207,19 @@ class Passes:
     #: errors of quantities linear in the receivers' means).
     by_replicate: np.ndarray | None = None
 
+    def add(self, active: np.ndarray, means: np.ndarray, counted: np.ndarray, cast: int) -> None:
+        """One pass over receivers `active`: their replicate means (k, R, channels) and the rays that
+        counted in each replicate (k, R; a replicate with none does not count), and the rays cast."""
+        good = (counted > 0)[..., None]
+        self.used[active] += counted.sum(axis=1).astype(np.int64)
+        self.s1[active] += (means * good).sum(axis=1)
+        self.s2[active] += (np.square(means) * good).sum(axis=1)
+        self.reps[active] += good[..., 0].sum(axis=1).astype(np.int64)
+        if self.by_replicate is not None:
+            self.by_replicate[active] += means
+        self.passes[active] += 1
+        self.rays += cast
+
     def means(self) -> np.ndarray:
         """Mean of each channel over the replicates that count (n, channels); 0 where none did."""
         return np.where(self.reps[:, None] > 0, self.s1 / np.maximum(self.reps, 1)[:, None], 0.0)
@@ -275,16 +288,7 @@ def run_passes(scene: rays.RayScene, n: int, rays_for: RaysFor, active: np.ndarr
         blocks = [b for p in parts for b in _blocks(active[p], per_pass) if len(b)]
         out = np.empty((len(active), reps, c + 1))
         out[np.concatenate(parts)] = np.concatenate(rays.parallel_map(run, blocks, jobs))
-        means, counted = out[..., :c], out[..., c]
-        good = (counted > 0)[..., None]
-        acc.used[active] += counted.sum(axis=1).astype(np.int64)
-        acc.s1[active] += (means * good).sum(axis=1)
-        acc.s2[active] += (np.square(means) * good).sum(axis=1)
-        acc.reps[active] += good[..., 0].sum(axis=1).astype(np.int64)
-        if acc.by_replicate is not None:
-            acc.by_replicate[active] += means
-        acc.passes[active] += 1
-        acc.rays += len(active) * per_pass
+        acc.add(active, out[..., :c], out[..., c], len(active) * per_pass)
         active = _needing_more(acc, receivers, settings, moments, per_pass)
     return acc
 
@@ -370,15 +374,7 @@ def run_along(scene: rays.RayScene, n: int, origins: np.ndarray, normals: np.nda
             counted[:, r] = np.count_nonzero(weight > 0, axis=1)
             if progress:
                 progress(int(counted[:, r].sum()))
-        good = (counted > 0)[..., None]
-        acc.used[active] += counted.sum(axis=1).astype(np.int64)
-        acc.s1[active] += (means * good).sum(axis=1)
-        acc.s2[active] += (np.square(means) * good).sum(axis=1)
-        acc.reps[active] += good[..., 0].sum(axis=1).astype(np.int64)
-        if acc.by_replicate is not None:
-            acc.by_replicate[active] += means
-        acc.passes[active] += 1
-        acc.rays += int(counted.sum())
+        acc.add(active, means, counted, int(counted.sum()))
         active = _needing_more(acc, receivers, settings, moments, reps * m)
     return acc
 

@@ -82,7 +82,7 @@ class RayScene:
     #: The triangles in the scene's frame (float32 vertices, int32 faces), for engines built on demand.
     vertices: np.ndarray | None = None
     faces: np.ndarray | None = None
-    #: Engines of other backends built from them (`along_engine`), by (backend, resolution).
+    #: Engines of other backends built from them (`along_engine`), by (backend, resolution, distance).
     engines: dict = field(default_factory=dict)
 
     @property
