@@ -3,8 +3,8 @@ as cache bytes and are written by the client, so the outputs are those of a loca
 
 `connect("tcp://HOST:PORT")` joins a running scheduler; `connect("local:N")` starts a LocalCluster of N
 worker processes (one thread each) on this machine. Each task goes to a worker with what it needs: its
-receivers, settings and occluders, the structural occluder sets that many tasks share scattered once to
-every worker (`Client.scatter(..., broadcast=True)`), not the level. A worker bakes the task with the
+receivers, settings and occluders, the structural occluder sets that many tasks share sent once per
+worker (one graph task each, which a worker fetches once), not the level. A worker bakes the task with the
 stage's own `bake` and returns `encode(result)` (the cache bytes, no timings) and its rays, seconds and
 phase times; the client decodes it exactly as it would read the cache. Results do not depend on where or
 with how many threads a task ran (the estimator's rays depend on receiver identity only), so a farm's
@@ -73,7 +73,7 @@ def connect(address: str) -> Farm:
 
 def _remote(stage_name: str, tasks: list, occluders: list | None) -> list[tuple[bytes, int, float, dict]]:
     """On a worker: bake tasks with the worker's threads; structural ones sharing one occluder set get it
-    apart (`occluders`, scattered once per worker; the stage builds its scene once for them all), self-AO
+    apart (`occluders`, fetched once per worker; the stage builds its scene once for them all), self-AO
     ones (None) keep their own. Per task (cache bytes, rays, seconds, phase times)."""
     from distributed import get_worker
 
@@ -85,6 +85,11 @@ def _remote(stage_name: str, tasks: list, occluders: list | None) -> list[tuple[
         tasks = [dataclasses.replace(t, occluders=occluders) for t in tasks]
     results = stage.bake(tasks, threads)
     return [(stage.encode(r), int(r.rays), float(r.seconds), dict(getattr(r, "phases", {}) or {})) for r in results]
+
+
+def _same(value):
+    """The value itself: a graph task holding data the scheduler can recompute (`bake`)."""
+    return value
 
 
 def bake(farm: Farm, stage, tasks: list, progress: Callable[[int], None] | None = None) -> list:
@@ -103,8 +108,16 @@ def bake(farm: Farm, stage, tasks: list, progress: Callable[[int], None] | None 
         groups.setdefault(tuple(o.node for o in task.occluders) if task.structural else (), []).append(i)
     futures = {}
     for key, members in groups.items():
-        # One copy per worker of each occluder set, not one per task.
-        occ = client.scatter(list(tasks[members[0]].occluders), broadcast=True, hash=False) if key else None
+        # Each occluder set is one task of the graph (the scheduler holds its data, so it can be recomputed
+        # when the worker holding it dies: data scattered with `Client.scatter` cannot); a worker fetches it
+        # once and every chunk it bakes of that set shares it.
+        occ = None
+        if key:
+            name = sha256_bytes("\0".join([client.id] + [o.geometry_hash for o in tasks[members[0]].occluders])
+                                .encode())[:24]
+            with warnings.catch_warnings():
+                warnings.filterwarnings("ignore", "Sending large graph", UserWarning)
+                occ = client.submit(_same, list(tasks[members[0]].occluders), pure=False, key=f"occluders-{name}")
         chunks = [[i] for i in members] if not key else np.array_split(members, min(len(members), 2 * workers))
         for chunk in chunks:
             chunk = [int(i) for i in chunk]

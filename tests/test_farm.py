@@ -71,7 +71,7 @@ def test_a_worker_killed_mid_task_is_retried_with_the_same_bytes(tmp_path, farm)
     killed = None
     deadline = time.monotonic() + 60
     while killed is None and time.monotonic() < deadline and baking.is_alive():
-        busy = [w for w, keys in farm.client.processing().items() if keys]
+        busy = [w for w, keys in farm.client.processing().items() if any(str(k).startswith("vertex_ao") for k in keys)]
         if busy:
             time.sleep(0.5)  # well into the task
             killed = pids[busy[0]]
