@@ -8,7 +8,8 @@ floor, Howell B-3), else the ray backend at REFERENCE_SAMPLES. Each method's log
 seconds is fitted by least squares (plain Monte Carlo falls as seconds^-0.5; RQMC faster while the
 integrand's discontinuities allow; peel flattens at its discretisation floor). The adaptive modes are
 checked too: the RMS error each `target_rms_error` / `target_error` promised against the one it achieved.
-Outputs: `study.json`, `study.png` (matplotlib, Agg) and a table.
+For a level with a field object, the field's error on the floor against voxel size and samples, per
+backend (`field_sweep`). Outputs: `study.json`, `study.png` (matplotlib, Agg) and a table.
 """
 from __future__ import annotations
 
@@ -34,6 +35,9 @@ PEEL_RESOLUTIONS = (256, 1024)
 REFERENCE_SAMPLES = 4096
 #: Adaptive targets checked (RMS of the receivers' errors).
 TARGETS = (0.02, 0.01, 0.005)
+#: A level's field object: voxel sizes (world units) and samples swept, per backend.
+FIELD_VOXELS = (0.25, 0.125, 0.0625)
+FIELD_SAMPLES = (64, 256)
 
 
 @dataclass
@@ -169,6 +173,60 @@ def run(sc: Scene, jobs: int = 1, peel: bool = True, progress=None) -> dict:
     return out
 
 
+def field_sweep(level, settings_for, name: str | None = None, jobs: int = 1, peel: bool = True,
+                spacing: float = 0.05, reference_samples: int = REFERENCE_SAMPLES) -> dict:
+    """A field object's error against run time (the first of the level's ao_fields tasks, or `name`): baked
+    at FIELD_VOXELS x FIELD_SAMPLES per backend, read on the floor under and around it (normal +y, a point
+    every `spacing`), against Embree's hemisphere AO from the object alone at `reference_samples` (the
+    truth) and the 2-band value at the same points with no grid (a perfect grid's: the representation's
+    own error); and the error of no field at all (AO 1). Per run: voxel, samples, backend, nodes, rays, seconds, RMS and max |field - truth|, RMS
+    |field - 2-band|."""
+    from .fields import field as field_mod, stage as fields_stage
+    from .geometry import affine
+    from .tasks import occluder_scene
+
+    todo = fields_stage.tasks(level, settings_for)
+    task = next((t for t in todo if name is None or t.name == name), None)
+    if task is None:
+        raise BakeError(f"study: {level.name}: no field object{f' {name!r}' if name else ''} to study")
+    obj, base = task.objects[0], task.settings
+    scene = occluder_scene([obj])  # the truth, in the world
+    baked_in = occluder_scene(task.scene_objects)  # the bake's own frame (a self-AO task's: at the origin)
+    grid, _ = fields_stage.object_grid(obj, base)
+    world = grid.corners() @ obj.linear.T + obj.translation
+    xs = np.arange(world[:, 0].min(), world[:, 0].max(), spacing)
+    zs = np.arange(world[:, 2].min(), world[:, 2].max(), spacing)
+    x, z = np.meshgrid(xs, zs, indexing="ij")
+    pts = np.stack([x.ravel(), np.full(x.size, obj.vertices[:, 1].min()), z.ravel()], 1)
+    up = np.tile([0.0, 1.0, 0.0], (len(pts), 1))
+    ref = {"distance": base.distance, "falloff": base.falloff, "samples": reference_samples}
+    truth = estimator.estimate(scene, pts, up, sampling.object_key(99, "truth"), estimator.RaySettings(**ref))
+    keep = ~truth.inside  # floor points inside a leg
+    pts, up, truth_ao = pts[keep], up[keep], truth.ao[keep]
+    two = fields_stage.visibility(scene, pts, dataclasses.replace(base, **ref), sampling.object_key(99, "two"))
+    two_ao = field_mod.evaluate(two.values, up)
+    out = {"object": task.name, "points": len(pts), "distance": base.distance,
+           "two_band_rms_error": float(np.sqrt(np.mean((two_ao - truth_ao) ** 2))),
+           "no_field_rms_error": float(np.sqrt(np.mean((1.0 - truth_ao) ** 2))), "runs": []}
+    for backend in ("ray", "peel") if peel else ("ray",):
+        for voxel in FIELD_VOXELS:
+            for samples in FIELD_SAMPLES:
+                s = dataclasses.replace(base, voxel_size=voxel, samples=samples, backend=backend)
+                start = time.perf_counter()
+                res = fields_stage.bake(dataclasses.replace(task, settings=s), jobs, scene=baked_in)
+                seconds = time.perf_counter() - start
+                g = res.grid
+                f = field_mod.Field(task.name, res.values.reshape(g.dims[::-1] + (4,)), g.lo, g.hi,
+                                    affine(obj.linear, obj.translation), base.distance, base.falloff)
+                got = field_mod.ao([f], pts, up)
+                err = got - truth_ao
+                out["runs"].append({"backend": backend, "voxel": res.voxel, "samples": samples, "nodes": g.count,
+                                    "rays": int(res.rays), "seconds": seconds,
+                                    "rms_error": float(np.sqrt(np.mean(err ** 2))), "max_error": float(np.abs(err).max()),
+                                    "rms_vs_two_band": float(np.sqrt(np.mean((got - two_ao) ** 2)))})
+    return out
+
+
 def table(study: dict) -> str:
     """The study as text: per method its slopes and runs, then the adaptive checks."""
     lines = [f"study {study['scene']}: {study['receivers']} receivers, {study['triangles']} triangles, "
@@ -184,6 +242,20 @@ def table(study: dict) -> str:
     for a in study["adaptive"]:
         lines.append(f"{a['mode']:<18}{a['target']:>8.4f}{a['achieved_rms_error']:>10.5f}"
                      f"{a['reported_rms_se']:>12.5f}{a['seconds']:>9.3f}")
+    if study.get("fields"):
+        lines.append(field_table(study["fields"]))
+    return "\n".join(lines)
+
+
+def field_table(fs: dict) -> str:
+    """A `field_sweep` as text."""
+    lines = [f"field {fs['object']}: {fs['points']} floor points, D = {fs['distance']:g}; 2-band without a grid "
+             f"against the truth: RMS {fs['two_band_rms_error']:.4f}; no field: {fs['no_field_rms_error']:.4f}",
+             f"{'backend':<8}{'voxel':>8}{'samples':>8}{'nodes':>8}{'rays':>11}{'seconds':>9}"
+             f"{'rms error':>11}{'max':>8}{'rms vs 2-band':>14}"]
+    for r in fs["runs"]:
+        lines.append(f"{r['backend']:<8}{r['voxel']:>8.4f}{r['samples']:>8}{r['nodes']:>8}{r['rays']:>11}"
+                     f"{r['seconds']:>9.2f}{r['rms_error']:>11.4f}{r['max_error']:>8.4f}{r['rms_vs_two_band']:>14.4f}")
     return "\n".join(lines)
 
 

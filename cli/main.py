@@ -302,24 +302,32 @@ def ellipsoids(level: Path, name: str, png: Path, config_path, sets, size: int) 
 @click.option("--jobs", "-j", type=click.IntRange(min=1), default=None, help="Threads (default: all cores).")
 def study(level: Path | None, scene_name: str | None, out: Path | None, receivers: int, no_peel: bool,
           jobs: int | None) -> None:
-    """Error against run time per backend and sampler (`bake.study`): LEVEL's vertices or a --scene."""
+    """Error against run time per backend and sampler (`bake.study`): LEVEL's vertices or a --scene; a
+    level's first field object against voxel size too."""
     from bake import study as study_mod
-    from bake.scene import load_level
 
     if (level is None) == (scene_name is None):
         _fail("study: give a LEVEL or --scene (one of them)")
     try:
+        lvl = None
         if scene_name in study_mod.SCENES:
             sc = study_mod.analytic_scene(scene_name, receivers)
         else:
             path = level or Path(__file__).resolve().parent.parent / "assets" / "market" / "market.glb"
-            sc = study_mod.level_scene(load_level(path), receivers)
+            lvl, cfg = _load(path, None, ())
+            sc = study_mod.level_scene(lvl, receivers)
 
         def said(label: str, run: dict) -> None:
             click.echo(f"{label}: {run['samples']} samples, {run['seconds']:.3f} s, RMS error {run['rms_error']:.5f}",
                        err=True)
 
-        result = study_mod.run(sc, jobs or os.cpu_count() or 1, peel=not no_peel, progress=said)
+        threads = jobs or os.cpu_count() or 1
+        result = study_mod.run(sc, threads, peel=not no_peel, progress=said)
+        if lvl is not None and any("field" in o.tags for o in lvl.objects):
+            from bake.fields import stage as fields_stage
+
+            result["fields"] = study_mod.field_sweep(lvl, pipeline.stage_settings(fields_stage.STAGE, cfg)[1],
+                                                     jobs=threads, peel=not no_peel)
         paths = study_mod.write(result, out or Path("build") / f"study-{sc.name}")
     except BakeError as e:
         _fail(str(e))

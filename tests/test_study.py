@@ -46,3 +46,25 @@ def test_cli_writes_json_png_and_the_report_picture(tmp_path, monkeypatch):
     assert "slope of error" in res.output
     bad = CliRunner().invoke(main, ["study"])
     assert bad.exit_code == 2 and "give a LEVEL or --scene" in bad.output
+
+
+def test_field_sweep_on_the_market_table(monkeypatch):
+    """`field_sweep`: the market's table_00 field against Embree's hemisphere AO on the floor around it (the
+    field is baked at the origin, read where the table stands): for each backend its error against the
+    2-band value falls with samples, and it is far below having no field (AO 1 everywhere)."""
+    from bake import config, pipeline
+    from bake.fields import stage as fields_stage
+    from bake.scene import load_level
+
+    monkeypatch.setattr(study, "FIELD_VOXELS", (0.25,))
+    monkeypatch.setattr(study, "FIELD_SAMPLES", (16, 256))
+    root = study.Path(__file__).resolve().parent.parent
+    cfg = config.load(root / "pipeline.yaml", set(pipeline.STAGES))
+    level = load_level(root / "assets" / "market" / "market.glb", cfg.tags)
+    fs = study.field_sweep(level, pipeline.stage_settings(fields_stage.STAGE, cfg)[1], "table_00", jobs=2,
+                           spacing=0.1, reference_samples=1024)
+    assert fs["object"] == "table_00" and fs["points"] > 500
+    for backend in ("ray", "peel"):
+        low, high = (r for r in fs["runs"] if r["backend"] == backend)
+        assert high["rms_vs_two_band"] < low["rms_vs_two_band"], backend
+        assert 0 < high["rms_error"] < fs["no_field_rms_error"] / 2
