@@ -105,8 +105,8 @@ class RaySettings:
         for name in ("target_error", "target_rms_error"):
             if getattr(self, name) is not None and not getattr(self, name) > 0:
                 raise ValueError(f"'{name}' must be > 0 or null, got {getattr(self, name)}")
-        if self.backend not in rays.ALONG:
-            raise ValueError(f"'backend' must be one of {', '.join(rays.ALONG)}, got {self.backend!r}")
+        if self.backend not in rays.AO_BACKENDS:
+            raise ValueError(f"'backend' must be one of {', '.join(rays.AO_BACKENDS)}, got {self.backend!r}")
         if self.sampler not in sampling.SAMPLERS:
             raise ValueError(f"'sampler' must be one of {', '.join(sampling.SAMPLERS)}, got {self.sampler!r}")
         if self.peel_resolution is not None and not 4 <= self.peel_resolution <= 1 << 16:

@@ -32,7 +32,6 @@ class Farm:
 
     client: Any
     cluster: Any = None
-    address: str = ""
 
     def close(self) -> None:
         """Disconnect, and stop the cluster this farm started."""
@@ -60,11 +59,11 @@ def connect(address: str) -> Farm:
                 raise BakeError(f"--scheduler {address}: 'local:N' needs a worker count N >= 1")
             cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None)
             try:
-                return Farm(Client(cluster), cluster, address)
+                return Farm(Client(cluster), cluster)
             except Exception:
                 cluster.close()
                 raise
-        return Farm(Client(address, timeout=30), None, address)
+        return Farm(Client(address, timeout=30))
     except BakeError:
         raise
     except Exception as e:  # distributed raises OSError, TimeoutError, ValueError for bad addresses

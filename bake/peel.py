@@ -164,7 +164,7 @@ class Engine:
     frame), on the process's OpenGL 4.3 context (`bake.preview.gl.context`: a GPU's EGL device, else Mesa
     llvmpipe). `resolution`: pixels across the scene's largest side, or `distance` D for h = D / 16
     (`pixel_size`); `max_side`: largest render side (tiles beyond); `front`: per triangle its front
-    direction (`rays.RayScene.front`; None: its winding's). `layers` and `renders` count what was drawn."""
+    direction (`rays.RayScene.front`; None: its winding's)."""
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray, resolution: int | None = None,
                  max_side: int = MAX_SIDE, front: np.ndarray | None = None, distance: float = math.inf):
@@ -173,8 +173,8 @@ class Engine:
                             f"(triangle indices are stored as float32)")
         self.vertices = np.ascontiguousarray(vertices, np.float32)
         self.faces = np.ascontiguousarray(faces, np.int32)
-        self.front = front
-        self.front_w = None if front is None else np.ascontiguousarray(front, np.float64)
+        # No rows: judge fronts by the winding (`_resolve`).
+        self.front = np.zeros((0, 3)) if front is None else np.ascontiguousarray(front, np.float64)
         self.neighbours = edge_neighbours(self.vertices, self.faces)
         self.eps0 = _offset_step(float(np.abs(self.vertices).max(initial=0.0)))
         span = np.ptp(self.vertices, axis=0).max() if len(self.vertices) else 0.0
@@ -190,8 +190,6 @@ class Engine:
                     self.vao = ctx.vertex_array(_GL["program"], [(vbo, "3f", "in_pos")], index_buffer=ibo,
                                                 index_element_size=4)
                 weakref.finalize(self, _free, vbo, ibo, self.vao)
-        self.layers = 0
-        self.renders = 0
 
     def intersect_along(self, points: np.ndarray, dirs: np.ndarray, limit: float,
                         normals: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -280,14 +278,12 @@ class Engine:
         # Which of the four is the receiver's own pixel.
         own_k = (2 * np.clip(np.floor(fy).astype(np.int64) - y0, 0, 1)
                  + np.clip(np.floor(fx).astype(np.int64) - x0, 0, 1))
-        front = self.front_w if self.front_w is not None else np.zeros((0, 3))
         best_d = np.full(len(fx), np.inf)
         best_p = np.full(len(fx), -1, np.int64)
         open_ = np.arange(len(fx))
         previous = floor
         ctx.enable(ctx.DEPTH_TEST)
         ctx.disable(ctx.CULL_FACE)
-        self.renders += 1
         drawn = 0
         view = (0, 0, width, height)
         while len(open_):
@@ -312,13 +308,12 @@ class Engine:
             dist = np.empty(len(open_))
             hit = np.empty(len(open_), np.int64)
             _resolve(cand, own_k[open_], np.ascontiguousarray(points[open_]), axes[0], axes[1], axes[2],
-                     self.vertices, self.faces, front, eps0 / 16, h, dist, hit)
+                     self.vertices, self.faces, self.front, eps0 / 16, h, dist, hit)
             nearer = (hit >= 0) & (dist < best_d[open_])
             best_d[open_[nearer]], best_p[open_[nearer]] = dist[nearer], hit[nearer]
             beyond = at.min(axis=1) - depth[open_] > best_d[open_] - h
             open_ = open_[~(beyond | empty.all(axis=1))]
             previous = dtex
-        self.layers += drawn
         within = best_d < cap
         return (np.where(within, best_d, cap).astype(np.float32),
                 np.where(within, best_p, -1).astype(np.int32))

@@ -128,7 +128,7 @@ def build_scene(parts: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]], back
 #: independent rays per receiver; "ray-shared", the same engine on the peel's shared directions (to compare
 #: the two direction by direction); "peel", the depth-peel baker (`bake.peel`), built on demand from the
 #: scene's triangles, which answers shared directions only (`hits_along`).
-ALONG = ("ray", "ray-shared", "peel")
+AO_BACKENDS = ("ray", "ray-shared", "peel")
 
 
 def along_engine(scene: RayScene, backend: str = "ray", resolution: int | None = None,

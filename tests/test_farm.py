@@ -85,7 +85,7 @@ def test_a_worker_killed_mid_task_is_retried_with_the_same_bytes(tmp_path, farm)
 
 
 def test_a_bad_scheduler_is_one_error_line():
-    """An address nobody listens on, and local:0: one BakeError each, naming the option."""
+    """local:0 and local:x (no worker count): one BakeError each, naming the option."""
     from bake.files import BakeError
 
     for address in ("local:0", "local:x"):
