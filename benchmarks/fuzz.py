@@ -34,6 +34,10 @@ from bake import gltf
 from bake.gltf_validator import validate_many
 from bake.scene import add_mesh, load_level
 
+# The short run's helpers (tests/conftest.py): one JSON path walker for both runs.
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from conftest import json_paths  # noqa: E402
+
 REPO = Path(__file__).resolve().parents[1]
 KINDS = ("glb_bytes", "glb_json", "gltf_text", "gltf_json", "obj", "pipeline")
 #: Memory cap per bake (address space): a mutation asking for more must fail with one line, not take the machine.
@@ -102,17 +106,6 @@ def _write(path: Path, data: bytes) -> Path:
 
 
 # ---- mutations -------------------------------------------------------------------------------------------
-
-def json_paths(value, prefix=()):
-    """Every path (tuple of keys and indices) in a JSON tree, the root's () first."""
-    yield prefix
-    if isinstance(value, dict):
-        for k, v in value.items():
-            yield from json_paths(v, prefix + (k,))
-    elif isinstance(value, list):
-        for i, v in enumerate(value):
-            yield from json_paths(v, prefix + (i,))
-
 
 def _odd_value(rng: random.Random, old):
     choices = [None, True, -1, 0, 1, 2, 3, 7, 255, 65535, 2 ** 31, 2 ** 32 + 1, 2 ** 63, -2 ** 40, 1.5, -0.0,

@@ -47,6 +47,17 @@ def merge(*parts):
     return np.concatenate(verts), np.concatenate(faces)
 
 
+def json_paths(value, prefix=()):
+    """Every path (tuple of keys and indices) in a JSON tree, the root's () first."""
+    yield prefix
+    if isinstance(value, dict):
+        for k, v in value.items():
+            yield from json_paths(v, prefix + (k,))
+    elif isinstance(value, list):
+        for i, v in enumerate(value):
+            yield from json_paths(v, prefix + (i,))
+
+
 def glb_bytes(js: dict, body: bytes) -> bytes:
     """A GLB of JSON `js` and BIN chunk `body` (both padded), as a careless exporter might write it."""
     text = json.dumps(js).encode()

@@ -16,8 +16,7 @@ from bake.files import BakeError
 from bake.gltf_validator import validate_many
 from bake.scene import load_level
 from cli.main import STAGES
-from benchmarks.fuzz import json_paths
-from conftest import box, glb_bytes, write_level
+from conftest import box, glb_bytes, json_paths, write_level
 
 FUZZ = settings(max_examples=150, derandomize=True, deadline=None, database=None,
                 suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
@@ -39,10 +38,13 @@ def seed(tmp_path_factory):
 
 
 def _edit(js, edits):
-    """Apply (path choice, new value or None to delete) edits to a copy of `js`."""
+    """Apply (path choice, new value or None to delete) edits to a copy of `js`; edits after every path is
+    deleted leave the empty document as it is."""
     js = json.loads(json.dumps(js))
     for choice, value in edits:
         paths = [p for p in json_paths(js) if p]
+        if not paths:
+            break
         path = paths[choice % len(paths)]
         parent = js
         for k in path[:-1]:

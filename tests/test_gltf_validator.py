@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import sysconfig
 from pathlib import Path
 
 import pytest
@@ -18,9 +19,16 @@ REPO = Path(__file__).resolve().parents[1]
 @pytest.fixture(scope="module")
 def installed(tmp_path_factory):
     """A virtual environment (seeing this interpreter's packages for the dependencies) with the package
-    installed from the source tree, not editable: its `bake` runs from the environment's site-packages."""
+    installed from the source tree, not editable: its `bake` runs from the environment's site-packages.
+    This interpreter's site folders reach it through a .pth file, not --system-site-packages: inside a venv
+    that flag gives the base interpreter's packages, which lack the project's dependencies."""
     venv = tmp_path_factory.mktemp("venv")
-    subprocess.run([sys.executable, "-m", "venv", "--system-site-packages", str(venv)], check=True)
+    subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True)
+    inner = subprocess.run([str(venv / "bin" / "python"), "-c", "import sysconfig; print(sysconfig.get_path('purelib'))"],
+                           capture_output=True, text=True, check=True).stdout.strip()
+    # Appended after the venv's own folder, so the installed `bake` wins over an editable one here.
+    outer = {sysconfig.get_path("purelib"), sysconfig.get_path("platlib")}
+    Path(inner, "outer_site.pth").write_text("".join(f"{p}\n" for p in sorted(outer)))
     subprocess.run([str(venv / "bin" / "pip"), "install", "-q", "--no-deps", str(REPO)], check=True,
                    cwd=venv)
     where = subprocess.run([str(venv / "bin" / "python"), "-c", "import bake; print(bake.__file__)"], cwd=venv,

@@ -1,11 +1,13 @@
-"""The sample level: its script rebuilds the committed market.glb byte for byte, and it bakes cleanly."""
+"""The sample level: its script rebuilds what the committed market.glb holds, and it bakes cleanly."""
 from __future__ import annotations
 
 import importlib.util
 import sys
 from pathlib import Path
 
-from bake import config, pipeline
+import numpy as np
+
+from bake import config, gltf, pipeline
 from bake.gltf_validator import validate
 from bake.scene import load_level
 
@@ -20,8 +22,37 @@ def _build_module():
     return module
 
 
-def test_script_rebuilds_the_committed_file():
-    assert _build_module().build() == (MARKET / "market.glb").read_bytes()
+def _numbers(value):
+    """A glTF JSON tree with its floats split out: (the tree, floats replaced by 0.0; the floats in order)."""
+    floats = []
+
+    def strip(v):
+        if isinstance(v, float):
+            floats.append(v)
+            return 0.0
+        if isinstance(v, dict):
+            return {k: strip(x) for k, x in v.items()}
+        if isinstance(v, list):
+            return [strip(x) for x in v]
+        return v
+    return strip(value), np.array(floats)
+
+
+def test_script_rebuilds_the_committed_file(tmp_path):
+    """The script rebuilds what the committed file holds: the same JSON (names, tags, hierarchy, counts), every
+    accessor's integers equal and floats within float32 rounding of the level's size (trimesh and numpy
+    releases may round a normal or a hull vertex differently, which changes bytes but not the scene)."""
+    (tmp_path / "market.glb").write_bytes(_build_module().build())
+    built, committed = gltf.read(tmp_path / "market.glb"), gltf.read(MARKET / "market.glb")
+    (tree_b, floats_b), (tree_c, floats_c) = _numbers(built.json), _numbers(committed.json)
+    assert tree_b == tree_c
+    np.testing.assert_allclose(floats_b, floats_c, rtol=1e-6, atol=1e-4)
+    for i, acc in enumerate(committed.json["accessors"]):
+        a, b = gltf.accessor(committed, i), gltf.accessor(built, i)
+        if np.issubdtype(a.dtype, np.integer):
+            np.testing.assert_array_equal(a, b, err_msg=f"accessor {i}")
+        else:  # 100 m across: float32 rounding of positions is ~1e-5 m
+            np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-4, err_msg=f"accessor {i}")
 
 
 def test_market_content():
