@@ -48,6 +48,8 @@ class Plan:
     stages: list[StagePlan]
     #: The stages --only asked for (empty: all).
     only: tuple[str, ...] = ()
+    #: What the user should know of the plan itself (objects --only leaves without AO).
+    warnings: list[str] = field(default_factory=list)
 
 
 def cache_path(out: Path, stage: str, key: str) -> Path:
@@ -90,17 +92,15 @@ def make_plan(level: Level, cfg: config_mod.Config, out: Path, only: tuple[str, 
                 handed = STAGES[stage.after].hands_over(_rows(plan.out, upstream, STAGES[stage.after], {}))
             else:
                 sp.pending = bool(upstream.tasks)
-                if sp.pending and plan.only and name not in plan.only and stage.after in plan.only:
-                    # It could not bake what the upstream stage hands over: those objects would lose their AO.
-                    raise BakeError(f"--only {' '.join(plan.only)}: {stage.after} is not cached, so what it hands "
-                                    f"{name} is not known yet; add --only {name}, or bake without --only")
         _set_tasks(plan, sp, handed)
         plan.stages.append(sp)
     return plan
 
 
-def _set_tasks(plan: Plan, sp: StagePlan, handed: list) -> None:
-    """A stage plan's tasks (with the tasks `handed` to it), which are cached, and why it is skipped."""
+def _set_tasks(plan: Plan, sp: StagePlan, handed: list, late: bool = False) -> None:
+    """A stage plan's tasks (with the tasks `handed` to it), which are cached, and why it is skipped.
+    late: `handed` became known during the run (its upstream stage baked); when --only leaves this stage
+    out, the handed tasks it has no cached result for are dropped with a warning naming them."""
     stage = STAGES[sp.name]
     sp.tasks = stage.tasks(plan.level, sp.settings_for, handed) if stage.after else \
         stage.tasks(plan.level, sp.settings_for)
@@ -110,6 +110,16 @@ def _set_tasks(plan: Plan, sp: StagePlan, handed: list) -> None:
         sp.skipped = stage.idle(sp.settings)
     elif plan.only and sp.name not in plan.only:
         sp.skipped = NOT_SELECTED
+        missing = {t.name for t in handed if not sp.cached.get(t.name, True)} if late else set()
+        if missing:
+            names = sorted(missing)
+            plan.warnings.append(
+                f"--only {' '.join(plan.only)}: {stage.after} hands {len(names)} object(s) to {sp.name} "
+                f"({', '.join(names[:3])}{', ...' if len(names) > 3 else ''}), which has not baked them: they have "
+                f"no AO in level.glb until `bake level {plan.level.path} --only {sp.name}` (or a bake without "
+                f"--only) bakes them")
+            sp.tasks = [t for t in sp.tasks if t.name not in missing]
+            sp.cached = {t.name: sp.cached[t.name] for t in sp.tasks}
         stale = sorted(n for n, hit in sp.cached.items() if not hit)
         if stale and len(stale) < len(sp.tasks):
             raise BakeError(f"--only {' '.join(plan.only)}: {sp.name} is not cached for {len(stale)} of its "
@@ -200,7 +210,7 @@ def run(plan: Plan, jobs: int = 1, progress: Callable[[str, int], Callable[[int]
         stage = STAGES[sp.name]
         if sp.pending:  # its upstream stage has baked: the tasks it hands over are known now
             sp.pending = False
-            _set_tasks(plan, sp, STAGES[stage.after].hands_over(results.get(stage.after, [])))
+            _set_tasks(plan, sp, STAGES[stage.after].hands_over(results.get(stage.after, [])), late=True)
             check_memory(plan, jobs)  # with the handed-over tasks counted now
         if sp.skipped == NOT_SELECTED and all(sp.cached.values()):
             results[sp.name] = _rows(out, sp, stage, {})

@@ -65,7 +65,7 @@ def build(plan, results: dict[str, list[tuple]], walls: dict[str, float], jobs: 
     (the lightmap pages, the files). Warnings: the import's, then the stages'.
     """
     stages = {}
-    warnings = list(plan.level.warnings)
+    warnings = list(plan.level.warnings) + plan.warnings
     for sp in plan.stages:
         if sp.skipped:
             stages[sp.name] = {"status": "skipped", "reason": sp.skipped}

@@ -384,19 +384,32 @@ def test_coarse_warn_keeps_the_vertex_ao_and_warns(tmp_path):
     assert any(w.startswith("prop: per-vertex AO differs") and "coarse: warn" in w for w in rep["warnings"])
 
 
-def test_only_vertex_ao_refuses_when_what_it_hands_over_would_be_lost(tmp_path):
-    """After a full bake of the box on a plate (lightmapped as too coarse), `--only vertex_ao` with changed
-    vertex settings could hand the prop to a lightmap stage that does not run: the plan refuses in one line
-    instead of leaving the prop with neither `_AO` nor a lightmap."""
-    from bake import pipeline
-    from bake.files import BakeError
+def test_only_vertex_ao_bakes_a_fresh_out_and_warns_of_what_it_hands_over(tmp_path):
+    """`--only vertex_ao` into a fresh OUT bakes vertex AO; the prop it hands to the lightmaps (too coarse) is
+    named in a warning with the command that bakes it, and has neither `_AO` nor a lightmap until that
+    command runs; `--only lightmap_ao` then bakes its lightmap, with what vertex_ao cached."""
+    from bake import config, gltf, pipeline
     from bake.scene import load_level
+    from conftest import write_level
 
-    plan, _ = _bake_prop(tmp_path)
-    cfg = plan.config
-    cfg.stages["vertex_ao"]["samples"] = 64
-    with pytest.raises(BakeError, match="add --only lightmap_ao"):
-        pipeline.make_plan(load_level(tmp_path / "level.glb", cfg.tags), cfg, tmp_path / "out", only=("vertex_ao",))
+    level = write_level(tmp_path / "level.glb", [_box_on_plate()])
+    off = {"receivers": []}
+    cfg = config.Config(stages={"vertex_ao": {"distance": 2.0}, "ao_fields": off, "character_ao": off,
+                                "occluders": {"sources": []}})
+    out = tmp_path / "out"
+    first = pipeline.run(pipeline.make_plan(load_level(level, cfg.tags), cfg, out, only=("vertex_ao",)))
+    assert first["stages"]["vertex_ao"]["objects"][0]["lightmapped"]
+    assert first["stages"]["lightmap_ao"]["status"] == "skipped"
+    said = [w for w in first["warnings"] if w.startswith("--only vertex_ao")]
+    assert len(said) == 1 and "(prop)" in said[0] and "--only lightmap_ao" in said[0], first["warnings"]
+    doc = gltf.read(out / "level.glb")
+    assert not any("_AO" in p["attributes"] or "material" in p for m in doc.json["meshes"] for p in m["primitives"])
+    second = pipeline.run(pipeline.make_plan(load_level(level, cfg.tags), cfg, out, only=("lightmap_ao",)))
+    assert second["stages"]["vertex_ao"]["status"] == "skipped" and not second["warnings"]
+    assert [o["name"] for o in second["stages"]["lightmap_ao"]["objects"]] == ["prop"]
+    doc = gltf.read(out / "level.glb")
+    assert all("occlusionTexture" in doc.json["materials"][p["material"]] and "TEXCOORD_1" in p["attributes"]
+               for m in doc.json["meshes"] for p in m["primitives"])
 
 
 def test_max_error_and_coarse_are_judged_after_the_bake(tmp_path):
