@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import copy
 
-from . import gltf
+from .formats import gltf
 from .files import BakeError, canonical_json, sha256_bytes
 from .scene import Level
 from .settings import as_dict

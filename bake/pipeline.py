@@ -231,7 +231,7 @@ def run(plan: Plan, jobs: int = 1, progress: Callable[[str, int], Callable[[int]
         walls[sp.name] = time.perf_counter() - stage_start
     settings = {sp.name: sp.settings for sp in plan.stages}
     outputs: dict[str, Outputs] = {
-        name: STAGES[name].outputs(rows, Context(name, settings[name], STAGES[name].code_version,
+        name: STAGES[name].outputs(rows, Context(name, settings[name], STAGES[name].version(settings[name]),
                                              plan.level.input_hash))
         for name, rows in results.items()}
     files: dict[str, bytes] = {}
@@ -252,7 +252,7 @@ def run(plan: Plan, jobs: int = 1, progress: Callable[[str, int], Callable[[int]
     prune_cache(plan)
     for stage in STAGES.values():
         prune_outputs(plan.out, set(files), stage)
-    manifest = {name: {"code_version": STAGES[name].code_version, **stats[name], **entries[name]}
+    manifest = {name: {"code_version": STAGES[name].version(settings[name]), **stats[name], **entries[name]}
                 for name in results}
     atomic_write(out / "manifest.json", output.manifest(plan, results, files, __version__, manifest))
     return rep

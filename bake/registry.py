@@ -6,7 +6,7 @@ from .characters import stage as character_ao
 from .fields import stage as ao_fields
 from .lightmaps import stage as lightmap_ao
 from .occluders import stage as occluders
-from . import vertex_ao
+from .vertex_ao import stage as vertex_ao
 from .stage import Stage
 
 STAGES: dict[str, Stage] = {s.name: s for s in (vertex_ao.STAGE, lightmap_ao.STAGE, ao_fields.STAGE,

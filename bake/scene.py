@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import conformance, gltf
+from .formats import conformance, gltf
 from .files import BakeError, sha256_bytes
 from .geometry import face_cross, positions, ranks, vertex_normals
 

@@ -15,11 +15,16 @@ from typing import Any, Callable, Protocol
 
 import numpy as np
 
-from . import gltf, versions
+from .formats import gltf
+from . import versions
 from .files import canonical_json
 from .scene import Level, Primitive, SceneObject
+from .raytrace.rays import BACKEND_MODULES
 from .settings import as_dict
 from .tasks import Task
+
+#: A stage's code version with an optional backend's code, once per process (`Stage.version`).
+_with_backend = functools.lru_cache(maxsize=None)(versions.code_version)
 
 #: progress(rays done) callback of a bake, or None.
 Progress = Callable[[int], None] | None
@@ -186,5 +191,11 @@ class Stage:
 
     @functools.cached_property
     def code_version(self) -> str:
-        """The stage's code version (part of every cache key), derived when first asked."""
+        """The code version of the stage's module and what it imports, derived when first asked."""
         return versions.code_version(self.module)
+
+    def version(self, settings: Any) -> str:
+        """The code version of a task with `settings` (part of its cache key): `code_version`, or with the
+        code of the optional ray backend the settings select (`rays.BACKEND_MODULES`), which only then runs."""
+        extra = BACKEND_MODULES.get(getattr(settings, "backend", None))
+        return self.code_version if extra is None else _with_backend(self.module, extra=(extra,))

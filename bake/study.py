@@ -22,7 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from . import analytic, estimator, rays, sampling
+from .ao import analytic, estimator, sampling
+from .raytrace import rays
 from .files import BakeError
 
 #: Scenes built in code, each with its exact reference.

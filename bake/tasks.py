@@ -13,7 +13,8 @@ from typing import Callable, TypeVar
 import numpy as np
 from scipy import sparse
 
-from . import geometry, rays
+from . import geometry
+from .raytrace import rays
 from .files import sha256_bytes
 from .scene import Level, SceneObject
 from .settings import as_dict
@@ -89,9 +90,10 @@ def within(a: np.ndarray, b: np.ndarray, distance: float) -> bool:
     return bool(np.linalg.norm(gap) < distance + margin)
 
 
-def group(level: Level, settings_for: Callable[[SceneObject], object], stage: str, code_version: str) -> list[Task]:
+def group(level: Level, settings_for: Callable[[SceneObject], object], stage: str,
+          version: Callable[[object], str]) -> list[Task]:
     """The stage's tasks: objects carrying one of their settings' `receivers` tags; instanced self-AO meshes
-    share a task when their shapes match.
+    share a task when their shapes match. version(settings): a task's code version (`bake.stage.Stage.version`).
 
     A structural receiver's occluders are the structural objects whose bounds come within its cutoff D of
     its own: nothing farther can be hit within D, and a point inside geometry is inside a closed piece that
@@ -119,7 +121,7 @@ def group(level: Level, settings_for: Callable[[SceneObject], object], stage: st
         if not obj.tags & set(s.receivers):
             continue
         if "structural" in obj.tags:
-            out.append(Task(stage, code_version, obj.name, [obj], s, near_sets[obj.node], True))
+            out.append(Task(stage, version(s), obj.name, [obj], s, near_sets[obj.node], True))
             continue
         match = next((t for t in out if not t.structural and not obj.skinned and not t.objects[0].skinned
                       and t.objects[0].mesh == obj.mesh and t.settings == s and same_shape(t.objects[0], obj)),
@@ -127,7 +129,7 @@ def group(level: Level, settings_for: Callable[[SceneObject], object], stage: st
         if match:
             match.objects.append(obj)
         else:
-            out.append(Task(stage, code_version, obj.name, [obj], s, [obj], False))
+            out.append(Task(stage, version(s), obj.name, [obj], s, [obj], False))
     return out
 
 

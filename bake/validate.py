@@ -6,13 +6,13 @@ validator's (error, warning, info); any error fails.
 3. glTF: every .glb written passes the Khronos glTF-Validator with 0 errors.
 4. Visibility: from M seeded cameras at eye height over the level's ground (`views.cameras`), the occluder mesh's
    depth and the visual scene's object-ID buffer are rendered with Embree (one ray per pixel centre,
-   `bake.hzb.render`); every object's world bounds are tested against the occluder depth pyramid
-   (`bake.hzb.test_aabbs`, margin = the occluders' conservative tolerance). An object culled while it has
+   `bake.visibility.hzb.render`); every object's world bounds are tested against the occluder depth pyramid
+   (`bake.visibility.hzb.test_aabbs`, margin = the occluders' conservative tolerance). An object culled while it has
    a visible pixel is a false cull (error); the cull rate is culled / truly hidden; the power is culled /
    culled when the occluder sources' own visual mesh is the occluder (useful, not only safe; `min_power`
-   makes a lower one an error). With `--gpu` the same check runs on the GPU (`bake.preview.culling`:
+   makes a lower one an error). With `--gpu` the same check runs on the GPU (`bake.visibility.culling`:
    rasterized depth and object ids, the pyramid and box tests in compute shaders), and each view's GPU
-   decisions must equal `bake.hzb.test_aabbs` on the GPU's own depth buffer (else GPU_MISMATCH, an error).
+   decisions must equal `bake.visibility.hzb.test_aabbs` on the GPU's own depth buffer (else GPU_MISMATCH, an error).
 """
 from __future__ import annotations
 
@@ -22,8 +22,11 @@ from pathlib import Path
 
 import numpy as np
 
-from . import gltf, gltf_validator, hzb, rays, tasks
-from .views import FOV, NEAR, cameras
+from .formats import gltf, gltf_validator
+from .visibility import hzb
+from .raytrace import rays
+from . import tasks
+from .visibility.views import FOV, NEAR, cameras
 from .files import BakeError, sha256_file
 from .scene import load_level, vertex_normals
 
@@ -89,7 +92,7 @@ def check_gltf(out: Path, manifest: dict, rep: Report, validator: Path | None = 
 def _embree_frames(occ: tuple, objs: list, sources: list, views: list, proj: np.ndarray, bounds: np.ndarray,
                    margin: float, rep: Report, visual: rays.RayScene):
     """Per view (seen, visible, reference visible): Embree renders (one ray per pixel centre) of the
-    occluders, the visual scene `visual` and the sources, and the numpy HZB (`bake.hzb`)."""
+    occluders, the visual scene `visual` and the sources, and the numpy HZB (`bake.visibility.hzb`)."""
     w, h = SIZE
     occ_scene = rays.build_scene([(occ[0], occ[1], vertex_normals(*occ))])
     source_scene = tasks.occluder_scene(sources)
@@ -108,11 +111,12 @@ def _embree_frames(occ: tuple, objs: list, sources: list, views: list, proj: np.
 
 def _gpu_frames(occ: tuple, objs: list, sources: list, views: list, proj: np.ndarray, bounds: np.ndarray,
                 margin: float, rep: Report, visual: rays.RayScene):
-    """Per view (seen, visible, reference visible) on the GPU (`bake.preview.culling`): rasterized occluder
+    """Per view (seen, visible, reference visible) on the GPU (`bake.visibility.culling`): rasterized occluder
     depth, the compute pyramid and box tests, the visual scene's id buffer; each view's GPU decisions are
-    also checked against `bake.hzb.test_aabbs` on the same depth buffer (a difference is an error).
+    also checked against `bake.visibility.hzb.test_aabbs` on the same depth buffer (a difference is an error).
     `visual` (the Embree scene of the level) is not needed here: the GPU draws the objects themselves."""
-    from .preview import culling, gl
+    from .visibility import culling
+    from .gpu import gl
 
     w, h = SIZE
     ctx = gl.context()
@@ -131,7 +135,7 @@ def _gpu_frames(occ: tuple, objs: list, sources: list, views: list, proj: np.nda
             differ = np.flatnonzero(cpu != visible)
             for b in differ:
                 rep.add("error", "GPU_MISMATCH", f"{objs[b].name}: camera {k}: the GPU test says "
-                        f"{'visible' if visible[b] else 'culled'}, bake.hzb on the same depth the opposite")
+                        f"{'visible' if visible[b] else 'culled'}, bake.visibility.hzb on the same depth the opposite")
             mismatches += len(differ)
             seen = culling.seen(cull.ids(visual_mesh, view, proj), len(objs))
             for name in totals:  # after the id pass: its time is this view's
@@ -211,8 +215,8 @@ def validate(out: Path, count: int = 64, seed: int = 0, min_power: float | None 
              validator: Path | None = None) -> Report:
     """Check a baked directory (module docstring). Raises BakeError when it has no manifest. min_power: an
     occluder power (culls against the sources' own visual mesh as occluder) below it is an error. gpu: the
-    visibility check on the GPU (`bake.preview.culling`: rasterized depth and ids, compute pyramid and
-    tests, each view's decisions checked against `bake.hzb` on the same depth). validator: the Khronos
+    visibility check on the GPU (`bake.visibility.culling`: rasterized depth and ids, compute pyramid and
+    tests, each view's decisions checked against `bake.visibility.hzb` on the same depth). validator: the Khronos
     validator's package folder (default: `gltf_validator.find`)."""
     out = Path(out)
     path = out / "manifest.json"

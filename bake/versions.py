@@ -92,12 +92,13 @@ def _source(module: str, root: Path) -> tuple[str, frozenset[str], frozenset[str
     return _parse(path.read_bytes(), module if path.name == "__init__.py" else module.rpartition(".")[0])
 
 
-def closure(module: str, root: Path = PACKAGE) -> tuple[list[str], set[str]]:
-    """(the `bake` modules `module` imports directly or not, itself included, sorted; the top-level names of
-    the other modules they import, the standard library left out). root: the package folder."""
+def closure(module: str, root: Path = PACKAGE, extra: tuple[str, ...] = ()) -> tuple[list[str], set[str]]:
+    """(the `bake` modules `module` and `extra` import directly or not, themselves included, sorted; the
+    top-level names of the other modules they import, the standard library left out). root: the package
+    folder."""
     seen: set[str] = set()
     external: set[str] = set()
-    todo = [module]
+    todo = [module, *extra]
     while todo:
         name = todo.pop()
         if name in seen:
@@ -138,11 +139,11 @@ def _providers(top: str) -> tuple[str, ...]:
         return tuple(sorted(_distributions().get(top, [top])))
 
 
-def code_version(module: str, root: Path = PACKAGE) -> str:
-    """The code version of `module` (a dotted `bake` name): 16 hex digits of the hash of its import
-    closure's normalised sources, the Python version, and the installed versions of the distributions
-    the closure imports."""
-    modules, external = closure(module, root)
+def code_version(module: str, root: Path = PACKAGE, extra: tuple[str, ...] = ()) -> str:
+    """The code version of `module` (a dotted `bake` name) and the modules `extra` (an optional backend):
+    16 hex digits of the hash of their import closure's normalised sources, the Python version, and the
+    installed versions of the distributions the closure imports."""
+    modules, external = closure(module, root, extra)
     h = hashlib.sha256(f"python {sys.version_info.major}.{sys.version_info.minor}\0".encode())
     for name in modules:
         h.update(f"{name}\0{_source(name, root)[0]}\0".encode())

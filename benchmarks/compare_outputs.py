@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bake.images import read_exr
+from bake.formats.images import read_exr
 
 REPORTS = {"report.json", "report.html"}
 

@@ -30,8 +30,8 @@ import numpy as np
 import trimesh
 import yaml
 
-from bake import gltf
-from bake.gltf_validator import validate_many
+from bake.formats import gltf
+from bake.formats.gltf_validator import validate_many
 from bake.scene import add_mesh, load_level
 
 # The short run's helpers (tests/conftest.py): one JSON path walker for both runs.
@@ -294,7 +294,7 @@ def start(case: Path, args: list[str]) -> int:
         os.dup2(out, 1)
         os.dup2(err, 2)
         resource.setrlimit(resource.RLIMIT_AS, (MEMORY_CAP, MEMORY_CAP))
-        from cli.main import main
+        from bake.cli import main
         try:
             main(args, prog_name="bake")
         except SystemExit as e:
@@ -377,7 +377,7 @@ def main() -> None:
     assert os.waitstatus_to_exitcode(status) == 0, (good_dir / "stderr").read_text()
     good = _tree(good_dir / "out")
     # Warm the children's imports (numba caches, scipy) once in this process before forking.
-    from cli.main import main as _cli  # noqa: F401
+    from bake.cli import main as _cli  # noqa: F401
     from bake import registry  # noqa: F401
 
     rng = random.Random(args.seed)

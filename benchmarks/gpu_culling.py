@@ -1,6 +1,6 @@
-"""GPU HZB speed (`bake.preview.culling`): the market's occluders to depth, the pyramid, and 20,000 box tests,
+"""GPU HZB speed (`bake.visibility.culling`): the market's occluders to depth, the pyramid, and 20,000 box tests,
 at a given buffer size, as GPU milliseconds (time-elapsed queries) and wall milliseconds (with read-back),
-against numpy's `bake.hzb` on the same depth. Medians over the cameras. On llvmpipe the "GPU" is the CPU.
+against numpy's `bake.visibility.hzb` on the same depth. Medians over the cameras. On llvmpipe the "GPU" is the CPU.
 Usage: python benchmarks/gpu_culling.py OUT [--width 512] [--height 256] [--boxes 20000] [--cameras 16]
 (OUT: a baked market, `bake level assets/market/market.glb -o OUT`)
 """
@@ -13,8 +13,11 @@ from pathlib import Path
 
 import numpy as np
 
-from bake import gltf, hzb, tasks, views
-from bake.preview import culling, gl
+from bake.formats import gltf
+from bake.visibility import hzb, views
+from bake import tasks
+from bake.gpu import gl
+from bake.visibility import culling
 from bake.scene import load_level
 
 
@@ -61,7 +64,7 @@ def main() -> None:
     print(f"{gl.renderer(ctx)}, {args.width} x {args.height}, {len(of)} occluder triangles, {args.boxes} boxes, "
           f"{len(rows)} cameras (medians)")
     print(f"  GPU ms: depth {r[0]:.3f}, pyramid {r[1]:.3f}, tests {r[2]:.3f}; wall with read-back {r[3]:.2f} ms")
-    print(f"  numpy bake.hzb pyramid + tests on the same depth: {r[4]:.2f} ms; decisions differing: "
+    print(f"  numpy bake.visibility.hzb pyramid + tests on the same depth: {r[4]:.2f} ms; decisions differing: "
           f"{int(np.array(rows)[:, 5].sum())}; culled {r[6]:.3f}")
 
 

@@ -10,7 +10,7 @@ import time
 
 import numpy as np
 
-from bake import hzb
+from bake.visibility import hzb
 
 
 def main() -> None:

@@ -16,7 +16,9 @@ import time
 
 import numpy as np
 
-from bake import estimator, rays, sampling, tasks
+from bake.ao import estimator, sampling
+from bake.raytrace import rays
+from bake import tasks
 from bake.lightmaps import charts, raster, stage
 from bake.scene import load_level
 

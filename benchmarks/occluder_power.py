@@ -1,4 +1,4 @@
-"""What an occluder mesh is worth, measured independently of the occluders stage and of `bake.hzb`: from
+"""What an occluder mesh is worth, measured independently of the occluders stage and of `bake.visibility.hzb`: from
 seeded eye-height cameras (its own placement, its own pinhole rays, straight embreex renders), an object
 is culled when its box lies behind the occluder depth over its whole screen rectangle (the most any HZB
 can cull); power = objects the occluders cull / objects the occluder sources (the structural objects'
@@ -28,7 +28,8 @@ from embreex.mesh_construction import TriangleMesh
 from scipy import sparse
 from scipy.sparse import csgraph
 
-from bake import config, gltf
+from bake import config
+from bake.formats import gltf
 from bake.scene import load_level
 
 FOV = math.radians(60.0)

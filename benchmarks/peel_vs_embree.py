@@ -22,8 +22,10 @@ from pathlib import Path
 
 import numpy as np
 
-from bake import config, estimator, pipeline, rays, registry, tasks as tasks_mod
-from bake.preview import gl
+from bake import config, pipeline, registry, tasks as tasks_mod
+from bake.ao import estimator
+from bake.raytrace import rays
+from bake.gpu import gl
 from bake.scene import load_level
 
 
@@ -49,7 +51,7 @@ def main() -> None:
     cfg = config.load(Path(args.config), set(registry.STAGES))
     level = load_level(Path(args.level), cfg.tags)
     plan = pipeline.make_plan(level, cfg, Path(tempfile.mkdtemp()) / "out")
-    from bake import peel
+    from bake.raytrace import peel
 
     print(f"{args.level}: {args.samples} shared directions per receiver, {args.tasks} tasks per stage, "
           f"GL renderer: {gl.renderer(peel._context())}")

@@ -2,7 +2,7 @@
 structural objects baked with two seeds, noise = RMS(a - b) / sqrt(2) over the texels both find outside
 geometry, beside the reported standard error (its RMS should match the noise), for replicates x net points.
 
-The replicates are blocks of one Sobol sequence (`bake.sampling.Sequence`), so their count leaves the
+The replicates are blocks of one Sobol sequence (`bake.ao.sampling.Sequence`), so their count leaves the
 noise alone; what it changes is the standard error: fewer degrees of freedom with fewer replicates, and
 more conservative with more (about R^(1/4)). Binary AO within D = 2, as `benchmarks/vs_blender.py` bakes.
 

@@ -22,7 +22,7 @@ import numpy as np
 from embreex import rtcore_scene as rtcs
 from embreex.mesh_construction import TriangleMesh
 
-from bake import gltf
+from bake.formats import gltf
 from bake.scene import load_level
 
 PROBES = 32

@@ -13,7 +13,10 @@ import time
 
 import numpy as np
 
-from bake import estimator, rays, sampling, tasks, vertex_ao
+from bake.ao import estimator, sampling
+from bake.raytrace import rays
+from bake import tasks
+from bake.vertex_ao import stage as vertex_ao
 from bake.scene import load_level
 
 

@@ -62,7 +62,8 @@ import numpy as np
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
-from bake import config, gltf, images, pipeline
+from bake import config, pipeline
+from bake.formats import gltf, images
 from bake.lightmaps import pages as lm_pages
 from bake.lightmaps import stage as lm_stage
 from bake.registry import STAGES
@@ -229,7 +230,7 @@ def bake_ours(level: Path, out: Path, cfg_path: Path, sets: list[str], jobs: int
               reuse: bool = False) -> tuple[dict, float, float]:
     """`bake level` in a fresh folder (a cached object would report 0 s); (report, process wall seconds,
     the other processes' share of the CPUs meanwhile)."""
-    cmd = [sys.executable, "-m", "cli.main", "level", str(level), "-c", str(cfg_path), "-o", str(out),
+    cmd = [sys.executable, "-m", "bake.cli", "level", str(level), "-c", str(cfg_path), "-o", str(out),
            "--jobs", str(jobs), "--json"] + [a for s in sets for a in ("--set", s)]
     # Run from the work folder: `-m` puts the current folder first on sys.path, and this process's `bake`
     # (PYTHONPATH or the installed one) must be the one that bakes, not a checkout's in the cwd.

@@ -9,7 +9,10 @@ from pathlib import Path
 import numpy as np
 from scipy import stats
 
-from bake import config, gltf, pipeline, sampling, vertex_ao
+from bake import config, pipeline
+from bake.formats import gltf
+from bake.ao import sampling
+from bake.vertex_ao import stage as vertex_ao
 from bake.scene import add_mesh, load_level
 
 
@@ -187,7 +190,7 @@ def read_lightmapped(out: Path, plan, name: str) -> Lightmapped:
     """Read object `name`'s lightmap back from a baked directory: EXR page, glTF triangles, cached result."""
     import json
 
-    from bake.images import read_exr
+    from bake.formats.images import read_exr
     from bake.lightmaps import stage as lightmap_ao
 
     sp = next(s for s in plan.stages if s.name == lightmap_ao.NAME)

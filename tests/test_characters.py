@@ -13,12 +13,14 @@ import trimesh
 from click.testing import CliRunner
 from scipy import stats
 
-from bake import config, estimator, fields, pipeline, rays, sampling
+from bake import config, fields, pipeline
+from bake.ao import estimator, sampling
+from bake.raytrace import rays
 from bake.characters import occlusion, stage as character_ao, table
 from bake.characters.ellipsoids import Ellipsoid, dominant_joints, face_joints, fit, inertia_fit, surface_samples
-from bake.images import read_exr
+from bake.formats.images import read_exr
 from bake.scene import load_level
-from cli.main import main
+from bake.cli import main
 from conftest import FAMILY_ALPHA, write_level
 
 TAB = {v: table.build(256, v) for v in table.VARIANTS}

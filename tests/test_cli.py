@@ -10,9 +10,10 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from bake import config, pipeline, vertex_ao
+from bake import config, pipeline
+from bake.vertex_ao import stage as vertex_ao
 from bake.scene import load_level
-from cli.main import main
+from bake.cli import main
 from conftest import grid, quad, write_level
 
 
@@ -111,7 +112,7 @@ def test_pipeline_file_tags_and_stage_settings(tmp_path):
 
 
 def test_console_script_help():
-    res = subprocess.run([sys.executable, "-m", "cli.main", "--help"], capture_output=True, text=True)
+    res = subprocess.run([sys.executable, "-m", "bake.cli", "--help"], capture_output=True, text=True)
     assert res.returncode == 0 and "level" in res.stdout and "plan" in res.stdout
 
 
@@ -144,7 +145,7 @@ def test_obj_coordinate_beyond_float32_is_one_line(tmp_path):
     """1e39 in an OBJ: one line naming the file and the object, no numpy overflow warning before it."""
     obj = tmp_path / "big.obj"
     obj.write_text("v 0 0 0\nv 1e39 0 0\nv 0 1 0\nf 1 2 3\n")
-    res = subprocess.run([sys.executable, "-W", "default", "-m", "cli.main", "plan", str(obj)],
+    res = subprocess.run([sys.executable, "-W", "default", "-m", "bake.cli", "plan", str(obj)],
                          capture_output=True, text=True)
     assert res.returncode == 2 and res.stderr.count("\n") == 1 and "beyond float32's range" in res.stderr, res.stderr
 

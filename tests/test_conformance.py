@@ -1,4 +1,4 @@
-"""Inputs the Khronos validator rejects (`bake.conformance`, `bake.gltf.read`): each refused with one
+"""Inputs the Khronos validator rejects (`bake.formats.conformance`, `bake.formats.gltf.read`): each refused with one
 error line (exit 2, nothing written) or repaired with a warning so that the level.glb written validates;
 and reads bounded by what the bufferViews use."""
 from __future__ import annotations
@@ -13,11 +13,11 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from bake import gltf
+from bake.formats import gltf
 from bake.files import BakeError
-from bake.gltf_validator import validate_many
+from bake.formats.gltf_validator import validate_many
 from bake.scene import load_level
-from cli.main import main
+from bake.cli import main
 from conftest import box, glb_bytes, write_level
 
 SETS = ["--set", "vertex_ao.samples=16", "--set", "lightmap_ao.receivers=[]", "--set", "ao_fields.receivers=[]",

@@ -1,4 +1,4 @@
-"""The shared RQMC estimator and the inside-geometry tests it relies on (`bake.estimator`, `bake.rays`)."""
+"""The shared RQMC estimator and the inside-geometry tests it relies on (`bake.ao.estimator`, `bake.raytrace.rays`)."""
 from __future__ import annotations
 
 import math
@@ -6,7 +6,8 @@ import math
 import numpy as np
 import trimesh
 
-from bake import estimator, rays, sampling
+from bake.ao import estimator, sampling
+from bake.raytrace import rays
 from conftest import grid, quad
 
 

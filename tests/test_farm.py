@@ -97,7 +97,7 @@ def test_the_default_path_does_not_import_dask(tmp_path):
     """`bake plan` (the CLI, the level's import and plan) without --scheduler imports neither dask nor
     distributed: the default path's import time is unchanged (`pipeline.run` imports `bake.farm` only for a
     farm, and it imports distributed only in `connect` and on workers)."""
-    code = ("import sys; from cli.main import main\n"
+    code = ("import sys; from bake.cli import main\n"
             "try:\n    main(['plan', 'assets/market/market.glb', '-o', sys.argv[1]])\nexcept SystemExit:\n    pass\n"
             "print(sorted({m.split('.')[0] for m in sys.modules} & {'dask', 'distributed'}))")
     out = subprocess.run([sys.executable, "-c", code, str(tmp_path / "out")], capture_output=True, text=True,

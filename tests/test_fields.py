@@ -10,9 +10,11 @@ import numpy as np
 import pytest
 import trimesh
 
-from bake import analytic, config, estimator, fields, gltf, pipeline, sampling, tasks as tasks_mod
+from bake.ao import analytic, estimator, sampling
+from bake import config, fields, pipeline, tasks as tasks_mod
+from bake.formats import gltf
 from bake.fields import field as field_mod, grid as grid_mod, stage as ao_fields
-from bake.images import read_exr
+from bake.formats.images import read_exr
 from bake.scene import add_mesh, load_level
 from conftest import FAMILY_ALPHA, assert_within_error, box, merge, write_level
 
@@ -563,7 +565,7 @@ def test_outputs_manifest_report_determinism_and_pruning(tmp_path):
 def test_bad_field_settings_are_one_line_exit_2(tmp_path, setting, message):
     from click.testing import CliRunner
 
-    from cli.main import main
+    from bake.cli import main
 
     v, f = crate()
     level = write_level(tmp_path / "level.glb", [{"name": "crate", "vertices": v, "faces": f, "tags": ["field"]}])

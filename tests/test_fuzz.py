@@ -11,11 +11,12 @@ import pytest
 import yaml
 from hypothesis import HealthCheck, given, settings, strategies as st
 
-from bake import config, gltf, output, pipeline
+from bake import config, output, pipeline
+from bake.formats import gltf
 from bake.files import BakeError
-from bake.gltf_validator import validate_many
+from bake.formats.gltf_validator import validate_many
 from bake.scene import load_level
-from cli.main import STAGES
+from bake.cli import STAGES
 from conftest import box, glb_bytes, json_paths, write_level
 
 FUZZ = settings(max_examples=150, derandomize=True, deadline=None, database=None,

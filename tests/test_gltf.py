@@ -4,9 +4,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bake import gltf
+from bake.formats import gltf
 from bake.files import BakeError
-from bake.gltf_validator import validate
+from bake.formats.gltf_validator import validate
 from conftest import quad, write_level
 
 

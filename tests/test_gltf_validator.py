@@ -1,4 +1,4 @@
-"""The Khronos validator wherever the package is installed (`bake.gltf_validator.find`): a non-editable
+"""The Khronos validator wherever the package is installed (`bake.formats.gltf_validator.find`): a non-editable
 install into a fresh virtual environment outside the repository, then `bake validate` on a baked folder."""
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from bake.gltf_validator import PACKAGE
+from bake.formats.gltf_validator import PACKAGE
 from test_validate import bake_objects
 
 REPO = Path(__file__).resolve().parents[1]

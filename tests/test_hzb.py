@@ -7,7 +7,7 @@ import warnings
 import numpy as np
 import pytest
 
-from bake import hzb
+from bake.visibility import hzb
 
 PROJ_NEAR = 0.1
 
@@ -112,7 +112,7 @@ def test_stiff_boxes():
 
 def test_render_gives_view_depth_and_ids_at_pixel_centres():
     """A wall at z = -10 across the view: every pixel's view depth is 10 (not the slant distance)."""
-    from bake import rays
+    from bake.raytrace import rays
     v = np.array([[-100, -100, -10], [100, -100, -10], [100, 100, -10], [-100, 100, -10]], float)
     f = np.array([[0, 1, 2], [0, 2, 3]])
     scene = rays.build_scene([(v, f, np.tile([0, 0, 1.0], (4, 1)))])

@@ -1,11 +1,12 @@
-"""Which receivers could be inside closed geometry (`bake.inside`): exactly the boxes overlapping a closed
+"""Which receivers could be inside closed geometry (`bake.ao.inside`): exactly the boxes overlapping a closed
 piece's box (against brute force), and never a receiver whose probe rays see a closed back face."""
 from __future__ import annotations
 
 
 import numpy as np
 
-from bake import estimator, inside, rays
+from bake.ao import estimator, inside
+from bake.raytrace import rays
 from conftest import grid
 from test_estimator import _box
 

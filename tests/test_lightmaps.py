@@ -11,8 +11,10 @@ import pytest
 import trimesh
 from scipy.spatial import cKDTree
 
-from bake import analytic, gltf, images, pipeline
-from bake.gltf_validator import validate
+from bake.ao import analytic
+from bake.formats import gltf, images
+from bake import pipeline
+from bake.formats.gltf_validator import validate
 from bake.lightmaps import stage as lightmap_ao
 from conftest import assert_within_error, bake_lightmaps, footprint_means, grid, quad, read_lightmapped
 
@@ -247,7 +249,7 @@ def test_outputs_exr_png_gltf(tmp_path):
     # The rebuilt primitives' old vertex data is pruned: no accessor or bufferView is left unused.
     unused = [m["pointer"] for m in report["messages"] if m["code"] == "UNUSED_OBJECT"]
     assert not [p for p in unused if p.startswith(("/accessors", "/bufferViews"))], unused
-    from bake import gltf
+    from bake.formats import gltf
     doc = gltf.read(out / "level.glb")
     mats = [m for m in doc.json["materials"] if "occlusionTexture" in m]
     assert mats and all(m["occlusionTexture"]["texCoord"] == 1 for m in mats)
@@ -267,7 +269,8 @@ def test_outputs_exr_png_gltf(tmp_path):
 def test_thread_count_does_not_change_bytes(tmp_path, monkeypatch):
     """Byte-identical outputs with 1 and 2 threads, with blocks small enough that every task is "big" (all
     threads) and split into many blocks, so the threads really share the work."""
-    from bake import estimator, tasks
+    from bake.ao import estimator
+    from bake import tasks
     monkeypatch.setattr(tasks, "BIG_TASK_RAYS", 1)
     monkeypatch.setattr(estimator, "BLOCK_RAYS", 4096)
     v, f, n = grid(6, -3.0, 3.0, -3.0, 3.0)
@@ -340,7 +343,7 @@ def test_charts_that_fit_no_rectangle_are_split_over_pieces_and_pages(tmp_path):
     density and the pieces, the pieces land on several pages, level.glb has a primitive per page on that
     page's material and passes the validator, and every triangle reads through its glTF UVs, on its page,
     the texel its own rectangle baked (placement exact to half-float rounding)."""
-    from bake.images import read_exr
+    from bake.formats.images import read_exr
     tri = _soup()
     plan, rep = bake_lightmaps(tmp_path, [{"name": "soup", "vertices": tri.reshape(-1, 3),
                                            "faces": np.arange(9000).reshape(-1, 3), "tags": ["structural"]}],
@@ -435,7 +438,7 @@ def test_existing_uvs_are_kept_when_asked(tmp_path):
 
     kept, rep = residual(True)
     generated, _ = residual(False)
-    from bake import gltf
+    from bake.formats import gltf
     doc = gltf.read(tmp_path / "False" / "out" / "level.glb")
     prim = doc.json["meshes"][next(nd for nd in doc.json["nodes"] if nd["name"] == "plate")["mesh"]]["primitives"][0]
     # Not claimed by use_existing_uvs, the input's own TEXCOORD_1 stays; the lightmap takes TEXCOORD_2.
@@ -479,7 +482,9 @@ def test_fewer_pages_removes_stale_pages(tmp_path):
 def test_per_vertex_ao_is_kept_on_lightmapped_objects(tmp_path):
     """An object baked by both stages keeps its `_AO`: every rebuilt vertex carries the vertex_ao value of
     the input vertex at its position and normal; the file still validates."""
-    from bake import config, gltf, vertex_ao
+    from bake import config
+    from bake.formats import gltf
+    from bake.vertex_ao import stage as vertex_ao
     from bake.scene import load_level
     from conftest import write_level
     v, f, n = grid(6, -3.0, 3.0, -3.0, 3.0)
@@ -507,7 +512,8 @@ def test_fallback_from_existing_uvs_keeps_the_input_uv1(tmp_path):
     """use_existing_uvs on an object whose second primitive lacks TEXCOORD_1: charts are generated (with
     the warning), so the first primitive's own TEXCOORD_1 is not the lightmap's: it stays, and the
     lightmap takes TEXCOORD_2."""
-    from bake import config, gltf
+    from bake import config
+    from bake.formats import gltf
     from bake.scene import add_mesh, load_level
     w = gltf.Writer()
     v, f = quad((0, 0, 0), (2, 0, 0), (2, 2, 0), (0, 2, 0))
@@ -568,7 +574,7 @@ def test_exr_bytes_leave_nothing_in_the_temp_folder(tmp_path, monkeypatch):
     written (Linux) and after; the bytes equal a second encoding's."""
     import tempfile
 
-    from bake import images
+    from bake.formats import images
 
     monkeypatch.setenv("TMPDIR", str(tmp_path))
     monkeypatch.setattr(tempfile, "tempdir", None)  # re-read TMPDIR

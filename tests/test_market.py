@@ -7,8 +7,9 @@ from pathlib import Path
 
 import numpy as np
 
-from bake import config, gltf, pipeline
-from bake.gltf_validator import validate
+from bake import config, pipeline
+from bake.formats import gltf
+from bake.formats.gltf_validator import validate
 from bake.scene import load_level
 
 MARKET = Path(__file__).resolve().parents[1] / "assets" / "market"

@@ -9,8 +9,11 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from bake import config, gltf, hzb, pipeline, rays, tasks
-from bake.gltf_validator import validate
+from bake import config, pipeline, tasks
+from bake.formats import gltf
+from bake.visibility import hzb
+from bake.raytrace import rays
+from bake.formats.gltf_validator import validate
 from bake.occluders import chunks, select, simplify, weld
 from bake.scene import load_level, vertex_normals
 from conftest import box, grid, merge, write_level

@@ -1,4 +1,4 @@
-"""The depth-peel backend (`bake.peel`) against Embree on the same shared directions and against the exact
+"""The depth-peel backend (`bake.raytrace.peel`) against Embree on the same shared directions and against the exact
 form factor, with its discretisation bound derived per receiver; and its stiff cases. Runs on llvmpipe."""
 from __future__ import annotations
 
@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from bake import analytic, estimator, peel, rays, sampling
+from bake.ao import analytic, estimator, sampling
+from bake.raytrace import peel, rays
 from conftest import assert_within_error, quad
 
 
@@ -30,7 +31,7 @@ def _receivers(n: int = 1500, seed: int = 5):
 
 def _bound(points, dirs, centre, r, r_in, h, scene) -> np.ndarray:
     """Per receiver, the cosine-weighted share of the shared directions whose peel answer may differ from
-    the ray's (module `bake.peel`'s two error sources), averaged over replicates as the estimate is:
+    the ray's (module `bake.raytrace.peel`'s two error sources), averaged over replicates as the estimate is:
     (1) coverage judged at pixel centres, up to delta = h / sqrt 2 from the ray (h the engine's pixel; the
     triangles tested exactly are those seen there and their neighbours, so this is a superset): the ray passes the centre
     at rho in [r_in - delta, r + delta] (the tessellated sphere lies between the balls r_in and r); (2) the
@@ -244,7 +245,8 @@ def test_peel_backend_through_the_pipeline(tmp_path):
     Embree's)."""
     from bake.files import sha256_file
     from bake.lightmaps import stage as lightmap_ao
-    from bake import pipeline, vertex_ao
+    from bake import pipeline
+    from bake.vertex_ao import stage as vertex_ao
     from bake.fields import stage as ao_fields
     from conftest import box, write_level
 

@@ -12,13 +12,15 @@ import numpy as np
 import trimesh
 from click.testing import CliRunner
 
-from bake import config, files, gltf, pipeline, sampling, tasks
+from bake import config, files, pipeline, tasks
+from bake.formats import gltf
+from bake.ao import sampling
 from bake.fields import stage as fields_stage
 from bake.files import sha256_file
-from bake.gltf_validator import validate
-from bake.images import read_exr
+from bake.formats.gltf_validator import validate
+from bake.formats.images import read_exr
 from bake.scene import add_mesh, load_level
-from cli.main import main
+from bake.cli import main
 from conftest import bake_objects, box, grid, quad, read_ao, write_level
 
 
@@ -244,7 +246,7 @@ def test_only_refuses_when_another_stage_is_partly_cached(tmp_path):
     from click.testing import CliRunner
 
     from bake.files import BakeError
-    from cli.main import main
+    from bake.cli import main
 
     objs = _scene()
     level = write_level(tmp_path / "level.glb", objs)
@@ -326,7 +328,7 @@ def test_a_bake_killed_while_writing_leaves_temp_files_the_next_bake_removes(tmp
               "        os.kill(os.getpid(), signal.SIGKILL)\n"
               "    real(a, b)\n"
               "os.replace = replace\n"
-              "from cli.main import main\n"
+              "from bake.cli import main\n"
               "main(sys.argv[1:])\n")
     args = ["level", str(level), "-o", str(tmp_path / "out"), "-c", "pipeline.yaml", "--jobs", "1",
             "--set", "vertex_ao.samples=16", "--set", "lightmap_ao.receivers=[]", "--set", "ao_fields.receivers=[]"]

@@ -9,10 +9,11 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from bake import hzb
+from bake.visibility import hzb
 from bake.fields import field as field_mod
-from bake.preview import composite, gl
-from cli.main import main
+from bake.preview import composite
+from bake.gpu import gl
+from bake.cli import main
 from conftest import box, merge, write_level
 
 

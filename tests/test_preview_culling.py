@@ -1,5 +1,5 @@
-"""GPU hierarchical-Z culling (`bake.preview.culling`) on Mesa llvmpipe: the pyramid and every box decision
-equal `bake.hzb`'s on the same depth buffer, odd sizes and stiff boxes included, and validation on the GPU
+"""GPU hierarchical-Z culling (`bake.visibility.culling`) on Mesa llvmpipe: the pyramid and every box decision
+equal `bake.visibility.hzb`'s on the same depth buffer, odd sizes and stiff boxes included, and validation on the GPU
 finds the same culls as on Embree."""
 from __future__ import annotations
 
@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from bake import hzb
-from bake.preview import culling, gl
-from cli.main import main
+from bake.visibility import hzb
+from bake.gpu import gl
+from bake.visibility import culling
+from bake.cli import main
 from conftest import write_level
 from test_validate import _objects
 
@@ -151,7 +152,7 @@ def test_gpu_id_buffer_sees_what_embree_sees(ctx):
     cull = culling.Culler(ctx, w, h)
     view, proj = _camera(w, h)
     gpu_ids = cull.ids(culling.Mesh(ctx, v, f, ids), view, proj)
-    from bake import rays
+    from bake.raytrace import rays
     _, prim = hzb.render(rays.build_scene([(v, f, np.tile([0.0, 0.0, 1.0], (len(v), 1)))]), view, proj, w, h, NEAR)
     embree_ids = np.where(prim >= 0, prim // 2 + 1, 0)
     # Pixels next to an id change: where an edge crosses (4-neighbour differences in Embree's image).

@@ -9,7 +9,7 @@ from click.testing import CliRunner
 
 from bake import config, pipeline
 from bake.preview import headless, watch
-from cli.main import main
+from bake.cli import main
 from conftest import box, merge, write_level
 from test_lightmaps import read_png16
 

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from bake import hzb, views
+from bake.visibility import hzb, views
 from bake.preview import window as window_mod
 from bake.preview.headless import Previewer
-from cli.main import main
+from bake.cli import main
 from test_validate import bake_objects
 
 W, H = 160, 96
@@ -54,7 +54,7 @@ def _show(s, win, toggles: dict | None = None, camera=FRONT) -> np.ndarray:
 
 def test_picture_is_the_composite_of_the_objects_culling_kept(session):
     """The window's gray equals the compositor's AO at every pixel (to 8-bit rounding), the box behind the
-    building is culled (as `bake.hzb.test_aabbs` decides on the same depth) and not drawn."""
+    building is culled (as `bake.visibility.hzb.test_aabbs` decides on the same depth) and not drawn."""
     s, win = session
     rgb = _show(s, win)
     frame = s.preview.comp.read()

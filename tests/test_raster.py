@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from bake import rays
+from bake.raytrace import rays
 from bake.lightmaps import charts, raster
 from bake.scene import SceneObject
 

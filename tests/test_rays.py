@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bake import analytic, estimator, rays, sampling
+from bake.ao import analytic, estimator, sampling
+from bake.raytrace import rays
 from conftest import assert_within_error, quad
 
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from bake import gltf
+from bake.formats import gltf
 from bake.files import BakeError
 from bake.scene import add_mesh, load_level
 from conftest import quad, write_level

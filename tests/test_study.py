@@ -7,7 +7,7 @@ import numpy as np
 from click.testing import CliRunner
 
 from bake import study
-from cli.main import main
+from bake.cli import main
 
 
 def test_rqmc_converges_faster_than_random_and_adaptive_targets_hold(monkeypatch):

@@ -3,7 +3,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from bake import tasks, vertex_ao
+from bake import tasks
+from bake.vertex_ao import stage as vertex_ao
 from bake.scene import Level, SceneObject
 
 
@@ -22,7 +23,7 @@ def test_structures_occlude_the_receivers_within_their_reach(monkeypatch):
 
     def occluders(d):
         s = vertex_ao.Settings(receivers=("structural",), distance=d)
-        return {t.name: sorted(o.name for o in t.occluders) for t in tasks.group(level, lambda o: s, "x", "v")}
+        return {t.name: sorted(o.name for o in t.occluders) for t in tasks.group(level, lambda o: s, "x", lambda s: "v")}
 
     assert occluders(2.0) == {"a": ["a", "b"], "b": ["a", "b"], "c": ["c", "d"], "d": ["c", "d"]}
     assert occluders(float("inf"))["a"] == ["a", "b", "c", "d"]

@@ -8,7 +8,7 @@ import pytest
 import trimesh
 from click.testing import CliRunner
 
-from cli.main import main
+from bake.cli import main
 from conftest import write_level
 
 

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from bake import analytic, sampling, tasks
+from bake.ao import analytic, sampling
+from bake import tasks
 from conftest import assert_within_error, bake_objects, grid, quad
 
 
@@ -351,7 +352,8 @@ def test_a_mesh_too_coarse_for_vertex_ao_goes_to_the_lightmaps(tmp_path):
     figure: level.glb gives it an occlusionTexture on TEXCOORD_1 and no `_AO`, and the lightmap's own
     representation error (bilinear reads against traced AO at held-out points) is within max_error. The
     plan knew of it only once vertex_ao had baked; the next plan lists it, cached."""
-    from bake import gltf, pipeline
+    from bake.formats import gltf
+    from bake import pipeline
     from bake.scene import load_level
 
     plan, rep = _bake_prop(tmp_path)
@@ -388,7 +390,8 @@ def test_only_vertex_ao_bakes_a_fresh_out_and_warns_of_what_it_hands_over(tmp_pa
     """`--only vertex_ao` into a fresh OUT bakes vertex AO; the prop it hands to the lightmaps (too coarse) is
     named in a warning with the command that bakes it, and has neither `_AO` nor a lightmap until that
     command runs; `--only lightmap_ao` then bakes its lightmap, with what vertex_ao cached."""
-    from bake import config, gltf, pipeline
+    from bake import config, pipeline
+    from bake.formats import gltf
     from bake.scene import load_level
     from conftest import write_level
 

@@ -9,8 +9,9 @@ import trimesh
 from scipy import sparse
 from scipy.sparse import linalg
 
-from bake import analytic, sampling, vertex_fit
-from bake.surface import Points
+from bake.ao import analytic, sampling
+from bake.vertex_ao import fit as vertex_fit
+from bake.ao.surface import Points
 from conftest import bake_objects, grid
 
 

@@ -23,7 +23,7 @@ import numpy as np
 import trimesh
 from trimesh import creation
 
-from bake import gltf
+from bake.formats import gltf
 from bake.scene import add_mesh, load_level
 
 OUT = Path(__file__).with_name("market.glb")

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from bake import gltf
+from bake.formats import gltf
 from bake.scene import add_mesh
 
 #: (name, OBJ under pybullet_data, uniform scale, translation, tags): the props on the courtyard's open

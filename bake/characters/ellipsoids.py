@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .. import sampling
+from ..ao import sampling
 from ..geometry import face_areas
 
 #: Smallest radius, relative to the ellipsoid's largest: keeps flat parts invertible.

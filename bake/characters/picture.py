@@ -7,7 +7,8 @@ import math
 
 import numpy as np
 
-from .. import images, tasks
+from ..formats import images
+from .. import tasks
 from ..files import BakeError
 from .ellipsoids import Ellipsoid, character_ellipsoids
 

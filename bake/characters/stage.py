@@ -13,7 +13,10 @@ from typing import Callable
 
 import numpy as np
 
-from .. import estimator, images, rays, sampling, tasks as tasks_mod
+from ..ao import estimator, sampling
+from ..formats import images
+from ..raytrace import rays
+from .. import tasks as tasks_mod
 from ..files import BakeError, canonical_json, file_stems, npy_bundle, read_npy_bundle, sha256_bytes
 from ..geometry import affine
 from ..scene import Level, SceneObject
@@ -108,7 +111,7 @@ def table(size: int, variant: str) -> tuple[np.ndarray, str, dict]:
 def tasks(level: Level, settings_for: Callable[[SceneObject], Settings]) -> list[Task]:
     """One task per character object (skinned objects are never instanced); its occluder is itself. The
     table is one per bake: its settings cannot differ between objects."""
-    out = tasks_mod.group(level, settings_for, NAME, STAGE.code_version)
+    out = tasks_mod.group(level, settings_for, NAME, STAGE.version)
     for t in out[1:]:
         first = out[0].settings
         if (t.settings.table_size, t.settings.table_variant) != (first.table_size, first.table_variant):

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import analytic
+from ..ao import analytic
 from ..files import memo_array, sha256_bytes
 
 VARIANTS = ("zh", "fit")

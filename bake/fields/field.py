@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import images
+from ..formats import images
 from . import grid as grid_mod
 
 SQRT3 = math.sqrt(3.0)

@@ -20,7 +20,10 @@ from typing import Callable
 
 import numpy as np
 
-from .. import estimator, images, rays, sampling, tasks as tasks_mod
+from ..ao import estimator, sampling
+from ..formats import images
+from ..raytrace import rays
+from .. import tasks as tasks_mod
 from ..files import BakeError, canonical_json, file_stems, npy_bundle, read_npy_bundle, sha256_bytes
 from ..geometry import affine
 from ..scene import Level, SceneObject
@@ -122,7 +125,7 @@ def tasks(level: Level, settings_for: Callable[[SceneObject], Settings]) -> list
     """One task per field object, instances of one mesh with the same shape sharing it (`bake.tasks.group`);
     the occluder is always the object alone, even when it is also structural; the first instance's
     linear part is part of the cache key (its translation is not: `Task.subject`)."""
-    out = tasks_mod.group(level, settings_for, NAME, STAGE.code_version)
+    out = tasks_mod.group(level, settings_for, NAME, STAGE.version)
     for t in out:
         t.occluders, t.structural = [t.objects[0]], False
         # The result is in the object's frame, baked at the origin (`Task.subject`): equal shapes under
@@ -182,12 +185,9 @@ def visibility(scene: rays.RayScene, points: np.ndarray, s: Settings, key: np.ui
         probe = rays_for(estimator.probe_net(), estimator.INSIDE_SALT)
         fraction, probe_rays = estimator.back_fraction(scene, probe, np.arange(n), jobs, progress, s.inside_threshold)
         inside = fraction > s.inside_threshold
-    if s.backend == "ray":
-        acc = estimator.run_passes(scene, n, rays_for(s.sequence(), key), np.flatnonzero(~inside), s, jobs,
-                                   progress, moments=MOMENTS)
-    else:  # nodes lie on no surface: the peel bias is eps0 alone
-        acc = estimator.run_along(scene, n, origins, None, np.flatnonzero(~inside), s, key, jobs, progress,
-                                  moments=MOMENTS)
+    # Shared directions: nodes lie on no surface, so the peel bias is eps0 alone; the whole sphere (no normals).
+    acc = estimator.run(scene, n, np.flatnonzero(~inside), s, key, jobs, progress, rays_for(s.sequence(), key),
+                        lambda: (origins, None), moments=MOMENTS)
     means = acc.means()  # points without rays read 0 occlusion: the identity
     return Visibility(field_mod.encode(1.0 - means[:, 0], -means[:, 1:4]), MOMENTS.error(acc.errors()), inside,
                       acc.used, acc.rays + probe_rays)

@@ -6,7 +6,7 @@ import copy
 
 import numpy as np
 
-from .. import gltf
+from ..formats import gltf
 from ..scene import Primitive, SceneObject
 from .pages import Atlas
 

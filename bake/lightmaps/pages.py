@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .. import images
+from ..formats import images
 from . import fill
 
 

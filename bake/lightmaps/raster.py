@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .. import rays
+from ..raytrace import rays
 from ..compiled import compiled
 from ..scene import SceneObject
 from .charts import Layout

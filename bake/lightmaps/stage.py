@@ -1,7 +1,7 @@
 """lightmap_ao stage: AO baked into lightmap texels of structural meshes (Hill 2010 bakes them "like lightmaps").
 
 Per object (`bake.tasks`): xatlas charts in the object's own texel rectangle (`charts`), conservative
-rasterization into covered texels (`raster`), then the shared RQMC estimator (`bake.estimator`) with each
+rasterization into covered texels (`raster`), then the shared RQMC estimator (`bake.ao.estimator`) with each
 ray's origin spread over its texel's footprint on the surface, the normal there, and the direction: one
 4D Owen-scrambled Sobol net per replicate (dimensions 0-1 direction, 2-3 position), shifted per texel and
 replicate. A texel value is thus the AO averaged over its footprint. Texels whose probe rays mostly hit
@@ -21,7 +21,10 @@ from typing import Callable
 
 import numpy as np
 
-from .. import estimator, images, inside, rays, sampling, surface, tasks as tasks_mod
+from ..ao import estimator, inside, sampling, surface
+from ..formats import images
+from ..raytrace import rays
+from .. import tasks as tasks_mod
 from ..files import BakeError, npy_bundle, read_npy_bundle, sha256_bytes
 from ..scene import Level, SceneObject
 from ..settings import as_dict
@@ -142,7 +145,7 @@ def tasks(level: Level, settings_for: Callable[[SceneObject], Settings], handed:
     too coarse for vertex AO; those already lightmapped left out): the same occluders and AO quantity
     (D, falloff, samples, seed...) as its vertex bake, at `props_texels_per_unit`. With `use_existing_uvs`,
     the input UV1 is part of the cache key."""
-    out = tasks_mod.group(level, settings_for, NAME, STAGE.code_version)
+    out = tasks_mod.group(level, settings_for, NAME, STAGE.version)
     taken = {o.node for t in out for o in t.objects}
     quantity = [f.name for f in dataclasses.fields(estimator.RaySettings)]
     for vt in handed:
@@ -150,7 +153,7 @@ def tasks(level: Level, settings_for: Callable[[SceneObject], Settings], handed:
             own = settings_for(vt.objects[0])
             s = dataclasses.replace(own, texels_per_unit=own.props_texels_per_unit,
                                     **{k: getattr(vt.settings, k) for k in quantity})
-            out.append(Task(NAME, STAGE.code_version, vt.name, vt.objects, s, vt.occluders, vt.structural))
+            out.append(Task(NAME, STAGE.version(s), vt.name, vt.objects, s, vt.occluders, vt.structural))
     for t in out:
         uv1 = t.objects[0].uv1
         if t.settings.use_existing_uvs and uv1 is not None:
@@ -190,7 +193,7 @@ def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = Non
     back = np.zeros(n)
     probe_cast = 0
     if n and s.distance > 0 and s.inside_threshold is not None:
-        # Only texels that could be inside a closed piece are probed (`bake.inside`): the rest read 0.
+        # Only texels that could be inside a closed piece are probed (`bake.ao.inside`): the rest read 0.
         probe = np.flatnonzero(inside.maybe_inside(scene, *raster.footprint_boxes(fp, pt)))
         # Every texel's whole probe: besides the threshold, any back face says its AO rays need the long test.
         back[probe], probe_cast = estimator.back_fraction(scene, probe_rays(fp, pt, s, key), probe, jobs, progress)
@@ -198,13 +201,12 @@ def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = Non
     clock.lap("probe")
     if s.distance > 0:
         # Texels none of whose probe rays started inside: their AO rays are taken as starting outside.
-        if s.backend == "ray":
-            acc = estimator.run_passes(scene, n, ao_rays(fp, pt, s, key), np.flatnonzero(~invalid), s, jobs,
-                                       progress, back > 0)
-        else:  # shared directions: each texel a single point, its footprint's median, and the normal there
+        def medians():  # shared directions: each texel a single point, its footprint's median, the normal there
             org, nrm = raster.texel_rays(fp, pt, np.arange(n), _MEDIAN, np.zeros((n, 1, 4)))
-            acc = estimator.run_along(scene, n, org, nrm.astype(np.float64), np.flatnonzero(~invalid), s, key,
-                                      jobs, progress, back > 0)
+            return org, nrm.astype(np.float64)
+
+        acc = estimator.run(scene, n, np.flatnonzero(~invalid), s, key, jobs, progress, ao_rays(fp, pt, s, key),
+                            medians, back > 0)
         raw, se, samples = acc.finish()
         cast = acc.rays
         # A texel with under two replicates outside geometry has no error estimate: it is inside, too.

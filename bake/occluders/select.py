@@ -3,7 +3,7 @@ rest (leaving triangles out never makes a false cull, only fewer culls).
 
 A piece is a connected component of one source object's mesh, by index, before welding (the boxes a wall
 is built from, a ground grid, one quad of a mesh stored face by face). The HZB culls with the farthest
-depth of a tile (`bake.hzb.build_pyramid`): a pixel is *critical* in a sample view (`bake.views.cameras`,
+depth of a tile (`bake.visibility.hzb.build_pyramid`): a pixel is *critical* in a sample view (`bake.visibility.views.cameras`,
 eye height over the ground, a seed of the stage's own) when its first piece hides something farther than
 the farthest source depth of its TILE x TILE tile: without that piece the tile would see farther and cull
 less. Pixels where the piece lies in front of nearer things (an ornament on a wall, a post before a
@@ -18,7 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .. import hzb, rays, views
+from ..visibility import hzb, views
+from ..raytrace import rays
 from .simplify import piece_triangles
 
 #: A ray is continued past its first piece at most this many times (entering and leaving its own solid).

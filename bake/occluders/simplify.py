@@ -22,7 +22,9 @@ from dataclasses import dataclass
 import meshoptimizer
 import numpy as np
 
-from .. import hzb, rays, sampling, views as views_mod
+from ..visibility import hzb, views as views_mod
+from ..raytrace import rays
+from ..ao import sampling
 from ..geometry import face_normals
 
 #: Directions searched around each sample for the visual surface.

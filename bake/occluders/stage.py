@@ -13,7 +13,11 @@ from typing import Callable
 
 import numpy as np
 
-from .. import estimator, gltf, rays, tasks as tasks_mod, views as views_mod
+from ..ao import estimator
+from ..formats import gltf
+from ..raytrace import rays
+from .. import tasks as tasks_mod
+from ..visibility import views as views_mod
 from ..files import canonical_json, npy_bundle, read_npy_bundle
 from ..scene import Level, SceneObject, add_mesh, vertex_normals
 from ..stage import Context, Cost, Outputs, Row, Stage
@@ -96,7 +100,8 @@ def tasks(level: Level, settings_for: Callable[[SceneObject], Settings]) -> list
             chosen.append(obj)
     if not chosen:
         return []
-    return [Task(NAME, STAGE.code_version, NAME, chosen, settings_for(chosen[0]), chosen, True)]
+    s = settings_for(chosen[0])
+    return [Task(NAME, STAGE.version(s), NAME, chosen, s, chosen, True)]
 
 
 def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = None,

@@ -7,7 +7,8 @@ import numpy as np
 from scipy import sparse
 from scipy.sparse import csgraph
 
-from .. import estimator, rays, sampling
+from ..ao import estimator, sampling
+from ..raytrace import rays
 from ..geometry import face_areas, face_normals
 
 

@@ -11,11 +11,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import gltf, images
+from ..formats import gltf, images
 from ..fields import field as field_mod
 from ..scene import load_level
 from . import shaders
-from .culling import _flip_y, _mat, _translate
+from ..visibility.culling import _flip_y, _mat, _translate
 
 #: Largest radii beyond which a character's ellipsoid is not splatted: there it occludes at most a + |b| of
 #: the 2-band table at x = 1/144 (measured: 0.0052 with the zh table, 0.0069 with the fit).

@@ -1,7 +1,7 @@
 """`bake preview OUT --headless`: frames of a baked level rendered off screen: the AO composite per camera
 (PNG screenshots) and the GPU HZB's culling of every object's bounds by the baked occluders, checked
-against the frame's own id buffer (false culls) and `bake.hzb` on the same depth (mismatches), with GPU
-times per pass. Cameras: given (eye, target) pairs or seeded eye-height views (`bake.views.cameras`)."""
+against the frame's own id buffer (false culls) and `bake.visibility.hzb` on the same depth (mismatches), with GPU
+times per pass. Cameras: given (eye, target) pairs or seeded eye-height views (`bake.visibility.views.cameras`)."""
 from __future__ import annotations
 
 import hashlib
@@ -11,9 +11,13 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import hzb, images, report, tasks, validate, views
+from ..visibility import hzb, views
+from ..formats import images
+from .. import report, tasks, validate
 from ..files import BakeError, atomic_write, canonical_json
-from . import composite, culling, gl
+from . import composite
+from ..gpu import gl
+from ..visibility import culling
 
 
 def cameras(objects: list, count: int, seed: int, given: list[tuple[np.ndarray, np.ndarray]]) -> list[np.ndarray]:
@@ -84,7 +88,7 @@ class Previewer:
 
     def _cull(self, view: np.ndarray, ids: np.ndarray) -> dict:
         """The GPU HZB of every object's bounds against the occluders; false culls against the frame's ids,
-        mismatches against `bake.hzb` on the same depth."""
+        mismatches against `bake.visibility.hzb` on the same depth."""
         visible, reference = self.cull.judge(self.occ_mesh, view, self.proj, self.bounds, views.NEAR, self.margin)
         seen = culling.seen(ids, len(self.objects))
         return {"culled": int((~visible).sum()), "hidden": int((~seen).sum()),

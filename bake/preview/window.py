@@ -17,11 +17,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import hzb, views
+from ..visibility import hzb, views
 from ..files import BakeError
 from . import shaders
 from .composite import box_corners
-from .culling import _mat, _translate
+from ..visibility.culling import _mat, _translate
 from .headless import Previewer, cameras
 
 #: Key -> toggle. 1-3: the composite's components; F: freeze culling; O: occluders; C: culled boxes;

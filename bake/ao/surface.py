@@ -11,9 +11,10 @@ from typing import Callable
 
 import numpy as np
 
-from . import estimator, rays, sampling
-from .geometry import face_areas, face_cross
-from .stage import error_figures
+from . import estimator, sampling
+from ..raytrace import rays
+from ..geometry import face_areas, face_cross
+from ..stage import error_figures
 
 
 @dataclass

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import rays
+from ..raytrace import rays
 
 
 #: Pixels a screen rectangle is widened by on each side, beyond its corners' rounding bound.

@@ -40,8 +40,8 @@ import weakref
 
 import numpy as np
 
-from .compiled import compiled
-from .files import BakeError
+from ..compiled import compiled
+from ..files import BakeError
 
 #: Pixels of one render's side at most (tiles beyond it); GL_MAX_TEXTURE_SIZE caps it further.
 MAX_SIDE = 4096
@@ -128,7 +128,7 @@ def _context():
     """The process's peel context and its program (made on first use, under _LOCK; every GL call then runs
     inside `with ctx`, so no thread keeps it current)."""
     if "ctx" not in _GL:
-        from .preview import gl
+        from ..gpu import gl
 
         ctx = gl.context(what="peel backend")
         with ctx:
@@ -161,7 +161,7 @@ def _targets(width: int, height: int):
 
 class Engine:
     """Depth-peel answers for one scene's triangles (vertices (n, 3) float32, faces (m, 3) int32, the scene's
-    frame), on the process's OpenGL 4.3 context (`bake.preview.gl.context`: a GPU's EGL device, else Mesa
+    frame), on the process's OpenGL 4.3 context (`bake.gpu.gl.context`: a GPU's EGL device, else Mesa
     llvmpipe). `resolution`: pixels across the scene's largest side, or `distance` D for h = D / 16
     (`pixel_size`); `max_side`: largest render side (tiles beyond); `front`: per triangle its front
     direction (`rays.RayScene.front`; None: its winding's)."""
@@ -385,7 +385,7 @@ def _resolve(cand, own_k, points, u, v, w, vertices, faces, front, tol, h, dist,
 def edge_neighbours(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Per face (m, 3) and edge k (corners k, k + 1): another face sharing that edge's two positions (-1 at a
     border; at an edge of more than two faces, the next one in face order, cyclically)."""
-    from .geometry import positions
+    from ..geometry import positions
 
     m = len(faces)
     corner = positions(vertices)[faces] if m else np.zeros((0, 3), np.int64)

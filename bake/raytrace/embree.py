@@ -1,7 +1,7 @@
 """The Embree ray backend (embreex): one `EmbreeScene` of float32 triangles, queried in large batches.
 
 `EmbreeScene.run` releases the GIL, so blocks of rays from several Python threads run in parallel.
-The backend interface it implements is `bake.rays.Engine` (docs/ARCHITECTURE.md, "Ray backends").
+The backend interface it implements is `bake.raytrace.rays.Engine` (docs/ARCHITECTURE.md, "Ray backends").
 """
 from __future__ import annotations
 

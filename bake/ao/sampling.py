@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .files import memo_array
+from ..files import memo_array
 
 #: Replicates per pass by default (`estimator.RaySettings.replicates`): 8 gives the standard error estimate
 #: 7 degrees of freedom (about 27% spread); with blocks of one sequence (`Sequence`) the replicate count

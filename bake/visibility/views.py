@@ -6,7 +6,8 @@ import math
 
 import numpy as np
 
-from . import hzb, rays
+from . import hzb
+from ..raytrace import rays
 
 EYE_HEIGHT = 1.7
 FOV = math.radians(60.0)

@@ -2,12 +2,12 @@
 
 AO(x) = 1 - (1/pi) * integral over the hemisphere of w(t(x, w)) (n.w) dw, with w(t) = (1 - t/D)^p for
 t < D, else 0 (p = 0: binary within D) (docs/ARCHITECTURE.md, "The AO quantity"), estimated by
-cosine-weighted RQMC (`bake.estimator`). Receivers are the object's distinct (position, normal) pairs, so
+cosine-weighted RQMC (`bake.ao.estimator`). Receivers are the object's distinct (position, normal) pairs, so
 UV splits get no seams; instances of one mesh with the same shape share one `_AO`.
 
 Two methods give the receivers' values. `least_squares` (the default; Kavan, Bargteil & Sloan 2011):
-AO traced at points spread over the triangles (`bake.surface`), and the vertex values whose linear
-interpolation best fits it over the surface (`bake.vertex_fit`); points inside geometry do not count.
+AO traced at points spread over the triangles (`bake.ao.surface`), and the vertex values whose linear
+interpolation best fits it over the surface (`bake.vertex_ao.fit`); points inside geometry do not count.
 `point`: AO at the vertex itself (buried vertices moved along their face or filled from neighbours).
 Either way the representation error, the interpolated values against AO traced at held-out points, is
 measured and reported beside the noise.
@@ -22,12 +22,15 @@ from typing import Callable
 
 import numpy as np
 
-from . import estimator, rays, sampling, surface, tasks as tasks_mod, vertex_fit
-from .files import BakeError, npy_bundle, read_npy_bundle
-from .geometry import face_areas
-from .scene import Level, SceneObject
-from .stage import TOO_DARK, Cost, GlbPart, MeshEdit, Outputs, Row, Stage
-from .tasks import Task
+from ..ao import estimator, sampling, surface
+from ..raytrace import rays
+from .. import tasks as tasks_mod
+from . import fit as vertex_fit
+from ..files import BakeError, npy_bundle, read_npy_bundle
+from ..geometry import face_areas
+from ..scene import Level, SceneObject
+from ..stage import TOO_DARK, Cost, GlbPart, MeshEdit, Outputs, Row, Stage
+from ..tasks import Task
 
 NAME = "vertex_ao"
 METHODS = ("least_squares", "point")
@@ -60,7 +63,7 @@ class Settings(estimator.RaySettings):
     method: str = "least_squares"
     #: least_squares: surface points per receiver.
     points_per_vertex: float = 4.0
-    #: least_squares: the smoothness weight, relative to the mean vertex mass (`bake.vertex_fit`).
+    #: least_squares: the smoothness weight, relative to the mean vertex mass (`bake.vertex_ao.fit`).
     regularization: float = 1e-3
     #: Held-out surface points where the representation error is measured (their own points and rays): as
     #: many as the object has receivers, at least 256 (the RMS to about 5%), at most this.
@@ -134,7 +137,7 @@ class Result(Cost):
 
 def tasks(level: Level, settings_for: Callable[[SceneObject], Settings]) -> list[Task]:
     """Group the level's receivers into tasks (`bake.tasks.group`)."""
-    return tasks_mod.group(level, settings_for, NAME, STAGE.code_version)
+    return tasks_mod.group(level, settings_for, NAME, STAGE.version)
 
 
 def _fit_count(task: Task) -> int:
@@ -196,7 +199,7 @@ def _judged(task: Task, result: Result) -> Result:
 
 def _least_squares(task: Task, scene: rays.RayScene, points: np.ndarray, corners: np.ndarray, normals: np.ndarray,
                    jobs: int, progress) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, dict]:
-    """(AO, SE, rays behind each value, rays cast, counts) per receiver by least squares (`bake.vertex_fit`).
+    """(AO, SE, rays behind each value, rays cast, counts) per receiver by least squares (`bake.vertex_ao.fit`).
     The fit is linear in the points' values, so the fit of their mean is the mean of the fits
     of the replicate slots, and the SE is those fits' spread: fitted as their deviations from the mean
     (an exactly constant signal then has SE exactly 0). The slots share the points' positions, so the SE

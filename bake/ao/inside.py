@@ -15,8 +15,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .geometry import ranks
-from .rays import RayScene
+from ..geometry import ranks
+from ..raytrace.rays import RayScene
 
 #: Grid cells per axis: about 2 per cube root of the pieces, at most 64.
 _MAX_CELLS = 64

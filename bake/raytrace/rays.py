@@ -2,7 +2,7 @@
 
 A `RayScene` holds what every backend shares: the triangles rebased to their bounding-box centre before
 they are rounded to float32 (a level far from the origin keeps its full precision), each triangle's front
-and whether its piece is closed; its `engine` answers the queries. `embree` (`bake.embree`) is the
+and whether its piece is closed; its `engine` answers the queries. `embree` (`bake.raytrace.embree`) is the
 default engine; another registers in BACKENDS. Queries take independent rays (origins and directions,
 (n, 3) each) or, for a rasterising backend, receivers along shared directions (`intersect_along`).
 Ray origins leave the surface by an integer ULP offset along the normal (Waechter & Binder, "A Fast and
@@ -11,6 +11,7 @@ coordinate's magnitude, unlike a constant epsilon.
 """
 from __future__ import annotations
 
+import importlib
 import math
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -21,7 +22,7 @@ from scipy import sparse
 from scipy.sparse import csgraph
 
 from . import embree
-from .geometry import face_cross, positions
+from ..geometry import face_cross, positions
 
 T = TypeVar("T")
 R = TypeVar("R")
@@ -126,22 +127,24 @@ def build_scene(parts: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]], back
 
 #: The AO backends a stage can name (`estimator.RaySettings.backend`): "ray", the scene's own engine on
 #: independent rays per receiver; "ray-shared", the same engine on the peel's shared directions (to compare
-#: the two direction by direction); "peel", the depth-peel baker (`bake.peel`), built on demand from the
+#: the two direction by direction); "peel", the depth-peel baker (`bake.raytrace.peel`), built on demand from the
 #: scene's triangles, which answers shared directions only (`hits_along`).
 AO_BACKENDS = ("ray", "ray-shared", "peel")
+#: The module of each optional backend, imported by name when a stage's settings select it, so its code
+#: (and the GL layer under it) enters a stage's code version only then (`bake.stage.Stage.version`).
+BACKEND_MODULES = {"peel": "bake.raytrace.peel"}
 
 
 def along_engine(scene: RayScene, backend: str = "ray", resolution: int | None = None,
                  distance: float = math.inf):
     """The engine answering `scene`'s shared-direction queries: its own (`ray`, `ray-shared`), or a
-    depth-peel engine of its triangles (`bake.peel.Engine`: `resolution` pixels across the scene's largest
+    depth-peel engine of its triangles (`bake.raytrace.peel.Engine`: `resolution` pixels across the scene's largest
     side, else h = D / 16 for the stage's cutoff `distance`), built once per (resolution, distance)."""
     if backend != "peel":
         return scene.engine
     key = (backend, resolution, distance)
     if key not in scene.engines:
-        from . import peel
-
+        peel = importlib.import_module(BACKEND_MODULES[backend])
         scene.engines[key] = peel.Engine(scene.vertices, scene.faces, resolution, front=scene.front,
                                          distance=distance)
     return scene.engines[key]

@@ -3,7 +3,7 @@ probes, and hemisphere AO at points (`estimate`: vertices, field checks, charact
 
 AO(x) = 1 - (1/pi) * integral over the hemisphere of w(t(x, w)) (n.w) dw, with w(t) = (1 - t/D)^p for
 t < D, else 0 (p = 0: binary within D) (docs/ARCHITECTURE.md, "The AO quantity"). Each pass casts
-`replicates` (8) m-point blocks of one scrambled Sobol sequence per receiver (`bake.sampling.Sequence`); a
+`replicates` (8) m-point blocks of one scrambled Sobol sequence per receiver (`bake.ao.sampling.Sequence`); a
 receiver's estimate is 1 - the mean of its replicate means, and its standard error the spread of those
 means (conservative: the blocks stratify each other). A stage supplies the rays of a block of
 receivers for given replicates (`RaysFor`): fixed origins for vertices, points spread over a texel's
@@ -17,7 +17,8 @@ from typing import Callable
 
 import numpy as np
 
-from . import inside as inside_mod, rays, sampling
+from . import inside as inside_mod, sampling
+from ..raytrace import rays
 
 #: Rays per receiver beyond which more samples buy nothing a bake needs (and cost gigabytes of directions).
 MAX_SAMPLES = 1 << 16
@@ -80,7 +81,7 @@ class RaySettings:
     #: A receiver whose 16 probe rays (unbounded, whatever D) hit back faces more often than this fraction
     #: is inside geometry; what a stage then does is its own (None: no test).
     inside_threshold: float | None = 0.5
-    #: Who answers the AO rays: "ray" (Embree, independent rays per receiver), "peel" (`bake.peel`: K
+    #: Who answers the AO rays: "ray" (Embree, independent rays per receiver), "peel" (`bake.raytrace.peel`: K
     #: directions shared by every receiver, each one orthographic depth-peeled render; `run_along`), or
     #: "ray-shared" (Embree on the peel's directions: the two then differ by the peel's discretisation only).
     backend: str = "ray"
@@ -395,6 +396,22 @@ class Estimate:
     replicates: np.ndarray | None = None
 
 
+
+def run(scene: rays.RayScene, n: int, active: np.ndarray, settings: RaySettings, key: np.uint64, jobs: int,
+        progress: Callable[[int], None] | None, rays_for: RaysFor,
+        receivers: Callable[[], tuple[np.ndarray, np.ndarray | None]], outside_only: bool | np.ndarray = False,
+        moments: Moments = WEIGHT, keep_replicates: bool = False) -> Passes:
+    """The passes over receivers `active` of n through `settings.backend`: the one place a backend is chosen.
+    "ray": the independent rays of `rays_for` (`run_passes`); the shared-direction backends: each receiver
+    one point, receivers() -> (origins (n, 3) scene frame, off the surface; world unit normals (n, 3), or None
+    for the whole sphere) (`run_along`). outside_only, moments, keep_replicates: as there."""
+    if settings.backend == "ray":
+        return run_passes(scene, n, rays_for, active, settings, jobs, progress, outside_only, moments,
+                          keep_replicates)
+    origins, normals = receivers()
+    return run_along(scene, n, origins, normals, active, settings, key, jobs, progress, outside_only, moments,
+                     keep_replicates)
+
 def block_rays(origins: np.ndarray, normals: np.ndarray, net: np.ndarray | sampling.Sequence, key: np.uint64,
                chunk: np.ndarray, replicate_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The rays of receivers `chunk` for replicates `replicate_ids`: float32 origins and directions (k, 3).
@@ -434,7 +451,7 @@ def estimate(scene: rays.RayScene, points: np.ndarray, normals: np.ndarray, key:
 
     probe_rays = 0
     if settings.inside_threshold is not None:
-        # Only receivers within a closed piece's box can be inside (`bake.inside`); the rest read 0.
+        # Only receivers within a closed piece's box can be inside (`bake.ao.inside`); the rest read 0.
         maybe = np.flatnonzero(inside_mod.maybe_inside(scene, origins, origins))
         fraction, probe_rays = back_fraction(scene, probe(origins, normals), maybe, jobs, progress,
                                              settings.inside_threshold)
@@ -451,13 +468,10 @@ def estimate(scene: rays.RayScene, points: np.ndarray, normals: np.ndarray, key:
             free = idx[fraction <= settings.inside_threshold / 2]
             probe_rays += cast
             origins[free], normals[free], inside[free], moved[free] = trial[free], trial_n[free], False, True
-    if settings.backend == "ray":
-        net = settings.sequence()
-        acc = run_passes(scene, n, lambda chunk, reps: block_rays(origins, normals, net, key, chunk, reps),
-                         np.flatnonzero(~inside), settings, jobs, progress, keep_replicates=replicates)
-    else:
-        acc = run_along(scene, n, origins, normals, np.flatnonzero(~inside), settings, key, jobs, progress,
-                        keep_replicates=replicates)
+    net = settings.sequence()
+    acc = run(scene, n, np.flatnonzero(~inside), settings, key, jobs, progress,
+              lambda chunk, reps: block_rays(origins, normals, net, key, chunk, reps), lambda: (origins, normals),
+              keep_replicates=replicates)
     # Buried receivers cast no AO rays: they read as fully occluded until the caller fills them.
     ao, se, samples = acc.finish()
     slots = None

@@ -9,7 +9,7 @@ import shutil
 import subprocess
 from pathlib import Path
 
-from .files import BakeError, memo_path
+from ..files import BakeError, memo_path
 
 SCRIPT = Path(__file__).with_name("gltf_validator.mjs")
 #: The npm package and the version this tool is tested with (package.json pins the same).
@@ -49,7 +49,7 @@ def find(given: Path | None = None, install: bool = True) -> Path:
                             f"node_modules/{PACKAGE})")
         return found
     cache = memo_path("node")
-    for folder in [Path(__file__).resolve().parents[1]] + ([cache] if cache else []):
+    for folder in [Path(__file__).resolve().parents[2]] + ([cache] if cache else []):
         found = _package(folder)
         if found is not None:
             return found

@@ -22,8 +22,8 @@ from __future__ import annotations
 import numpy as np
 
 from . import gltf
-from .files import BakeError
-from .geometry import vertex_normals
+from ..files import BakeError
+from ..geometry import vertex_normals
 
 #: Required extensions a bake carries through unchanged (materials and textures: the bake reads neither).
 CARRIED_REQUIRED = ("KHR_materials_", "KHR_texture_transform", "KHR_texture_basisu", "EXT_texture_webp",

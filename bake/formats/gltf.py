@@ -17,7 +17,7 @@ from urllib.parse import unquote
 
 import numpy as np
 
-from .files import BakeError
+from ..files import BakeError
 
 GLB_MAGIC = 0x46546C67
 CHUNK_JSON = 0x4E4F534A

@@ -1,8 +1,8 @@
 """GPU hierarchical-Z culling (Hill 2010's runtime): occluders rendered to linear depth, the farthest-depth
 pyramid built by compute shaders, every box tested in one compute dispatch, and the visual scene's object
-ids for validation. Conventions and rules are `bake.hzb`'s (row 0 on top, depth = -z_view, +inf where
+ids for validation. Conventions and rules are `bake.visibility.hzb`'s (row 0 on top, depth = -z_view, +inf where
 nothing is drawn, odd levels replicate their last row and column), so on the same depth buffer its
-decisions are `bake.hzb.test_aabbs`'s, box for box (the tests check it).
+decisions are `bake.visibility.hzb.test_aabbs`'s, box for box (the tests check it).
 
 Geometry is drawn relative to a centre (float32 positions far from the origin keep their precision); the
 matrices are formed in float64 and rounded once."""
@@ -13,8 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .. import hzb
-from . import shaders
+from . import hzb
+from ..gpu import shaders
 
 #: Compute work-group sides (2D: 16 x 16; the box test: 64 boxes).
 _TILE, _GROUP = 16, 64
@@ -55,7 +55,7 @@ def _mat(m: np.ndarray) -> bytes:
 
 
 def level_shapes(height: int, width: int) -> list[tuple[int, int]]:
-    """(h, w) of each pyramid level down to 1 x 1, halving with ceil (`bake.hzb.build_pyramid`)."""
+    """(h, w) of each pyramid level down to 1 x 1, halving with ceil (`bake.visibility.hzb.build_pyramid`)."""
     shapes = [(height, width)]
     while shapes[-1] != (1, 1):
         h, w = shapes[-1]
@@ -160,7 +160,7 @@ class Culler:
 
     def depth(self, occluders: Mesh, view: np.ndarray, proj: np.ndarray) -> None:
         """Render the occluders' linear view depth (+inf where none) for a glTF camera (view, proj:
-        `bake.hzb.perspective`; its near plane clips)."""
+        `bake.visibility.hzb.perspective`; its near plane clips)."""
         self.timings.depth = self._pass(self.depth_fbo, self.empty, self.depth_prog, occluders, view, proj)
 
     def ids(self, visual: Mesh, view: np.ndarray, proj: np.ndarray) -> np.ndarray:
@@ -202,13 +202,13 @@ class Culler:
         self.timings.pyramid = query.elapsed / 1e6
 
     def read_pyramid(self) -> list[np.ndarray]:
-        """The levels as arrays, finest first (`bake.hzb.build_pyramid`'s layout)."""
+        """The levels as arrays, finest first (`bake.visibility.hzb.build_pyramid`'s layout)."""
         flat = np.frombuffer(self.flat.read(), np.float32)
         return [flat[o:o + h * w].reshape(h, w).copy() for o, (h, w) in zip(self.offsets, self.shapes)]
 
     def test(self, view: np.ndarray, proj: np.ndarray, aabbs: np.ndarray, near: float, texels: int = 4,
              margin: float = 0.0) -> np.ndarray:
-        """Visible mask (N,) of world AABBs (N, 2, 3) against the pyramid: `bake.hzb.test_aabbs` in one
+        """Visible mask (N,) of world AABBs (N, 2, 3) against the pyramid: `bake.visibility.hzb.test_aabbs` in one
         dispatch (NaN bounds are visible; the caller warns)."""
         import moderngl
 
@@ -248,7 +248,7 @@ class Culler:
 
     def judge(self, occluders: Mesh, view: np.ndarray, proj: np.ndarray, aabbs: np.ndarray, near: float,
               margin: float) -> tuple[np.ndarray, np.ndarray]:
-        """`depth`, `pyramid` and `test` of the boxes: (the GPU's visible mask, `bake.hzb.test_aabbs`' on the
+        """`depth`, `pyramid` and `test` of the boxes: (the GPU's visible mask, `bake.visibility.hzb.test_aabbs`' on the
         GPU's own depth buffer), which must be equal."""
         self.depth(occluders, view, proj)
         self.pyramid()

@@ -17,8 +17,8 @@ import numpy as np
 from scipy import sparse
 from scipy.sparse import linalg
 
-from .geometry import face_areas
-from .surface import Points
+from ..geometry import face_areas
+from ..ao.surface import Points
 
 #: The ridge toward the points' mean, relative to lambda's scale: only a part with no data feels it.
 RIDGE = 1e-9
