@@ -289,6 +289,10 @@ def ellipsoids(level: Path, name: str, png: Path, config_path, sets, size: int) 
     click.echo(f"{png}: {len(ells)} ellipsoids ({', '.join(e.bone for e in ells)})")
 
 
+#: The sample level `bake study --scene market` reads: in a source checkout, beside the package.
+MARKET = Path(__file__).resolve().parents[1] / "assets" / "market" / "market.glb"
+
+
 @main.command()
 @click.argument("level", required=False, type=click.Path(path_type=Path))
 @click.option("--scene", "scene_name", type=click.Choice(["sphere-plane", "table", "market"]), default=None,
@@ -313,7 +317,10 @@ def study(level: Path | None, scene_name: str | None, out: Path | None, receiver
         if scene_name in study_mod.SCENES:
             sc = study_mod.analytic_scene(scene_name, receivers)
         else:
-            path = level or Path(__file__).resolve().parent.parent / "assets" / "market" / "market.glb"
+            path = level or MARKET
+            if not path.is_file() and level is None:
+                _fail(f"study --scene market: {MARKET.relative_to(MARKET.parents[2])} comes with the source "
+                      "repository, not the installed package: give its path as LEVEL")
             lvl, cfg = _load(path, None, ())
             sc = study_mod.level_scene(lvl, receivers)
 

@@ -23,6 +23,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from .extras import require
 from .files import BakeError, sha256_bytes
 
 
@@ -45,10 +46,8 @@ class Farm:
 def connect(address: str) -> Farm:
     """A farm on `address`: "tcp://HOST:PORT" (a running scheduler) or "local:N" (N local worker processes).
     Raises BakeError with the reason when it cannot connect or dask is not installed."""
-    try:
-        from distributed import Client, LocalCluster
-    except ImportError:
-        raise BakeError("--scheduler: dask distributed is not installed (pip install 'distributed')") from None
+    require("distributed", "--scheduler")
+    from distributed import Client, LocalCluster
     try:
         if address.startswith("local:"):
             try:

@@ -24,6 +24,7 @@ import numpy as np
 
 from .ao import analytic, estimator, sampling
 from .raytrace import rays
+from .extras import require
 from .files import BakeError
 
 #: Scenes built in code, each with its exact reference.
@@ -263,6 +264,7 @@ def field_table(fs: dict) -> str:
 def plot_png(study: dict) -> bytes:
     """Log-log error against seconds, one line per method with its fitted slope; the adaptive modes'
     achieved errors against their targets beside it."""
+    require("matplotlib", "bake study's plot")
     import matplotlib
 
     matplotlib.use("Agg")

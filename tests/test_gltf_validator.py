@@ -1,5 +1,6 @@
-"""The Khronos validator wherever the package is installed (`bake.formats.gltf_validator.find`): a non-editable
-install into a fresh virtual environment outside the repository, then `bake validate` on a baked folder."""
+"""The package installed as a user installs it (not editable, into a fresh virtual environment outside the
+repository): the Khronos validator is found or installed (`bake.formats.gltf_validator.find`) for `bake
+validate` on a baked folder, and what needs the source tree says so in one line."""
 from __future__ import annotations
 
 import os
@@ -61,3 +62,10 @@ def test_validate_finds_or_installs_the_validator_outside_the_repository(install
     assert (installed / "cache" / "conviction-bake" / "node" / "node_modules" / PACKAGE / "package.json").is_file()
     wrong = _validate(installed, out, path, "--validator", str(tmp_path))
     assert wrong.returncode == 2 and wrong.stderr.count("\n") == 1 and "no gltf-validator package" in wrong.stderr
+
+
+def test_study_of_the_market_outside_the_source_tree_says_what_it_needs(installed):
+    res = subprocess.run([str(installed / "bin" / "bake"), "study", "--scene", "market"], cwd=installed,
+                         capture_output=True, text=True, timeout=600)
+    assert res.returncode == 2 and res.stderr.count("\n") == 1, res.stdout + res.stderr
+    assert "assets/market/market.glb" in res.stderr and "give its path as LEVEL" in res.stderr

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 
+from ..extras import require
 from ..files import BakeError
 
 #: Compute shaders and SSBOs: core in OpenGL 4.3.
@@ -15,7 +16,9 @@ _DEVICES = 8
 def context(device: int | None = None, what: str = "preview"):
     """A standalone moderngl context (EGL, OpenGL >= 4.3). device: the EGL device index to use (also
     GLCONTEXT_DEVICE_INDEX); None picks the first hardware device, else the first that works (llvmpipe).
-    Raises BakeError naming `what` needs it, with the reason, when none can be created (no libEGL, no GL 4.3)."""
+    Raises BakeError naming `what` needs it, with the reason, when none can be created (no libEGL, no GL 4.3,
+    no moderngl: the `gpu` extra)."""
+    require("moderngl", f"the {what}")
     import moderngl
 
     if device is None and "GLCONTEXT_DEVICE_INDEX" in os.environ:

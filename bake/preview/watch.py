@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Callable
 
 from .. import config as config_mod, pipeline
+from ..extras import require
 from ..files import BakeError
 
 #: Seconds a save must be quiet before the re-bake starts (editors write a file in several steps).
@@ -25,6 +26,7 @@ def watch(level: Path, out: Path, cfg: config_mod.Config, frames: Callable[[], d
     baked again per stage, by name}; `on_reload` gets each as it happens, `on_ready` is called once the
     warm-up bake is done (saves from then on are round trips). A bake that fails (bad input) is reported
     in its entry ("error") and the watch goes on: the previous outputs stay."""
+    require("watchdog", "--watch")
     from watchdog.events import FileSystemEventHandler
     from watchdog.observers import Observer
 

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from ..visibility import hzb, views
+from ..extras import require
 from ..files import BakeError
 from . import shaders
 from .composite import box_corners
@@ -196,6 +197,7 @@ def open_window(out: Path, size: tuple[int, int] = (1280, 720), scale: int = 2, 
     """Open a window on OUT (moderngl-window's `backend`: pyglet by default, glfw, sdl2, headless...) and
     run frames until it closes (Esc) or `frames` have been shown. Returns the last frame's statistics.
     A window system that cannot open (no display) is one BakeError line."""
+    require("moderngl_window", "bake preview's window")
     import moderngl_window as mglw
 
     try:
