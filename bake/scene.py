@@ -19,7 +19,7 @@ from .formats import conformance, gltf
 from .files import BakeError, sha256_bytes
 from .geometry import face_cross, positions, ranks, vertex_normals
 
-#: Tags an object may carry (README, "Tags and settings").
+#: Tags an object may carry (docs/input.md, "Tags and settings").
 KNOWN_TAGS = frozenset({"structural", "rigid", "field", "character", "occluder", "no_occluder"})
 #: Coordinates beyond this magnitude cannot be resolved to a unit in float32 (Embree's precision).
 MAX_COORDINATE = 1e7

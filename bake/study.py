@@ -3,7 +3,7 @@
 A study bakes hemisphere AO at a scene's receivers with each method (ray backend with Sobol RQMC or plain
 random points; the depth-peel backend at two resolutions) over a sweep of samples, times each run (wall
 seconds of `estimator.estimate`, this machine), and measures its RMS error against a reference: exact
-form factors for the analytic scenes (REFERENCES.md: a sphere over a plane, Quilez; a table top over a
+form factors for the analytic scenes (docs/references.md: a sphere over a plane, Quilez; a table top over a
 floor, Howell B-3), else the ray backend at REFERENCE_SAMPLES. Each method's log-log slope of error against
 seconds is fitted by least squares (plain Monte Carlo falls as seconds^-0.5; RQMC faster while the
 integrand's discontinuities allow; peel flattens at its discretisation floor). The adaptive modes are

@@ -283,7 +283,7 @@ def test_market_characters_get_10_to_16_ellipsoids_that_cover_their_parts(market
             wlin = np.array(world["rotation"]) * world["radii"]
             np.testing.assert_allclose(lin @ lin.T, wlin @ wlin.T, atol=1e-9)
             np.testing.assert_allclose(entry["world_bind"]["centre"], world["centre"], atol=1e-5)
-    # The README's claim for the default fit: its AO is closer to Embree's than the covering fit's.
+    # docs/measurements.md's claim for the default fit: its AO is closer to Embree's than the covering fit's.
     task = sp.tasks[0]
     cover = character_ao.bake(dataclasses.replace(task, settings=dataclasses.replace(task.settings, fit="cover")))
     row = rows[0]

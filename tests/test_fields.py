@@ -61,8 +61,8 @@ def point_se(field, se_nodes, points, transform=None):
 
 
 def two_band_sphere(d, theta, r=1.0):
-    """The 2-band SH AO of a receiver at distance d from a sphere of radius r (REFERENCES.md, "Zonal
-    harmonics"): 1 - [(1 - cos a)/2 + (sin^2 a / 2) cos theta], sin a = r/d, clamped as `evaluate` does."""
+    """The 2-band SH AO of a receiver at distance d from a sphere of radius r (docs/references.md, "Zonal
+    harmonics and the field encoding"): 1 - [(1 - cos a)/2 + (sin^2 a / 2) cos theta], sin a = r/d, clamped as `evaluate` does."""
     s2 = (r / d) ** 2
     return np.clip(1.0 - ((1.0 - np.sqrt(1.0 - s2)) / 2.0 + s2 / 2.0 * np.cos(theta)), 0.0, 1.0)
 
@@ -172,7 +172,7 @@ def test_sphere_field_at_receivers_all_around_matches_the_two_band_formula(spher
             true = 1.0 - analytic.sphere(dist, 1.0, t)
             worst = max(worst, abs(two - true))
             print(f"{dist:5.2f} {deg:6d} {got:7.4f} {two:7.4f} {true:7.4f} {got - true:11.4f}")
-    # The representation error is real and of the size REFERENCES.md's example shows (0.3642 vs 0.2997).
+    # The representation error is real and of the size docs/references.md's example shows (0.3642 vs 0.2997).
     assert worst > 0.05
 
 

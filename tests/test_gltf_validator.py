@@ -4,6 +4,7 @@ validate` on a baked folder, and what needs the source tree says so in one line.
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 import sysconfig
@@ -30,7 +31,12 @@ def installed(tmp_path_factory):
     # Appended after the venv's own folder, so the installed `bake` wins over an editable one here.
     outer = {sysconfig.get_path("purelib"), sysconfig.get_path("platlib")}
     Path(inner, "outer_site.pth").write_text("".join(f"{p}\n" for p in sorted(outer)))
-    subprocess.run([str(venv / "bin" / "pip"), "install", "-q", "--no-deps", str(REPO)], check=True,
+    # From a copy of what a source distribution holds: setuptools builds in the source folder (build/).
+    source = tmp_path_factory.mktemp("source")
+    shutil.copytree(REPO / "bake", source / "bake", ignore=shutil.ignore_patterns("__pycache__"))
+    for name in ("pyproject.toml", "README.md"):
+        shutil.copy(REPO / name, source / name)
+    subprocess.run([str(venv / "bin" / "pip"), "install", "-q", "--no-deps", str(source)], check=True,
                    cwd=venv)
     where = subprocess.run([str(venv / "bin" / "python"), "-c", "import bake; print(bake.__file__)"], cwd=venv,
                            capture_output=True, text=True, check=True).stdout

@@ -248,7 +248,7 @@ def test_a_level_nobody_here_modelled_gets_safe_occluders(tmp_path):
     normals, T-junctions, interpenetrating parts, open shells) with three third-party props: with
     `select_share: 0.8` the occluders stage keeps under a twentieth of the triangles, proven within the
     tolerance, and `bake validate` finds no false cull and at least 0.9 of the culls of the sources
-    themselves (16 cameras here; 64 and the independent benchmark in the README)."""
+    themselves (16 cameras here; 64 and the independent benchmark in docs/measurements.md)."""
     from bake import validate as validate_mod
 
     off = {"receivers": []}

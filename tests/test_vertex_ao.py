@@ -1,4 +1,4 @@
-"""vertex_ao against the exact form factors of REFERENCES.md, baked through the real pipeline from glTF."""
+"""vertex_ao against the exact form factors of docs/references.md, baked through the real pipeline from glTF."""
 from __future__ import annotations
 
 import json

@@ -1,4 +1,4 @@
-"""Exact form factors (REFERENCES.md, "Analytic AO references"): the ground truth bake stages are tested against.
+"""Exact form factors (docs/references.md, "Analytic AO references"): the ground truth bake stages are tested against.
 
 F = cosine-weighted occlusion / pi, so a receiver's unbounded binary AO from that occluder alone is 1 - F.
 All functions are vectorised over numpy arrays and work in any consistent length unit.

@@ -5,7 +5,7 @@ blocks of one Owen-scrambled Sobol sequence (`Sequence`), shifted on the unit sq
 per-receiver Cranley-Patterson rotation drawn from a hash of (seed, object, receiver). Each block is an
 unbiased estimate on its own and the R blocks together an R m-point net; the spread of the block means
 gives a conservative standard error of their average (the blocks stratify each other); the plain sample
-variance would overstate the error of a QMC estimate more (REFERENCES.md: QMC beats random at equal
+variance would overstate the error of a QMC estimate more (docs/references.md, "Ray baking": QMC beats random at equal
 count). The inside probes keep one net with a shift per receiver and replicate. The shift depends only on the receiver's
 identity, never on threads or chunking, so results are identical whatever the job count.
 """

@@ -1,6 +1,6 @@
 """Points spread over a mesh's surface and the AO traced at them: the samples least-squares vertex baking
 fits, and the held-out points where every surface stage measures its representation error (what a user
-sees: the baked value interpolated there against AO traced there, REFERENCES.md "Least-squares vertex
+sees: the baked value interpolated there against AO traced there, docs/references.md, "Least-squares vertex
 baking")."""
 from __future__ import annotations
 

@@ -4,9 +4,9 @@ harmonics, 1D texture, unit sphere on Z").
 Texel i of N holds, at x = sin^2(alpha) = 1/d^2 = i / (N - 1) (d: distance from the centre in radii),
 a(x) in R and b(x) in G, so that a receiver with unit normal n, s the unit direction to the centre, is
 occluded by O ~ clamp(a + b n.s, 0, 1). Two variants:
-- "zh": the 2-band zonal-harmonics projection of the cap (REFERENCES.md, "Zonal harmonics"):
+- "zh": the 2-band zonal-harmonics projection of the cap (docs/references.md, "Zonal harmonics and the field encoding"):
   a = (1 - cos alpha) / 2, b = sin^2(alpha) / 2;
-- "fit": (a, b) fitted per x by least squares to the exact form factor F(theta) (REFERENCES.md, "Sphere":
+- "fit": (a, b) fitted per x by least squares to the exact form factor F(theta) (docs/references.md, "Analytic AO references", the sphere:
   above the horizon and crossing it) over normals uniform on the sphere (weight sin theta), with the clamp
   in the model (scipy.optimize.least_squares from the "zh" start).
 Both are exact at the ends: x = 0 (infinitely far) gives 0, 0; x = 1 (touching) gives F = (1 + cos theta)/2.

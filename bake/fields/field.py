@@ -1,6 +1,6 @@
 """AO fields at run time: load, sample, evaluate and compose (the reference the previewer must match).
 
-Encoding (README, "ao_fields"; REFERENCES.md, "Zonal harmonics and the field encoding"): with Vbar the mean
+Encoding (docs/stages.md, "ao_fields"; docs/references.md, "Zonal harmonics and the field encoding"): with Vbar the mean
 visibility over the sphere and v the mean of visibility times direction, the linear SH reconstruction is
 V(w) ~ Vbar + 3 v.w and the cosine-weighted AO of a receiver with unit normal n is Vbar + 2 v.n. A field
 stores A = (rgb = sqrt(3) v, a = Vbar), so AO = a + (2 / sqrt(3)) rgb.n, and the identity (nothing

@@ -4,7 +4,7 @@ A field's box is the object's bounding box in object space grown so that every f
 least D (world units) from the object: along object axis i by D * |row i of L^-1| (L the object's world
 linear part), the world distance between the planes x_i = c and x_i = c + g being g / |row i of L^-1|.
 So no ray from a boundary node can hit the object within D: visibility there is exactly 1, and the field
-fades to the identity with no visible box edge (a requirement of ../shared/DESIGN.md, stage 5). Nodes sit
+fades to the identity with no visible box edge (docs/stages.md, "ao_fields"). Nodes sit
 on the box's corners and edges: node i of n along an axis is at lo + i (hi - lo) / (n - 1); a GPU samples
 them with texture coordinate (i + 0.5) / n.
 """

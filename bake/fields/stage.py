@@ -226,8 +226,8 @@ def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = Non
 
 def check_error(field: field_mod.Field, scene: rays.RayScene, grid: grid_mod.Grid, candidates: np.ndarray,
                 s: Settings, key: np.uint64) -> tuple[dict, int]:
-    """The field's own error where receivers read it, measured (REFERENCES.md: the 2-band error "is
-    inherent and must be measured and reported"): at up to CHECK_NODES points, one beside each of some
+    """The field's own error where receivers read it, measured (docs/references.md: the 2-band error is
+    inherent: measured and reported): at up to CHECK_NODES points, one beside each of some
     occluded outside nodes `candidates` (evenly spread over them), offset by (0.31, 0.17, 0.43) of a cell
     so no point sits on a node or, by an aligned size, on a face's plane, the sampled field's AO for the six
     axis normals against hemisphere AO there (`estimator.estimate`, same D, p and samples; points it finds

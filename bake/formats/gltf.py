@@ -1,7 +1,7 @@
 """glTF 2.0 container I/O: read .gltf/.glb safely, decode accessors, append data, write one .glb.
 
 Only the container is handled here (JSON + binary buffers). What the nodes mean is `bake.scene`'s job.
-Security (REFERENCES.md, "Ecosystem conventions"): every external URI is resolved and refused when it
+Security (docs/references.md, "Ecosystem conventions"): every external URI is resolved and refused when it
 leaves the level's folder, is absolute, or uses a scheme other than `data:`; every accessor's declared
 count is checked against the real size of its buffer view before anything is allocated.
 """

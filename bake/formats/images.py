@@ -1,6 +1,6 @@
 """Image files the bake writes: OpenEXR (half-float data, lossless ZIP) and 16-bit grayscale PNG.
 
-EXR conventions (REFERENCES.md, "Ecosystem conventions"): reserved channel names (Y for a single value),
+EXR conventions (docs/references.md, "Ecosystem conventions"): reserved channel names (Y for a single value),
 ZIP compression, bake parameters and input hashes as custom string header attributes. Row 0 is the top of
 the image in both formats, which is also glTF's UV origin (v = 0 at the first row).
 """

@@ -1,7 +1,7 @@
 """Texel filling: invalid texels from their chart's valid neighbours, dilation into the padding, gutters.
 
-Order matters (REFERENCES.md, "Padding must cover bilinear filtering and mips; fill gutters before any
-filtering"): invalid texels first (inside their chart only, so no chart bleeds into another), then rings of
+Order matters (docs/references.md, "Ray baking": padding covers bilinear taps and mips, filled before any
+filtering): invalid texels first (inside their chart only, so no chart bleeds into another), then rings of
 dilation around the charts (what bilinear taps at a chart's edge read), then every other texel of the page
 from its nearest filled texel (what mips average in).
 """

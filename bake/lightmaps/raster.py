@@ -1,8 +1,8 @@
 """Conservative texel rasterization and sampling of a texel's footprint on the surface.
 
 Every texel a UV triangle touches with nonzero area is a receiver. Its footprint is the texel square
-clipped against each UV triangle touching it (Sutherland-Hodgman, as lightmapper.h does; REFERENCES.md,
-"Texels"): a union of convex polygons, kept as fan sub-triangles. A sample (u1, u2) in [0, 1)^2 picks a
+clipped against each UV triangle touching it (Sutherland-Hodgman, as lightmapper.h does; docs/references.md,
+"Ray baking"): a union of convex polygons, kept as fan sub-triangles. A sample (u1, u2) in [0, 1)^2 picks a
 sub-triangle by area with u1 (the remainder of u1 rescaled, so stratification survives) and a uniform point
 in it, then maps it through the face's barycentrics to the world point and interpolated normal there.
 The clipping is a compiled loop over (triangle, texel) pairs, in blocks; the rest is vectorised.

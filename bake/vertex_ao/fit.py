@@ -1,5 +1,5 @@
 """Least-squares vertex values (Kavan, Bargteil & Sloan, "Least Squares Vertex Baking", EGSR 2011;
-REFERENCES.md, "Least-squares vertex baking"): the per-vertex values whose linear interpolation best fits
+docs/references.md, "Least-squares vertex baking"): the per-vertex values whose linear interpolation best fits
 a signal sampled over the surface.
 
 Minimise sum_s w_s (sum_i phi_i(x_s) v_i - y_s)^2 + lambda v^T L v over sample points x_s with area weights

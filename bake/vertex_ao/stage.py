@@ -1,4 +1,4 @@
-"""vertex_ao stage: per-vertex ambient occlusion, baked through the ray backend (README, "vertex_ao").
+"""vertex_ao stage: per-vertex ambient occlusion, baked through the ray backend (docs/stages.md, "vertex_ao").
 
 AO(x) = 1 - (1/pi) * integral over the hemisphere of w(t(x, w)) (n.w) dw, with w(t) = (1 - t/D)^p for
 t < D, else 0 (p = 0: binary within D) (docs/ARCHITECTURE.md, "The AO quantity"), estimated by
