@@ -97,10 +97,10 @@ def make_plan(level: Level, cfg: config_mod.Config, out: Path, only: tuple[str, 
     return plan
 
 
-def _set_tasks(plan: Plan, sp: StagePlan, handed: list, late: bool = False) -> None:
-    """A stage plan's tasks (with the tasks `handed` to it), which are cached, and why it is skipped.
-    late: `handed` became known during the run (its upstream stage baked); when --only leaves this stage
-    out, the handed tasks it has no cached result for are dropped with a warning naming them."""
+def _set_tasks(plan: Plan, sp: StagePlan, handed: list) -> None:
+    """A stage plan's tasks (with the tasks `handed` to it), which are cached, and why it is skipped. When
+    --only leaves this stage out, the handed tasks it has no cached result for are dropped with a warning
+    naming them and the command that bakes them."""
     stage = STAGES[sp.name]
     sp.tasks = stage.tasks(plan.level, sp.settings_for, handed) if stage.after else \
         stage.tasks(plan.level, sp.settings_for)
@@ -110,7 +110,7 @@ def _set_tasks(plan: Plan, sp: StagePlan, handed: list, late: bool = False) -> N
         sp.skipped = stage.idle(sp.settings)
     elif plan.only and sp.name not in plan.only:
         sp.skipped = NOT_SELECTED
-        missing = {t.name for t in handed if not sp.cached.get(t.name, True)} if late else set()
+        missing = {t.name for t in handed if not sp.cached.get(t.name, True)}
         if missing:
             names = sorted(missing)
             plan.warnings.append(
@@ -210,7 +210,7 @@ def run(plan: Plan, jobs: int = 1, progress: Callable[[str, int], Callable[[int]
         stage = STAGES[sp.name]
         if sp.pending:  # its upstream stage has baked: the tasks it hands over are known now
             sp.pending = False
-            _set_tasks(plan, sp, STAGES[stage.after].hands_over(results.get(stage.after, [])), late=True)
+            _set_tasks(plan, sp, STAGES[stage.after].hands_over(results.get(stage.after, [])))
             check_memory(plan, jobs)  # with the handed-over tasks counted now
         if sp.skipped == NOT_SELECTED and all(sp.cached.values()):
             results[sp.name] = _rows(out, sp, stage, {})

@@ -407,6 +407,9 @@ def test_only_vertex_ao_bakes_a_fresh_out_and_warns_of_what_it_hands_over(tmp_pa
     assert len(said) == 1 and "(prop)" in said[0] and "--only lightmap_ao" in said[0], first["warnings"]
     doc = gltf.read(out / "level.glb")
     assert not any("_AO" in p["attributes"] or "material" in p for m in doc.json["meshes"] for p in m["primitives"])
+    again = pipeline.run(pipeline.make_plan(load_level(level, cfg.tags), cfg, out, only=("vertex_ao",)))
+    assert again["stages"]["vertex_ao"]["totals"]["cached"] == 1
+    assert [w for w in again["warnings"] if w.startswith("--only vertex_ao")] == said  # known from the cache now
     second = pipeline.run(pipeline.make_plan(load_level(level, cfg.tags), cfg, out, only=("lightmap_ao",)))
     assert second["stages"]["vertex_ao"]["status"] == "skipped" and not second["warnings"]
     assert [o["name"] for o in second["stages"]["lightmap_ao"]["objects"]] == ["prop"]
