@@ -14,7 +14,7 @@ tags:
   field: ["stall_*", "table_*", "crate*", "barrel_*", "cart*"]
 
 stages:
-  # Per-vertex AO (README, "vertex_ao"): AO = 1 - mean w(t), w(t) = (1 - t/D)^p within D.
+  # Per-vertex AO (docs/stages.md, "vertex_ao"): AO = 1 - mean w(t), w(t) = (1 - t/D)^p within D.
   vertex_ao:
     receivers: [rigid, structural]  # tags whose objects are baked
     samples: 256        # rays per receiver per pass: replicates x a power of two (64 fast, 256 medium, 1024 high)
@@ -59,7 +59,7 @@ stages:
     inside_threshold: 0.5  # texels whose probe rays hit closed back faces more often are inside geometry and
                            # filled from their chart; rays starting inside are left out of the others
 
-  # AO fields for `field` props (README, "ao_fields"): per node of a grid over the object's bounds grown by
+  # AO fields for `field` props (docs/stages.md, "ao_fields"): per node of a grid over the object's bounds grown by
   # D, full-sphere rays against the object alone; OUT/fields/<object>.exr (half RGBA slice atlas, z-major)
   # with a JSON sidecar per object (dims, bounds, transform, encoding A = (sqrt(3) v, Vbar)).
   ao_fields:
@@ -77,7 +77,7 @@ stages:
     inside_threshold: 0.1  # nodes whose probe rays hit closed back faces more often are inside the object
                            # (or on its surface) and take the mean of their outside neighbours
 
-  # Character AO (README, "character_ao"): ellipsoids on each character's primary bones and the unit sphere's
+  # Character AO (docs/stages.md, "character_ao"): ellipsoids on each character's primary bones and the unit sphere's
   # 2-term zonal-harmonics table, OUT/characters/zh_table.exr (one row of float R = a, G = b over
   # x = 1/d^2) and OUT/characters/<character>.json (ellipsoids in bone-local, world and bind space).
   character_ao:
@@ -94,7 +94,7 @@ stages:
     check_samples: 256    # Embree rays per point of the error check around each character
     seed: 0
 
-  # Occluders for HZB culling (README, "occluders"): the source pieces the HZB would see past without,
+  # Occluders for HZB culling (docs/stages.md, "occluders"): the source pieces the HZB would see past without,
   # welded, buried triangles dropped, simplified and proven conservative, chunks of K triangles ordered for
   # low overdraw. OUT/occluders/occluders.glb + occluders.json.
   occluders:

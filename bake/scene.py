@@ -16,11 +16,10 @@ from pathlib import Path
 import numpy as np
 
 from .formats import conformance, gltf
+from . import tags as tags_mod
 from .files import BakeError, sha256_bytes
 from .geometry import face_cross, positions, ranks, vertex_normals
 
-#: Tags an object may carry (docs/input.md, "Tags and settings").
-KNOWN_TAGS = frozenset({"structural", "rigid", "field", "character", "occluder", "no_occluder"})
 #: Coordinates beyond this magnitude cannot be resolved to a unit in float32 (Embree's precision).
 MAX_COORDINATE = 1e7
 #: Faces meeting at a position within this angle share a computed normal (Unity's import default, 60
@@ -399,19 +398,18 @@ def _drop_degenerate(vertices: np.ndarray, faces: np.ndarray, name: str, warning
     return faces
 
 
-def _tags(extras_bake: dict, name: str, rules: dict[str, list[str]]) -> frozenset[str]:
-    """Tags from extras.bake.tags and the pipeline's name-glob rules; untagged props become `rigid`."""
+def _tags(extras_bake: dict, name: str, rules: dict[str, list[str]], skinned: bool) -> tuple[frozenset[str], list]:
+    """Tags from extras.bake.tags and the pipeline's name-glob rules, resolved by `tags.RULES` (untagged
+    props become `rigid`), and the rules that applied."""
     given = extras_bake.get("tags", [])
     if not isinstance(given, list) or not all(isinstance(t, str) for t in given):
         raise BakeError(f"{name}: extras.bake.tags must be a list of tag names, got {given!r}")
     tags = set(given)
     tags |= {tag for tag, globs in rules.items() for g in globs if fnmatch.fnmatchcase(name, g)}
-    unknown = tags - KNOWN_TAGS
+    unknown = tags - tags_mod.KNOWN
     if unknown:
-        raise BakeError(f"{name}: unknown tag(s) {sorted(unknown)} (known: {sorted(KNOWN_TAGS)})")
-    if not tags & {"structural", "character", "rigid"}:
-        tags.add("rigid")
-    return frozenset(tags)
+        raise BakeError(f"{name}: unknown tag(s) {sorted(unknown)} (known: {sorted(tags_mod.KNOWN)})")
+    return tags_mod.resolve(tags, skinned)
 
 
 def _obj_document(path: Path) -> gltf.Document:
@@ -471,6 +469,7 @@ def load_level(path: Path, tag_rules: dict[str, list[str]] | None = None) -> Lev
     if suffix not in (".gltf", ".glb", ".obj"):
         raise BakeError(f"{path.name}: unsupported level format '{suffix}' (use .gltf, .glb or .obj)")
     warnings: list[str] = []
+    applied: dict = {}
     objects, used = [], set()
     where = path.name
     try:
@@ -490,7 +489,9 @@ def load_level(path: Path, tag_rules: dict[str, list[str]] | None = None) -> Lev
             obj = _load_object(doc, i, name, worlds[i], worlds, warnings)
             if obj is None:
                 continue
-            obj.tags = _tags(extras, name, tag_rules or {})
+            obj.tags, rules = _tags(extras, name, tag_rules or {}, obj.skinned)
+            for rule in rules:
+                applied.setdefault(rule, []).append(name)
             obj.settings = {k: v for k, v in extras.items() if k != "tags"}
             objects.append(obj)
     except (KeyError, IndexError, TypeError, ValueError, AttributeError, np.linalg.LinAlgError) as e:
@@ -498,5 +499,6 @@ def load_level(path: Path, tag_rules: dict[str, list[str]] | None = None) -> Lev
         raise BakeError(f"{where}: malformed glTF in {path.name} ({type(e).__name__}: {e})") from None
     if not objects:
         raise BakeError(f"{path.name}: the level has no meshes")
+    warnings += tags_mod.warnings(applied)
     data = path.read_bytes() + b"".join(doc.buffers)
     return Level(path, path.stem, doc, objects, sha256_bytes(data), warnings)

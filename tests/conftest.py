@@ -72,12 +72,34 @@ def glb_bytes(js: dict, body: bytes) -> bytes:
 
 def write_level(path: Path, objects: list[dict]) -> Path:
     """Write a .glb whose nodes are `objects`: dicts with name, vertices, faces, and optional normals,
-    tags, settings (extras.bake.<stage>), matrix (4x4), attributes (name -> float array per vertex)."""
+    tags, settings (extras.bake.<stage>), matrix (4x4), attributes (name -> float array per vertex),
+    skinned (True: every vertex bound to one joint node at the origin, inverse bind the identity), or
+    instance_of (the name of an earlier object whose mesh this node shares; no vertices or faces)."""
     w = gltf.Writer()
+    nodes = {}
     for o in objects:
         extras = {"bake": {"tags": list(o.get("tags", [])), **o.get("settings", {})}}
+        if "instance_of" in o:
+            node = {"name": o["name"], "mesh": w.json["nodes"][nodes[o["instance_of"]]]["mesh"], "extras": extras}
+            if o.get("matrix") is not None:
+                node["matrix"] = [float(v) for v in np.asarray(o["matrix"], np.float64).T.ravel()]
+            w.json["nodes"].append(node)
+            w.json["scenes"][0]["nodes"].append(len(w.json["nodes"]) - 1)
+            nodes[o["name"]] = len(w.json["nodes"]) - 1
+            continue
         attrs = {k: w.add_accessor(np.asarray(v, np.float32)) for k, v in o.get("attributes", {}).items()}
-        add_mesh(w, o["name"], o["vertices"], o["faces"], o.get("normals"), extras, o.get("matrix"), attrs)
+        if o.get("skinned"):
+            n = len(o["vertices"])
+            attrs["JOINTS_0"] = w.add_accessor(np.zeros((n, 4), np.uint8))
+            attrs["WEIGHTS_0"] = w.add_accessor(np.tile(np.float32([1, 0, 0, 0]), (n, 1)))
+        nodes[o["name"]] = add_mesh(w, o["name"], o["vertices"], o["faces"], o.get("normals"), extras,
+                                    o.get("matrix"), attrs)
+        if o.get("skinned"):
+            w.json["nodes"].append({"name": f"{o['name']}_joint"})
+            w.json["scenes"][0]["nodes"].append(len(w.json["nodes"]) - 1)
+            ibm = w.add_accessor(np.eye(4, dtype=np.float32).ravel()[None], target=None)
+            w.json.setdefault("skins", []).append({"joints": [len(w.json["nodes"]) - 1], "inverseBindMatrices": ibm})
+            w.json["nodes"][nodes[o["name"]]]["skin"] = len(w.json["skins"]) - 1
     path.write_bytes(w.glb())
     return path
 

@@ -89,6 +89,11 @@ class Settings(estimator.RaySettings):
             raise ValueError(f"'max_error' must be in (0, 1] or null, got {self.max_error}")
         if self.coarse not in COARSE:
             raise ValueError(f"'coarse' must be one of {list(COARSE)}, got {self.coarse!r}")
+        per = math.ceil(max(self.samples, self.max_samples) / self.points_per_vertex)
+        if per > estimator.MAX_SAMPLES:  # the fit's and the held-out check's points (`point_settings`)
+            raise ValueError(f"'points_per_vertex' {self.points_per_vertex} with samples up to "
+                             f"{max(self.samples, self.max_samples)} asks {per} rays per surface point, over "
+                             f"{estimator.MAX_SAMPLES}")
 
     @property
     def point_settings(self) -> "Settings":
