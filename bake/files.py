@@ -41,6 +41,17 @@ def sha256_file(path: Path) -> str:
     return h.hexdigest()
 
 
+#: The most characters of a value that an error line echoes (`shown`).
+SHOWN = 80
+
+
+def shown(value: Any, limit: int = SHOWN) -> str:
+    """`value` as an error line shows it: its str, cut to `limit` characters with its length when longer (a
+    file name of 300 characters, a value of megabytes in a pipeline file)."""
+    text = str(value)
+    return text if len(text) <= limit else f"{text[:limit]}... ({len(text):,} characters)"
+
+
 def canonical_json(value: Any) -> bytes:
     """JSON with sorted keys and fixed separators: equal values give equal bytes (for hashes and outputs)."""
     return (json.dumps(value, sort_keys=True, indent=1, allow_nan=False) + "\n").encode()

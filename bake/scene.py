@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import fnmatch
+import io
 import functools
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,7 +18,7 @@ import numpy as np
 
 from .formats import conformance, gltf
 from . import tags as tags_mod
-from .files import BakeError, sha256_bytes
+from .files import BakeError, sha256_bytes, shown
 from .geometry import face_cross, positions, ranks, vertex_normals
 
 #: Coordinates beyond this magnitude cannot be resolved to a unit in float32 (Embree's precision).
@@ -408,7 +409,7 @@ def _tags(extras_bake: dict, name: str, rules: dict[str, list[str]], skinned: bo
     tags |= {tag for tag, globs in rules.items() for g in globs if fnmatch.fnmatchcase(name, g)}
     unknown = tags - tags_mod.KNOWN
     if unknown:
-        raise BakeError(f"{name}: unknown tag(s) {sorted(unknown)} (known: {sorted(tags_mod.KNOWN)})")
+        raise BakeError(f"{name}: unknown tag(s) {shown(sorted(unknown))} (known: {sorted(tags_mod.KNOWN)})")
     return tags_mod.resolve(tags, skinned)
 
 
@@ -416,9 +417,15 @@ def _obj_document(path: Path) -> gltf.Document:
     """An OBJ as a glTF document: one node per object/group. Missing materials are ignored (AO needs none)."""
     import trimesh
 
+    data = path.read_bytes()
     try:
-        loaded = trimesh.load(path, force="scene", process=False, split_objects=True, split_groups=True,
-                              group_material=False, skip_materials=True)
+        text = data.decode("utf-8-sig")
+    except UnicodeDecodeError:  # an older exporter's Latin-1 names: every byte is a Latin-1 character
+        text = data.decode("latin-1")
+    try:
+        # Given as UTF-8 text: trimesh's own encoding guess needs a package this project does not install.
+        loaded = trimesh.load(io.BytesIO(text.encode("utf-8")), file_type="obj", force="scene", process=False,
+                              split_objects=True, split_groups=True, group_material=False, skip_materials=True)
     except Exception as e:  # trimesh raises many types for malformed files
         raise BakeError(f"{path.name}: cannot read OBJ ({e})") from None
     writer = gltf.Writer()

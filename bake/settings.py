@@ -8,7 +8,7 @@ import types
 import typing
 from typing import Any, TypeVar
 
-from .files import BakeError
+from .files import SHOWN, BakeError, shown
 
 S = TypeVar("S")
 
@@ -23,13 +23,13 @@ def _coerce(value: Any, kind: Any, key: str) -> Any:
         return _coerce(value, kind, key)
     if kind is bool:
         if not isinstance(value, bool):
-            raise ValueError(f"'{key}' must be true or false, got {value!r}")
+            raise ValueError(f"'{key}' must be true or false, got {shown(repr(value))}")
         return value
     if kind is float:
         if isinstance(value, str) and value.strip().lower() in ("inf", "infinity", ".inf"):
             return math.inf
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ValueError(f"'{key}' must be a number, got {value!r}")
+            raise ValueError(f"'{key}' must be a number, got {shown(repr(value))}")
         if math.isnan(value):
             raise ValueError(f"'{key}' must not be NaN")
         return float(value)
@@ -37,13 +37,13 @@ def _coerce(value: Any, kind: Any, key: str) -> Any:
         if isinstance(value, bool) or not isinstance(value, int):
             if isinstance(value, float) and value.is_integer():
                 return int(value)
-            raise ValueError(f"'{key}' must be an integer, got {value!r}")
+            raise ValueError(f"'{key}' must be an integer, got {shown(repr(value))}")
         return value
     if origin is tuple:
         if isinstance(value, str):
             value = [value]
         if not isinstance(value, (list, tuple)) or not all(isinstance(v, str) for v in value):
-            raise ValueError(f"'{key}' must be a list of names, got {value!r}")
+            raise ValueError(f"'{key}' must be a list of names, got {shown(repr(value))}")
         return tuple(value)
     return value
 
@@ -61,16 +61,16 @@ def parse(cls: type[S], values: dict, where: str) -> S:
     `where` names what the values came from (a stage, or an object's extras), for the error line.
     """
     if not isinstance(values, dict):
-        raise BakeError(f"{where}: settings must be a mapping, got {values!r}")
+        raise BakeError(f"{where}: settings must be a mapping, got {shown(repr(values))}")
     hints = _hints(cls)
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(values) - names)
     if unknown:
-        raise BakeError(f"{where}: unknown setting(s) {unknown} (known: {sorted(names)})")
+        raise BakeError(f"{where}: unknown setting(s) {shown(unknown)} (known: {sorted(names)})")
     try:
         return cls(**{k: _coerce(v, hints[k], k) for k, v in values.items()})
-    except ValueError as e:
-        raise BakeError(f"{where}: {e}") from None
+    except ValueError as e:  # a stage's range checks, which may quote the value
+        raise BakeError(f"{where}: {shown(e, 4 * SHOWN)}") from None
 
 
 def as_dict(settings: Any) -> dict:

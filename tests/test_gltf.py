@@ -134,3 +134,23 @@ def json_nested(js: dict, depth: int) -> str:
     import json
 
     return json.dumps(js)[:-1] + ', "extras": ' + "[" * depth + "]" * depth + "}"
+
+
+@pytest.mark.parametrize("length", [124, 304])
+def test_an_image_uri_too_long_for_the_file_system_is_one_short_error_line(tmp_path, length):
+    """A 300-character image file name cannot exist (ENAMETOOLONG): one error line that echoes the URI cut
+    short, not an internal error."""
+    from bake.scene import load_level
+    from conftest import box, glb_bytes
+
+    v, f = box((0, 0, 0), (1, 1, 1))
+    doc = gltf.read(write_level(tmp_path / "l.glb", [{"name": "crate", "vertices": v, "faces": f}]))
+    js = dict(doc.json, images=[{"uri": "x" * (length - 4) + ".png"}], textures=[{"source": 0}],
+              materials=[{"pbrMetallicRoughness": {"baseColorTexture": {"index": 0}}}])
+    js["meshes"][0]["primitives"][0]["material"] = 0
+    (tmp_path / "long.glb").write_bytes(glb_bytes(js, doc.buffers[0]))
+    with pytest.raises(BakeError) as e:
+        load_level(tmp_path / "long.glb")
+    said = str(e.value)
+    assert "\n" not in said and f"({length:,} characters)" in said and len(said) < 200, said
+    assert ("cannot be read (File name too long)" if length > 255 else "not found") in said

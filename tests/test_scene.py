@@ -134,6 +134,17 @@ def test_obj_with_missing_material_library_loads(tmp_path):
     assert {o.name: set(o.tags) for o in level.objects}["plank"] == {"structural"}
 
 
+@pytest.mark.parametrize("encoding", ["latin-1", "utf-8-sig"])
+def test_obj_from_an_older_exporter_loads_whatever_its_encoding(tmp_path, encoding):
+    """Latin-1 names (bytes that are not UTF-8) and a UTF-8 byte-order mark: the objects load, named."""
+    box = trimesh.creation.box()
+    lines = ["mtllib caf\u00e9.mtl", "o caisse_\u00e9tag\u00e8re"] + [f"v {x} {y} {z}" for x, y, z in box.vertices]
+    lines += ["usemtl m\u00e9tal"] + [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in box.faces]
+    (tmp_path / "l.obj").write_bytes(("\n".join(lines) + "\n").encode(encoding))
+    level = load_level(tmp_path / "l.obj")
+    assert [o.name for o in level.objects] == ["caisse_\u00e9tag\u00e8re"] and len(level.objects[0].faces) == 12
+
+
 def test_skinned_mesh_is_posed_by_its_joints(tmp_path):
     """A skinned triangle whose only joint is moved by +5 in x: world positions follow the joint."""
     v, f = quad((0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0))

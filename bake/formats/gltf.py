@@ -17,7 +17,7 @@ from urllib.parse import unquote
 
 import numpy as np
 
-from ..files import BakeError
+from ..files import BakeError, shown
 
 GLB_MAGIC = 0x46546C67
 CHUNK_JSON = 0x4E4F534A
@@ -70,15 +70,18 @@ def _resolve_uri(uri: str, base: Path, what: str, declared: int | None = None, u
             raise BakeError(f"{what}: data URI is not valid base64") from None
     else:
         if ":" in uri.split("/")[0] or uri.startswith("/") or uri.startswith("\\"):
-            raise BakeError(f"{what}: external URI '{uri}' refused (absolute path or scheme)")
-        target = (base / unquote(uri)).resolve()
-        if not target.is_relative_to(base.resolve()):
-            raise BakeError(f"{what}: external URI '{uri}' refused (leaves the level's folder)")
-        if not target.is_file():
-            raise BakeError(f"{what}: external file '{uri}' not found")
-        size = target.stat().st_size
-        with open(target, "rb") as f:
-            data = f.read(-1 if used is None else used)
+            raise BakeError(f"{what}: external URI '{shown(uri)}' refused (absolute path or scheme)")
+        try:
+            target = (base / unquote(uri)).resolve()
+            if not target.is_relative_to(base.resolve()):
+                raise BakeError(f"{what}: external URI '{shown(uri)}' refused (leaves the level's folder)")
+            if not target.is_file():
+                raise BakeError(f"{what}: external file '{shown(uri)}' not found")
+            size = target.stat().st_size
+            with open(target, "rb") as f:
+                data = f.read(-1 if used is None else used)
+        except OSError as e:  # a name too long for the file system, a folder without permission...
+            raise BakeError(f"{what}: external file '{shown(uri)}' cannot be read ({e.strerror})") from None
     if declared is not None and size < declared:
         raise BakeError(f"{what} holds {size} bytes, declares {declared}")
     return data
