@@ -75,7 +75,7 @@ stages:
     max_samples: 1024
     seed: 0
     inside_threshold: 0.1  # nodes whose probe rays hit closed back faces more often are inside the object
-                           # (or on its surface) and take the mean of their outside neighbours
+                           # and take the mean of their outside neighbours (a node on its surface is not)
 
   # Character AO (docs/stages.md, "character_ao"): ellipsoids on each character's primary bones and the unit sphere's
   # 2-term zonal-harmonics table, OUT/characters/zh_table.exr (one row of float R = a, G = b over

@@ -57,31 +57,40 @@ def reference(vertices, faces, normals, count, rays, distance, falloff, rng):
     centre = (vertices.min(0) + vertices.max(0)) / 2
     scene = _embree(vertices - centre, faces)
     org = (pos - centre + geo * 1e-4 * max(1.0, np.abs(vertices).max())).astype(np.float32)
-    t, b = _frames(nrm)
-
-    def directions(k):
-        u1, u2 = rng.random((count, k)), rng.random((count, k))
-        r, phi = np.sqrt(u1), 2 * np.pi * u2
-        z = np.sqrt(np.maximum(0, 1 - u1))
-        d = r[..., None] * (np.cos(phi)[..., None] * t[:, None] + np.sin(phi)[..., None] * b[:, None]) + \
-            z[..., None] * nrm[:, None]
-        return d.reshape(-1, 3).astype(np.float32)
-
     # Visibility: a point whose probe rays (its hemisphere) mostly hit back faces first lies under another
     # part of the object (inside it, or under a face on its own plane), where no player sees it.
-    probe = directions(PROBES)
+    probe = directions(rng, nrm, PROBES)
     out = scene.run(np.repeat(org, PROBES, 0), probe, query="INTERSECT", output=1)
     prim = out["primID"]
     front = cross * np.sign(np.einsum("ij,ij->i", cross, normals[faces].sum(1)))[:, None]
     back = np.zeros(len(prim), bool)
     back[prim >= 0] = np.einsum("ij,ij->i", probe[prim >= 0], front[prim[prim >= 0]]) > 0
     visible = back.reshape(count, PROBES).mean(1) <= 0.5
-    dirs = directions(rays)
+    ao, se = trace(scene, org, nrm, rays, distance, falloff, rng)
+    return face, bary, ao, se, visible
+
+
+def directions(rng: np.random.Generator, nrm: np.ndarray, k: int) -> np.ndarray:
+    """k cosine-weighted random directions about each unit normal (n, 3): float32 (n k, 3), point-major."""
+    t, b = _frames(nrm)
+    u1, u2 = rng.random((len(nrm), k)), rng.random((len(nrm), k))
+    r, phi = np.sqrt(u1), 2 * np.pi * u2
+    z = np.sqrt(np.maximum(0, 1 - u1))
+    d = r[..., None] * (np.cos(phi)[..., None] * t[:, None] + np.sin(phi)[..., None] * b[:, None]) + \
+        z[..., None] * nrm[:, None]
+    return d.reshape(-1, 3).astype(np.float32)
+
+
+def trace(scene, org: np.ndarray, nrm: np.ndarray, rays: int, distance: float, falloff: float,
+          rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """(AO, its standard error) at float32 origins (n, 3) in `scene`'s frame with unit normals (n, 3):
+    1 - mean (1 - t/D)^p over `rays` cosine-weighted random directions, straight embreex DISTANCE queries."""
+    dirs = directions(rng, nrm, rays)
     tfar = np.full(len(dirs), distance, np.float32)
     hit_t = scene.run(np.repeat(org, rays, 0), dirs, dists=tfar, query="DISTANCE")
-    hit_t = np.minimum(hit_t, distance).reshape(count, rays)
+    hit_t = np.minimum(hit_t, distance).reshape(len(org), rays)
     w = np.where(hit_t < distance, np.clip(1 - hit_t / distance, 0, 1) ** falloff, 0.0)
-    return face, bary, 1 - w.mean(1), w.std(1, ddof=1) / np.sqrt(rays), visible
+    return 1 - w.mean(1), w.std(1, ddof=1) / np.sqrt(rays)
 
 
 def _lightmap(doc, prim_json):

@@ -11,6 +11,7 @@ import pytest
 import trimesh
 
 from bake.ao import analytic, estimator, sampling
+from bake.raytrace import rays
 from bake import config, fields, pipeline, tasks as tasks_mod
 from bake.formats import gltf
 from bake.fields import field as field_mod, grid as grid_mod, stage as ao_fields
@@ -623,3 +624,26 @@ def test_inside_nodes_take_the_mean_of_their_outside_neighbours(tmp_path):
             ring += 1
             np.testing.assert_allclose(values[i], values[out].mean(axis=0), atol=1e-6)
     assert ring > 0 and np.all(values[inside, 3] > 0.2)
+
+
+def test_nodes_on_a_props_surface_are_receivers():
+    """A 1 m cube (closed). Nodes exactly on it (a grid aligned with it puts them there) see the cube from
+    the outside: on a face half the sphere is the cube's (rays into it meet it at t = 0, w = 1; the rest
+    leave it), on an edge a quarter, at a corner an eighth, so Vbar = 1/2, 3/4, 7/8 exactly for any D and
+    falloff, whichever face the engine names at an edge. Only nodes strictly inside are inside: of the
+    aligned 5^3 lattice over it (0.25 m), its 3^3 interior. The bound: each value is a mean of N binary
+    draws, 4.5 binomial sigmas at most (QMC does better)."""
+    cube = trimesh.creation.box((1.0, 1.0, 1.0))
+    scene = rays.build_scene([(cube.vertices, cube.faces, cube.vertex_normals)])
+    s = ao_fields.Settings(samples=256, distance=2.0)
+    on = np.array([[0.0, 0.25, 0.5], [-0.5, 0.0, 0.25], [0.0, 0.5, 0.5], [0.5, 0.25, -0.5], [0.5, 0.5, 0.5],
+                   [-0.5, -0.5, 0.5]])
+    exact = np.array([0.5, 0.5, 0.75, 0.75, 0.875, 0.875])
+    vis = ao_fields.visibility(scene, on, s, np.uint64(3))
+    assert not vis.inside.any()
+    tol = 4.5 * np.sqrt(exact * (1 - exact) / vis.samples)
+    assert np.all(np.abs(vis.values[:, 3] - exact) <= tol), (vis.values[:, 3], tol)
+    axis = np.linspace(-0.5, 0.5, 5)
+    lattice = np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), -1).reshape(-1, 3)
+    inside = ao_fields.visibility(scene, lattice, s, np.uint64(3)).inside
+    np.testing.assert_array_equal(inside, np.all(np.abs(lattice) < 0.49, axis=1))

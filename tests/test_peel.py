@@ -97,10 +97,13 @@ def test_sphere_over_plane_peel_within_its_derived_bound(height):
 
 
 def _engine_answers(parts, points, dirs, normals=None, **kw):
+    """(t, prim) of the peel and of Embree under the contact rule (`rays.intersect`), each (n, k)."""
     scene = rays.build_scene(parts)
     local = scene.to_local(points) if normals is None else rays.offset_origins(scene.to_local(points), normals)
     peeled = peel.Engine(scene.vertices, scene.faces, **kw).intersect_along(local, dirs, math.inf, normals)
-    return peeled, scene.engine.intersect_along(local, dirs, math.inf)
+    n, k = len(local), len(dirs)
+    t, prim = rays.intersect(scene, np.repeat(local, k, axis=0), np.tile(np.float32(dirs), (n, 1)), math.inf)
+    return peeled, (t.reshape(n, k), prim.reshape(n, k))
 
 
 def test_receivers_on_an_occluder_and_coplanar_layers():
@@ -149,7 +152,8 @@ def test_an_edge_neighbour_behind_a_nearer_occluder():
 def test_a_receiver_on_another_surface():
     """A box standing on the floor: receivers on its side faces at the floor lie on the floor's plane. The
     peel occludes the directions entering the floor's front (below it) and not those leaving it (Embree,
-    like Cycles, reports t = 0 hits for both); receivers at the box's top corners lie just off the
+    like Cycles, reports t = 0 hits for both; under the contact rule, rays answer as the peel does);
+    receivers at the box's top corners lie just off the
     neighbouring top face, which occludes nothing (the exact inside test, not the pixel centre's)."""
     floor = quad((-3, -3, 0), (3, -3, 0), (3, 3, 0), (-3, 3, 0))
     crate = trimesh.creation.box((1.0, 1.0, 1.0))
@@ -159,7 +163,8 @@ def test_a_receiver_on_another_surface():
     pts = np.r_[np.c_[np.full(10, 0.5), ys, np.zeros(10)], np.c_[np.full(10, 0.5), ys, np.ones(10)]]
     nrm = np.tile([1.0, 0.0, 0.0], (20, 1))
     dirs = np.array([[0.6, 0.0, -0.8], [0.6, 0.0, 0.8], [0.8, 0.6, 0.0]], np.float32)
-    (t, prim), _ = _engine_answers(parts, pts, dirs, nrm)
+    (t, prim), (t_ray, prim_ray) = _engine_answers(parts, pts, dirs, nrm)
+    np.testing.assert_array_equal(prim >= 0, prim_ray >= 0)  # the ray backend's contact rule is the same
     floor_hit = prim[:10] >= 0
     assert np.all(floor_hit[:, 0]) and np.all(t[:10, 0] < 1e-4), "below the floor: occluded at t = 0"
     assert not floor_hit[:, 1:].any(), "leaving the floor's plane upward or level: free"

@@ -7,7 +7,7 @@ import pytest
 
 from bake.ao import analytic, estimator, sampling
 from bake.raytrace import rays
-from conftest import assert_within_error, quad
+from conftest import assert_within_error, grid, quad
 
 
 class BruteForce:
@@ -38,11 +38,6 @@ class BruteForce:
 
     def first_hit(self, origins, dirs, limit):
         return self.intersect(origins, dirs, limit)[0]
-
-    def intersect_along(self, points, dirs, limit, normals=None):
-        n, k = len(points), len(dirs)
-        t, prim = self.intersect(np.repeat(points, k, axis=0), np.tile(dirs, (n, 1)), limit)
-        return t.reshape(n, k), prim.reshape(n, k)
 
 
 @pytest.fixture
@@ -89,3 +84,56 @@ def test_shared_directions_agree_with_independent_rays(brute):
         np.testing.assert_array_equal(t, t1.reshape(50, 32))
         np.testing.assert_array_equal(back, back1.reshape(50, 32))
         assert (t < 10.0).any() and not back.any()
+
+
+@pytest.mark.parametrize("backend", ["embree", "brute"])
+def test_the_contact_rule_is_the_same_for_every_query_and_backend(backend, brute):
+    """A crate (closed) standing on a floor (open). From points on the crate's side at the floor (offset
+    off the side, so on the floor's plane) a ray into the floor is occluded at t ~ 0, one leaving it is not;
+    from points exactly on the crate's bottom edge (as a field node on a face can be), a ray into the crate
+    or into the floor is occluded and one into open space is not, whichever face the engine names at the
+    edge. OCCLUDED, DISTANCE and INTERSECT queries, and shared directions, give the same answers."""
+    floor = quad((-3, -3, 0), (3, -3, 0), (3, 3, 0), (-3, 3, 0))
+    import trimesh
+
+    crate = trimesh.creation.box((1.0, 1.0, 1.0))
+    crate.apply_translation((0.0, 0.0, 0.5))
+    scene = rays.build_scene([(floor[0], floor[1], np.tile([0, 0, 1.0], (4, 1))),
+                              (crate.vertices, crate.faces, crate.vertex_normals)], backend)
+    ys = np.linspace(-0.45, 0.45, 7)
+    side = rays.offset_origins(scene.to_local(np.c_[np.full(7, 0.5), ys, np.zeros(7)]), np.tile([1.0, 0, 0], (7, 1)))
+    edge = scene.to_local(np.c_[np.full(7, 0.5), ys, np.zeros(7)])
+    dirs = np.float32([[0.6, 0, -0.8], [0.6, 0, 0.8], [0.8, 0.6, 0], [-0.6, 0, 0.8], [-0.6, 0, -0.8]])
+    # Expected, per direction: into the floor; up and out; level along the floor; up into the crate;
+    # down under the crate (into the floor). The side points' rays into the crate are below their horizon.
+    want = {"side": np.array([True, False, False]), "edge": np.array([True, False, False, True, True])}
+    for name, points, k in (("side", side, 3), ("edge", edge, 5)):
+        o = np.repeat(points, k, axis=0)
+        d = np.tile(dirs[:k], (len(points), 1))
+        occ = rays.occluded(scene, o, d, 10.0)
+        t = rays.first_hit(scene, o, d, 10.0)
+        t_hit, back = rays.hits(scene, o, d, 10.0)
+        expected = np.tile(want[name], len(points))
+        assert np.array_equal(occ, expected), (name, occ.reshape(-1, k))
+        assert np.array_equal(t < 10.0, expected) and np.array_equal(t_hit < 10.0, expected), name
+        assert np.all(t[expected] < 1e-3) and not back.any(), name  # at the contact, and no back face
+        t_along, _ = rays.hits_along(scene, points, dirs[:k], 10.0)
+        assert np.array_equal(t_along.ravel() < 10.0, expected), name
+    # Beyond the band nothing changes: the crate's far side from a point in front of it is a plain hit.
+    far = rays.first_hit(scene, scene.to_local(np.array([[2.0, 0.0, 0.5]])), np.float32([[-1.0, 0, 0]]), 10.0)
+    np.testing.assert_allclose(far, 1.5, atol=1e-5)
+
+
+def test_faces_lying_on_another_surface_are_covered():
+    """A closed wall standing on an open floor: the wall's bottom faces lie on the floor facing into it and
+    are covered; no other face of the wall is (its side faces meet the floor only along an edge). The
+    floor's faces under the wall are inside the wall (the inside probes' business), not covered."""
+    import trimesh
+
+    floor_v, floor_f, floor_n = grid(8, -2, 2, -2, 2)
+    wall = trimesh.creation.box(bounds=[[-1.0, -0.25, 0.0], [1.0, 0.25, 1.0]])
+    parts = [(floor_v, floor_f, floor_n), (wall.vertices, wall.faces, wall.vertex_normals)]
+    scene = rays.build_scene(parts)
+    on_wall = rays.covered_faces(scene, wall.vertices, wall.faces, wall.vertex_normals)
+    np.testing.assert_array_equal(on_wall, wall.face_normals[:, 2] < -0.9)
+    assert not rays.covered_faces(scene, floor_v, floor_f, floor_n).any()

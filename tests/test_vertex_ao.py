@@ -433,3 +433,25 @@ def test_max_error_and_coarse_are_judged_after_the_bake(tmp_path):
     rep = pipeline.run(again)
     assert rep["stages"]["vertex_ao"]["totals"]["cached"] == 1 and rep["stages"]["lightmap_ao"]["status"] == "skipped"
     assert "prop" in read_ao(tmp_path / "out" / "level.glb") and not any("prop: per-vertex" in w for w in rep["warnings"])
+
+
+def test_contact_vertices_read_half_with_the_point_method(tmp_path):
+    """A one-sided wall (facing +y) standing on a floor (a grid, facing +z), both structural. A floor
+    vertex on the wall's foot lies on the wall's plane inside its extent: under the contact rule every ray
+    into the wall's front meets it at t = 0 (w = 1), as from a point just in front of it, and nothing else
+    occludes, so AO is exactly 1/2 for any D and falloff; a wall vertex on the floor likewise (every ray
+    going down enters the floor's front at t = 0). Embree's either-way t = 0 hits read them near 0."""
+    floor_v, floor_f, floor_n = grid(8, -1, 1, -1, 1)
+    # Two quads, so the wall has a vertex (0, 0, 0) on the foot away from its ends.
+    wall_v = np.array([[-1, 0, 0], [1, 0, 0], [1, 0, 1], [-1, 0, 1], [0, 0, 0], [0, 0, 1]], float)
+    wall_f = np.array([[0, 4, 5], [0, 5, 3], [4, 1, 2], [4, 2, 5]])
+    objs = [{"name": "floor", "vertices": floor_v, "faces": floor_f, "normals": floor_n, "tags": ["structural"]},
+            {"name": "wall", "vertices": wall_v, "faces": wall_f, "normals": np.tile([0, 1.0, 0], (6, 1)),
+             "tags": ["structural"]}]
+    baked = bake_objects(tmp_path, objs, samples=256, method="point", distance=2.0)
+    f, w = baked["floor"], baked["wall"]
+    foot = (np.abs(f.vertices[:, 1]) < 1e-9) & (np.abs(f.vertices[:, 0]) < 0.99)
+    base = np.flatnonzero((np.abs(w.vertices[:, 2]) < 1e-9) & (np.abs(w.vertices[:, 0]) < 0.99))
+    assert foot.sum() == 7 and len(base) == 1
+    assert_within_error(f.ao[foot], f.se[foot], f.samples[foot], 0.5, 0.5, "floor at the wall's foot")
+    assert_within_error(w.ao[base], w.se[base], w.samples[base], 0.5, 0.5, "wall on the floor")

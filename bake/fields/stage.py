@@ -50,10 +50,11 @@ class Settings(estimator.RaySettings):
 
     `distance` is the field's reach D (world units, finite): the box is the object's bounds grown by D.
     `inside_threshold`: a node whose 16 probe rays hit closed back faces more often than this is inside
-    the object and is filled from its outside neighbours (None: no test, every node is traced). Lower than
-    the surface stages' 0.5: a node on a face's plane (a table's legs standing on the floor plane, aligned
-    sizes) sends about half its rays into the object; its value is neither side's, and interpolated it
-    darkens the floor around the leg (market table_00 at 0.125 m voxels: floor RMSE 0.024 at 0.5, 0.012 at 0.1).
+    the object and is filled from its outside neighbours (None: no test, every node is traced). A node on
+    the object's surface (aligned sizes put whole faces of nodes there) is a receiver, not inside: under
+    the contact rule its rays into the object meet it at t = 0 and the others leave it, so a face node
+    reads Vbar = 1/2, an edge node 3/4, and the contact shadow at a prop's foot does not depend on where
+    the grid lands.
     """
 
     receivers: tuple[str, ...] = ("field",)
@@ -165,17 +166,15 @@ def visibility(scene: rays.RayScene, points: np.ndarray, s: Settings, key: np.ui
     """The encoded visibility moments at world points (n, 3) against `scene` (the field's nodes, or any
     point a test wants the 2-band value of without a grid). Points inside (`inside_threshold`) cast no AO
     rays and read the identity here; `bake` fills them. A point's rays depend on its index and `key`."""
+    # Rays start at the node itself. A node on a face's plane (aligned sizes make that common) is on the
+    # surface, a receiver like a point just outside it: the contact rule (`rays.contacts`) counts the face
+    # for the rays going into the object and carries the others past, so it is not taken as inside.
     origins = scene.to_local(points)
-    # Each ray starts a few ULPs along its own direction (`rays.offset_step`): a node that happens to lie
-    # on a face's plane (aligned sizes make that common) then sees the face from the side each ray leaves
-    # to, as a point just off it would, instead of Embree's either-way hit at t = 0.
-    steps = rays.offset_step(np.abs(origins).max(axis=1, initial=0.0))
 
     def rays_for(net: np.ndarray | sampling.Sequence, rotations: np.uint64) -> estimator.RaysFor:
         def make(chunk: np.ndarray, replicate_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             dirs = sampling.sphere_directions(*sampling.pass_samples(net, rotations, chunk, replicate_ids))
-            per = len(dirs) // max(len(chunk), 1)
-            return np.repeat(origins[chunk], per, axis=0) + dirs * np.repeat(steps[chunk], per)[:, None], dirs
+            return np.repeat(origins[chunk], len(dirs) // max(len(chunk), 1), axis=0), dirs
         return make
 
     n = len(points)

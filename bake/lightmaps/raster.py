@@ -123,12 +123,14 @@ def _clip_cells(tri, lo, nx, ny, width, min_area, texel, face, corners, area):  
     return n
 
 
-def rasterize(lay: Layout) -> Footprint:
-    """The covered texels of `lay` and their footprints (conservative: any nonzero overlap counts)."""
+def rasterize(lay: Layout, hidden: np.ndarray | None = None) -> Footprint:
+    """The covered texels of `lay` and their footprints (conservative: any nonzero overlap counts).
+    hidden: per face of `lay`, faces left out of every footprint (`rays.covered_faces`); their texels are
+    filled like padding."""
     tri = lay.uv[lay.faces]
     signed = _cross(tri[:, 0], tri[:, 1], tri[:, 2]) / 2
     usable = (np.abs(signed) > MIN_AREA) & (lay.chart >= 0)
-    faces = np.flatnonzero(usable)
+    faces = np.flatnonzero(usable & (True if hidden is None else ~hidden))
     tri = tri[faces]
     tri[signed[faces] < 0] = tri[signed[faces] < 0][:, ::-1]  # counter-clockwise, so "inside" is "left"
     texel, face, corners, area = [], [], [], []

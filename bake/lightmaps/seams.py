@@ -51,10 +51,12 @@ def _taps(points: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.n
     return np.stack(ids, 1), np.stack(ws, 1)
 
 
-def find(obj: SceneObject, lay: Layout) -> Seams:
-    """The seams of `obj` under `lay`, sampled two points per texel of edge length."""
+def find(obj: SceneObject, lay: Layout, hidden: np.ndarray | None = None) -> Seams:
+    """The seams of `obj` under `lay`, sampled two points per texel of edge length. hidden: per face,
+    faces nobody sees (`rays.covered_faces`), whose edges are no seam: a wall's base is not blended with
+    its bottom on the floor."""
     _, canon = unique_vertices(obj)
-    usable = np.flatnonzero(lay.chart >= 0)
+    usable = np.flatnonzero((lay.chart >= 0) & (True if hidden is None else ~hidden))
     lv = np.concatenate([lay.faces[usable][:, [a, b]] for a, b in ((0, 1), (1, 2), (2, 0))])
     cv = canon[lay.vmap[lv]]
     flip = cv[:, 0] > cv[:, 1]

@@ -127,7 +127,7 @@ class Result(Cost):
                 "invalid_unresolved": int(unresolved),
                 "padding_texels": int(np.count_nonzero(flags & PADDING)),
                 "zero_area_uv_faces": self.stats["zero_area_uv_faces"],
-                "seams_before": self.stats["seams_before"], "seams_after": self.stats["seams_after"],
+                "covered_faces": self.stats["covered_faces"], "seams_before": self.stats["seams_before"], "seams_after": self.stats["seams_after"],
                 "phase_seconds": self.phases}, noise=self.se, representation=self.representation)
 
     @property
@@ -185,7 +185,10 @@ def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = Non
     clock.lap("charts")
     scene = scene or tasks_mod.occluder_scene(task.scene_objects)
     clock.lap("scene")
-    fp = raster.rasterize(lay)
+    # Faces lying on another surface (a wall's bottom on the floor) are seen by nobody: left out of the
+    # footprints, so a texel straddling the contact reads the face above, not open space under the floor.
+    hidden = rays.covered_faces(scene, obj.vertices, obj.faces, obj.normals)
+    fp = raster.rasterize(lay, hidden)
     pt = raster.patches(fp, obj, lay, scene.centre)
     clock.lap("raster")
     key = sampling.object_key(s.seed, task.name)
@@ -224,14 +227,14 @@ def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = Non
     image, known = fill.dilate(image.reshape(h, w), covered, s.padding)
     flags.reshape(h, w)[known & ~covered] = PADDING
     clock.lap("fill")
-    seam = seams.find(obj, lay)
+    seam = seams.find(obj, lay, hidden)
     before = seams.discontinuity(seam, image)
     image = np.clip(seams.reduce(seam, image, covered), 0.0, 1.0)
-    stats = {"zero_area_uv_faces": fp.zero_area_faces, "seams_before": before,
+    stats = {"zero_area_uv_faces": fp.zero_area_faces, "covered_faces": int(hidden.sum()), "seams_before": before,
              "seams_after": seams.discontinuity(seam, image)}
     clock.lap("seams")
     image = image.astype(np.float32)
-    representation, check_rays = check_error(task, lay, image, scene, jobs, progress)
+    representation, check_rays = check_error(task, lay, image, scene, jobs, progress, ~hidden)
     clock.lap("check")
     return Result(lay, image, flags.reshape(h, w), fp.texels, values[:, 1].astype(np.float32),
                   samples.astype(np.int32), stats, clock.seconds, representation, warnings=warnings,
@@ -239,16 +242,17 @@ def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = Non
 
 
 def check_error(task: Task, lay: charts.Layout, image: np.ndarray, scene: rays.RayScene, jobs: int = 1,
-                progress: Callable[[int], None] | None = None) -> tuple[dict, int]:
+                progress: Callable[[int], None] | None = None, seen: np.ndarray | None = None) -> tuple[dict, int]:
     """The representation error a user sees (`surface.held_out_error`): the lightmap read bilinearly at
-    held-out points of the object's surface (spread over the layout's own triangles, read at their
-    lightmap UVs) against AO traced there with the stage's settings."""
+    held-out points of the object's surface (spread over the layout's own triangles, `seen` of them when
+    given, read at their lightmap UVs) against AO traced there with the stage's settings."""
     obj, s = task.subject, task.settings
+    faces = lay.faces if seen is None else lay.faces[seen]
 
     def read(pts: surface.Points) -> np.ndarray:
-        return images.bilinear(image, np.einsum("pc,pcd->pd", pts.bary, lay.uv[lay.faces[pts.face]]))
+        return images.bilinear(image, np.einsum("pc,pcd->pd", pts.bary, lay.uv[faces[pts.face]]))
 
-    return surface.held_out_error(scene, obj.vertices[lay.vmap], lay.faces, obj.normals[lay.vmap], read, s,
+    return surface.held_out_error(scene, obj.vertices[lay.vmap], faces, obj.normals[lay.vmap], read, s,
                                   s.check_points, task.name, jobs, progress)
 
 

@@ -39,13 +39,3 @@ class Engine:
         out = self.embree.run(origins, dirs, dists=cap, query="INTERSECT", output=1)
         prim = out["primID"]
         return np.where(prim >= 0, np.minimum(out["tfar"], cap), cap), prim
-
-    def intersect_along(self, points: np.ndarray, dirs: np.ndarray, limit: float,
-                        normals: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """`intersect` of every point (n, 3) along every shared direction (k, 3): (t, prim), each (n, k).
-        Embree has no use for the shared directions (it casts the n k rays as independent ones) nor for
-        the normals (rays need no depth bias)."""
-        n, k = len(points), len(dirs)
-        t, prim = self.intersect(np.repeat(np.asarray(points, np.float32), k, axis=0),
-                                 np.tile(np.asarray(dirs, np.float32), (n, 1)), limit)
-        return t.reshape(n, k), prim.reshape(n, k)

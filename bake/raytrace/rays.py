@@ -7,7 +7,8 @@ default engine; another registers in BACKENDS. Queries take independent rays (or
 (n, 3) each) or, for a rasterising backend, receivers along shared directions (`intersect_along`).
 Ray origins leave the surface by an integer ULP offset along the normal (Waechter & Binder, "A Fast and
 Robust Method for Avoiding Self-Intersection", Ray Tracing Gems ch. 6), which scales with the
-coordinate's magnitude, unlike a constant epsilon.
+coordinate's magnitude, unlike a constant epsilon. Every query follows one contact rule (`contacts`): a
+surface through a ray's origin (a wall's foot on the floor) counts only where the ray goes into it.
 """
 from __future__ import annotations
 
@@ -49,9 +50,13 @@ class Engine(Protocol):
     def intersect(self, origins: np.ndarray, dirs: np.ndarray, limit: float) -> tuple[np.ndarray, np.ndarray]:
         """(`first_hit` distances, the triangle index hit, -1 for none) per ray."""
 
+
+class AlongEngine(Protocol):
+    """A rasterising backend's one query: receivers along shared directions."""
+
     def intersect_along(self, points: np.ndarray, dirs: np.ndarray, limit: float,
                         normals: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """`intersect` of each point (n, 3) along each shared direction (k, 3): (t, prim), each (n, k).
+        """First hit of each point (n, 3) along each shared direction (k, 3): (t, prim), each (n, k).
         normals: the points' surface normals (n, 3) or None, for a rasterising backend's depth bias."""
 
 
@@ -135,18 +140,16 @@ AO_BACKENDS = ("ray", "ray-shared", "peel")
 BACKEND_MODULES = {"peel": "bake.raytrace.peel"}
 
 
-def along_engine(scene: RayScene, backend: str = "ray", resolution: int | None = None,
-                 distance: float = math.inf):
-    """The engine answering `scene`'s shared-direction queries: its own (`ray`, `ray-shared`), or a
-    depth-peel engine of its triangles (`bake.raytrace.peel.Engine`: `resolution` pixels across the scene's largest
-    side, else h = D / 16 for the stage's cutoff `distance`), built once per (resolution, distance)."""
-    if backend != "peel":
-        return scene.engine
+def along_engine(scene: RayScene, backend: str, resolution: int | None = None,
+                 distance: float = math.inf) -> AlongEngine:
+    """The shared-direction engine of an optional backend (BACKEND_MODULES: "peel", the depth-peel engine
+    of `scene`'s triangles, `resolution` pixels across the scene's largest side, else h = D / 16 for the
+    stage's cutoff `distance`), built once per (backend, resolution, distance)."""
     key = (backend, resolution, distance)
     if key not in scene.engines:
-        peel = importlib.import_module(BACKEND_MODULES[backend])
-        scene.engines[key] = peel.Engine(scene.vertices, scene.faces, resolution, front=scene.front,
-                                         distance=distance)
+        module = importlib.import_module(BACKEND_MODULES[backend])
+        scene.engines[key] = module.Engine(scene.vertices, scene.faces, resolution, front=scene.front,
+                                           distance=distance)
     return scene.engines[key]
 
 
@@ -213,17 +216,147 @@ def offset_step(magnitude: np.ndarray) -> np.ndarray:
     return np.where(big < _ORIGIN, _FLOAT_SCALE, _INT_SCALE * np.spacing(big)).astype(np.float32)
 
 
+#: The contact window around each ray's origin, in origin offsets (`offset_step`): from half an offset
+#: behind it (its own surface lies a whole offset behind) to CONTACT_AHEAD ahead. A surface crossing the
+#: ray there is one the origin lies on (a wall's foot on the floor), judged by `contacts`.
+CONTACT_BEHIND, CONTACT_AHEAD = np.float32(0.5), np.float32(2.0)
+#: How many surfaces through one origin a ray is carried past (a corner of three planes needs three).
+CONTACT_ROUNDS = 4
+
+
+def _window(origins: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per ray origin (n, 3) float32: (how far behind, how far ahead) its contact window reaches."""
+    step = offset_step(np.abs(np.asarray(origins, np.float32)).max(axis=1))
+    return CONTACT_BEHIND * step, CONTACT_AHEAD * step
+
+
+def _in_contact(scene: RayScene, origins: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+    """Whether a surface crosses each ray within its contact window: one short occlusion query over the
+    longest window (a longer one only sends more rays to `contacts`, which is exact)."""
+    behind, ahead = _window(origins)
+    if not len(origins):
+        return np.zeros(0, bool)
+    start = (origins - dirs * behind[:, None]).astype(np.float32)
+    return scene.engine.occluded(start, dirs, float((behind + ahead).max()))
+
+
+def contacts(scene: RayScene, origins: np.ndarray, dirs: np.ndarray,
+             limit: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(first-hit distance capped at `limit`, triangle or -1, whether that hit is a contact) per ray under
+    the one contact rule of every query (the depth peel's too). A surface crossing the ray within its
+    contact window (Embree, like Cycles, may report t ~ 0 either way, or not at all, for a ray from a point
+    on a surface: a wall's foot vertex lies on the floor's plane) is one the origin lies on: it counts only
+    where the ray goes into something there. Into an open surface is into its front (dir . front < 0,
+    the peel's rule). Into a closed piece is where the ray is inside it just past the crossing (asked
+    again unbounded, its first hit is that piece's back face): the face the engine names at an edge or a
+    corner says nothing (a ray grazing a crate's edge enters the front of one face and stays outside),
+    and a crossing named on an open surface may be where a closed piece begins too (a crate's foot on the
+    floor). Leaving one solid into another it overlaps is not going into (a buried point stays buried).
+    A crossing the ray goes into nothing at is passed, up to CONTACT_ROUNDS of them; past the window,
+    hits are the engine's as they are."""
+    n = len(origins)
+    cap = np.float32(min(float(limit), float(MISS)))
+    behind, ahead = _window(origins)
+    step = behind / CONTACT_BEHIND
+    t, prim, touching = np.full(n, cap, np.float32), np.full(n, -1, np.int64), np.zeros(n, bool)
+    at = -behind  # where each ray's current segment starts, along it from its origin
+    todo = np.arange(n)
+    reach = float(min(float(limit) + float(behind.max(initial=0)), float(MISS)))
+    for round_ in range(CONTACT_ROUNDS + 1):
+        if not todo.size:
+            break
+        seg, tri = scene.engine.intersect((origins[todo] + dirs[todo] * at[todo, None]).astype(np.float32),
+                                          dirs[todo], reach)
+        crossing = at[todo] + seg
+        found = (tri >= 0) & (crossing < cap)
+        contact = found & (crossing < ahead[todo]) & (round_ < CONTACT_ROUNDS)
+        done = todo[~contact]
+        t[done] = np.where(found[~contact], np.maximum(crossing[~contact], 0), cap)
+        prim[done] = np.where(found[~contact], tri[~contact], -1)
+        todo, crossing, tri = todo[contact], crossing[contact], tri[contact]
+        past = crossing + step[todo] / 4  # just past the crossing
+        into = (scene.piece[tri] < 0) & (np.einsum("ij,ij->i", dirs[todo], scene.front[tri]) < 0)
+        if (~into).any():
+            c = np.flatnonzero(~into)
+            after = scene.engine.intersect((origins[todo[c]] + dirs[todo[c]] * past[c, None]).astype(np.float32),
+                                           dirs[todo[c]], math.inf)[1]
+            same = (scene.piece[tri[c]] < 0) | (scene.piece[np.maximum(after, 0)] == scene.piece[tri[c]])
+            into[c] = back_faces(scene, dirs[todo[c]], after) & same
+        hit = todo[into]
+        t[hit], prim[hit], touching[hit] = np.maximum(crossing[into], 0), tri[into], True
+        at = at.copy()
+        at[todo[~into]] = past[~into]
+        todo = todo[~into]
+    return t, prim, touching
+
+
+def _intersect(scene: RayScene, origins: np.ndarray, dirs: np.ndarray,
+               limit: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`intersect` and whether each hit is a contact (`contacts`)."""
+    near = _in_contact(scene, origins, dirs)
+    t, prim = scene.engine.intersect(origins, dirs, limit)
+    touching = np.zeros(len(t), bool)
+    idx = np.flatnonzero(near)
+    if idx.size:
+        t[idx], prim[idx], touching[idx] = contacts(scene, origins[idx], dirs[idx], limit)
+    return t, prim, touching
+
+
+def intersect(scene: RayScene, origins: np.ndarray, dirs: np.ndarray, limit: float) -> tuple[np.ndarray, np.ndarray]:
+    """(first-hit distance capped at `limit`, the triangle hit or -1) per ray, under the contact rule
+    (`contacts`). origins: (n, 3) float32 in the scene's frame; dirs: (n, 3) unit float32; limit: world
+    units (inf ok)."""
+    return _intersect(scene, origins, dirs, limit)[:2]
+
+
+def covered_faces(scene: RayScene, vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """Per face of a receiver (world vertices (n, 3), faces (m, 3), vertex normals (n, 3)): whether it lies
+    flat on another surface, facing into it (a wall's bottom on the floor, a crate's on the ground), bool
+    (m,): a ray from its centroid along its front goes into a surface at once under the contact rule.
+    Nothing sees such a face; a texel of it read beside the face above would carry its open-space AO into
+    the contact."""
+    if not len(faces):
+        return np.zeros(0, bool)
+    front = _front(np.asarray(vertices, np.float64), faces, np.asarray(normals, np.float64))
+    length = np.linalg.norm(front, axis=1, keepdims=True)
+    dirs = np.where(length > 0, front / np.maximum(length, 1e-300), 0).astype(np.float32)
+    centroid = scene.to_local(np.asarray(vertices, np.float64)[faces].mean(axis=1))
+    _, ahead = _window(centroid)
+    _, prim, touching = _intersect(scene, centroid, dirs, float(ahead.max()))
+    # A face inside a closed piece (a floor through a box) is inside, not covered: the probes find it.
+    inside = back_hits(scene, offset_origins(centroid, dirs), dirs, math.inf)
+    return touching & (prim >= 0) & (length[:, 0] > 0) & ~inside
+
+
 def first_hit(scene: RayScene, origins: np.ndarray, dirs: np.ndarray, limit: float) -> np.ndarray:
-    """Distance to the first hit along each ray, capped at `limit` (no hit within it: `limit`).
+    """Distance to the first hit along each ray, capped at `limit` (no hit within it: `limit`), under the
+    contact rule: the rays a surface crosses near their origin are asked by `contacts`, the others by the
+    engine's distance query.
 
     origins: (n, 3) float32 in the scene's frame; dirs: (n, 3) unit float32; limit: world units (inf ok).
     """
-    return scene.engine.first_hit(origins, dirs, limit)
+    near = _in_contact(scene, origins, dirs)
+    t = np.empty(len(origins), np.float32)
+    far = np.flatnonzero(~near)
+    t[far] = scene.engine.first_hit(origins[far], dirs[far], limit)
+    idx = np.flatnonzero(near)
+    if idx.size:
+        t[idx] = contacts(scene, origins[idx], dirs[idx], limit)[0]
+    return t
 
 
 def occluded(scene: RayScene, origins: np.ndarray, dirs: np.ndarray, limit: float) -> np.ndarray:
-    """Whether each ray hits anything within `limit` world units, bool (n,)."""
-    return scene.engine.occluded(origins, dirs, limit)
+    """Whether each ray hits anything within `limit` world units, bool (n,), under the contact rule: the
+    rays a surface crosses near their origin are asked by `contacts`, the others by the engine's occlusion
+    query."""
+    near = _in_contact(scene, origins, dirs)
+    out = np.empty(len(origins), bool)
+    far = np.flatnonzero(~near)
+    out[far] = scene.engine.occluded(origins[far], dirs[far], limit)
+    idx = np.flatnonzero(near)
+    if idx.size:
+        out[idx] = contacts(scene, origins[idx], dirs[idx], limit)[1] >= 0
+    return out
 
 
 def back_faces(scene: RayScene, dirs: np.ndarray, prim: np.ndarray) -> np.ndarray:
@@ -243,8 +376,8 @@ def hits(scene: RayScene, origins: np.ndarray, dirs: np.ndarray, limit: float) -
     origin is inside geometry (lightmapper.h, Unity's backFaceTolerance). The back of an open surface is
     seen from outside (under a one-sided table top), so it is no evidence of inside.
     """
-    t, prim = scene.engine.intersect(origins, dirs, limit)
-    return t, back_faces(scene, dirs, prim)
+    t, prim, touching = _intersect(scene, origins, dirs, limit)
+    return t, back_faces(scene, dirs, prim) & ~touching
 
 
 def hits_along(scene: RayScene, points: np.ndarray, dirs: np.ndarray, limit: float,
@@ -253,8 +386,13 @@ def hits_along(scene: RayScene, points: np.ndarray, dirs: np.ndarray, limit: flo
     """`hits` of each point (n, 3) (scene frame) along each shared direction (k, 3): (t, back), each (n, k),
     answered by `along_engine(scene, backend, resolution, distance)`. normals (n, 3): the receivers' surface
     normals (a rasterising backend may leave directions below a receiver's horizon unresolved)."""
-    t, prim = along_engine(scene, backend, resolution, distance).intersect_along(points, dirs, limit, normals)
-    return t, back_faces(scene, np.broadcast_to(np.asarray(dirs, np.float32), prim.shape + (3,)), prim)
+    if backend in BACKEND_MODULES:  # the peel counts a surface through the receiver by the same rule already
+        t, prim = along_engine(scene, backend, resolution, distance).intersect_along(points, dirs, limit, normals)
+        return t, back_faces(scene, np.broadcast_to(np.asarray(dirs, np.float32), prim.shape + (3,)), prim)
+    n, k = len(points), len(dirs)  # the scene's own engine: independent rays along the shared directions
+    t, back = hits(scene, np.repeat(np.asarray(points, np.float32), k, axis=0),
+                   np.tile(np.asarray(dirs, np.float32), (n, 1)), limit)
+    return t.reshape(n, k), back.reshape(n, k)
 
 
 def back_hits(scene: RayScene, origins: np.ndarray, dirs: np.ndarray, limit: float) -> np.ndarray:
