@@ -284,7 +284,6 @@ def contacts(scene: RayScene, origins: np.ndarray, dirs: np.ndarray,
             into[c] = back_faces(scene, dirs[todo[c]], after) & same
         hit = todo[into]
         t[hit], prim[hit], touching[hit] = np.maximum(crossing[into], 0), tri[into], True
-        at = at.copy()
         at[todo[~into]] = past[~into]
         todo = todo[~into]
     return t, prim, touching
