@@ -6,7 +6,8 @@
 # Tags by name glob (fnmatch, case-sensitive), added to the tags a node carries in extras.bake.tags.
 #   structural  big static meshes: AO against all structural meshes; welded into occluders
 #   rigid       props (the default for untagged meshes): self AO only
-#   field       props that darken their surroundings: get an AO field volume
+#   field       props that darken their surroundings: get an AO field volume (untagged props: by measurement)
+#   no_field    props that never get one
 #   character   skinned meshes: analytic ellipsoid AO
 #   occluder / no_occluder   force an object into or out of the occluder set
 tags:
@@ -63,7 +64,9 @@ stages:
   # D, full-sphere rays against the object alone; OUT/fields/<object>.exr (half RGBA slice atlas, z-major)
   # with a JSON sidecar per object (dims, bounds, transform, encoding A = (sqrt(3) v, Vbar)).
   ao_fields:
-    receivers: [field]
+    receivers: [field]    # tags whose props always get a field (no_field: never)
+    measure: [rigid]      # tags whose props get one when they darken their surroundings by `threshold`
+    threshold: 0.05       # AO darkening one voxel from the prop's bounds (worst normal, 2-band)
     voxel_size: 0.25      # largest node spacing, world units
     resolution: null      # or: nodes along the box's longest side (overrides voxel_size)
     max_resolution: 64    # most nodes per axis; bigger boxes get wider voxels (warned)
@@ -76,6 +79,23 @@ stages:
     seed: 0
     inside_threshold: 0.1  # nodes whose probe rays hit closed back faces more often are inside the object
                            # and take the mean of their outside neighbours (a node on its surface is not)
+
+  # Level AO volume (docs/stages.md, "level_volume"): the structural meshes' occlusion on sparse bricks of nodes,
+  # for props and characters (whatever is not structural reads it); OUT/volume/level_volume.exr + .json.
+  level_volume:
+    receivers: [rigid, field, character]  # tags of the objects that read it (none: the stage is left out)
+    voxel_size: null      # node spacing, world units (null: distance / 8)
+    max_nodes: 524288     # a denser lattice is widened to fit (warned)
+    samples: 128
+    distance: 4.0         # keep equal to lightmap_ao.distance: the same structural AO quantity
+    falloff: 1.0
+    target_error: null
+    target_rms_error: null
+    max_samples: 1024
+    seed: 0
+    inside_threshold: 0.5  # nodes whose probe rays hit closed back faces more often are invalid (not read)
+    check_points: 1024     # held-out points for the representation error
+    check_samples: 1024    # rays per held-out point's reference
 
   # Character AO (docs/stages.md, "character_ao"): ellipsoids on each character's primary bones and the unit sphere's
   # 2-term zonal-harmonics table, OUT/characters/zh_table.exr (one row of float R = a, G = b over

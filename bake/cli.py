@@ -220,7 +220,7 @@ def preview(out: Path, headless: bool, window_backend, frames, given, count: int
             full_res: bool, shots, stats_path, device, watch_level, config_path, sets, reloads, jobs,
             with_report) -> None:
     """Preview a baked directory: the AO composite and GPU HZB culling, in a window (WASD QE to fly, drag
-    to look; 1 baked AO, 2 fields, 3 characters, F freeze culling, O occluders, C culled boxes, T timings,
+    to look; 1 baked AO, 2 fields, 3 characters, 4 level volume, F freeze culling, O occluders, C culled boxes, T timings,
     Esc) or --headless; with --watch, the artist's loop (save the level, see its new AO)."""
     from bake.preview import headless as headless_mod, watch as watch_mod
 

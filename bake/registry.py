@@ -7,10 +7,11 @@ from .fields import stage as ao_fields
 from .lightmaps import stage as lightmap_ao
 from .occluders import stage as occluders
 from .vertex_ao import stage as vertex_ao
+from .fields import volume as level_volume
 from .stage import Stage
 
 STAGES: dict[str, Stage] = {s.name: s for s in (vertex_ao.STAGE, lightmap_ao.STAGE, ao_fields.STAGE,
-                                                character_ao.STAGE, occluders.STAGE)}
+                                                level_volume.STAGE, character_ao.STAGE, occluders.STAGE)}
 # A stage hands work only to a later one, which names it in `after`.
 assert all(s.after is None or (s.after in STAGES and list(STAGES).index(s.after) < list(STAGES).index(s.name)
                                and STAGES[s.after].hands_over) for s in STAGES.values())

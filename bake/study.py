@@ -183,7 +183,7 @@ def field_sweep(level, settings_for, name: str | None = None, jobs: int = 1, pee
     truth) and the 2-band value at the same points with no grid (a perfect grid's: the representation's
     own error); and the error of no field at all (AO 1). Per run: voxel, samples, backend, nodes, rays, seconds, RMS and max |field - truth|, RMS
     |field - 2-band|."""
-    from .fields import field as field_mod, stage as fields_stage
+    from .fields import field as field_mod, moments, stage as fields_stage
     from .geometry import affine
     from .tasks import occluder_scene
 
@@ -205,7 +205,7 @@ def field_sweep(level, settings_for, name: str | None = None, jobs: int = 1, pee
     truth = estimator.estimate(scene, pts, up, sampling.object_key(99, "truth"), estimator.RaySettings(**ref))
     keep = ~truth.inside  # floor points inside a leg
     pts, up, truth_ao = pts[keep], up[keep], truth.ao[keep]
-    two = fields_stage.visibility(scene, pts, dataclasses.replace(base, **ref), sampling.object_key(99, "two"))
+    two = moments.visibility(scene, pts, dataclasses.replace(base, **ref), sampling.object_key(99, "two"))
     two_ao = field_mod.evaluate(two.values, up)
     out = {"object": task.name, "points": len(pts), "distance": base.distance,
            "two_band_rms_error": float(np.sqrt(np.mean((two_ao - truth_ao) ** 2))),
@@ -215,7 +215,7 @@ def field_sweep(level, settings_for, name: str | None = None, jobs: int = 1, pee
             for samples in FIELD_SAMPLES:
                 s = dataclasses.replace(base, voxel_size=voxel, samples=samples, backend=backend)
                 start = time.perf_counter()
-                res = fields_stage.bake(dataclasses.replace(task, settings=s), jobs, scene=baked_in)
+                res = fields_stage.bake(dataclasses.replace(task, settings=s), jobs, scene=baked_in, measure=False)
                 seconds = time.perf_counter() - start
                 g = res.grid
                 f = field_mod.Field(task.name, res.values.reshape(g.dims[::-1] + (4,)), g.lo, g.hi,

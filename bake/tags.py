@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 #: Every tag an object may carry.
-KNOWN = frozenset({"structural", "rigid", "field", "character", "occluder", "no_occluder"})
+KNOWN = frozenset({"structural", "rigid", "field", "no_field", "character", "occluder", "no_occluder"})
 #: The roles: what an object is. One without any is a `rigid` prop.
 ROLES = frozenset({"structural", "rigid", "character"})
 
@@ -39,6 +39,7 @@ RULES = (
     Rule(frozenset({"field", "structural"}), "structural",
          "a field prop moves with its field, so it is not static structure"),
     Rule(frozenset({"occluder", "no_occluder"}), "occluder", "no_occluder wins"),
+    Rule(frozenset({"field", "no_field"}), "field", "no_field wins"),
 )
 
 

@@ -91,9 +91,11 @@ def within(a: np.ndarray, b: np.ndarray, distance: float) -> bool:
 
 
 def group(level: Level, settings_for: Callable[[SceneObject], object], stage: str,
-          version: Callable[[object], str]) -> list[Task]:
-    """The stage's tasks: objects carrying one of their settings' `receivers` tags; instanced self-AO meshes
-    share a task when their shapes match. version(settings): a task's code version (`bake.stage.Stage.version`).
+          version: Callable[[object], str], select: Callable[[SceneObject, object], bool] | None = None
+          ) -> list[Task]:
+    """The stage's tasks: objects carrying one of their settings' `receivers` tags (or those select(object,
+    its settings) picks); instanced self-AO meshes share a task when their shapes match. version(settings):
+    a task's code version (`bake.stage.Stage.version`).
 
     A structural receiver's occluders are the structural objects whose bounds come within its cutoff D of
     its own: nothing farther can be hit within D, and a point inside geometry is inside a closed piece that
@@ -103,12 +105,15 @@ def group(level: Level, settings_for: Callable[[SceneObject], object], stage: st
     structural triangles and more than NEAR_SETS_TRIANGLES (a D as wide as a big level), every structural
     receiver takes them all, in one shared scene.
     """
+    def selected(obj: SceneObject, s) -> bool:
+        return select(obj, s) if select is not None else bool(obj.tags & set(s.receivers))
+
     structural = [o for o in level.objects if "structural" in o.tags]
     bounds = {o.node: geometry.bounds(o.vertices) for o in structural}
     near_sets: dict[int, list[SceneObject]] = {}
     for obj in structural:
         s = settings_for(obj)
-        if obj.tags & set(s.receivers):
+        if selected(obj, s):
             near_sets[obj.node] = [o for o in structural
                                    if o is obj or within(bounds[o.node], bounds[obj.node], s.distance)]
     distinct = {tuple(o.node for o in near): near for near in near_sets.values()}
@@ -118,7 +123,7 @@ def group(level: Level, settings_for: Callable[[SceneObject], object], stage: st
     out: list[Task] = []
     for obj in level.objects:
         s = settings_for(obj)
-        if not obj.tags & set(s.receivers):
+        if not selected(obj, s):
             continue
         if "structural" in obj.tags:
             out.append(Task(stage, version(s), obj.name, [obj], s, near_sets[obj.node], True))

@@ -133,8 +133,8 @@ def bake_objects(tmp: Path, objects: list[dict], jobs: int = 1, **settings) -> d
     level_path = write_level(tmp / "level.glb", objects)
     # coarse: warn: these tests read every object's vertex AO, even one too coarse for it.
     cfg = config.Config(stages={"vertex_ao": {"receivers": ["rigid", "structural"], "coarse": "warn", **settings},
-                                "lightmap_ao": {"receivers": []}, "ao_fields": {"receivers": []},
-                                "character_ao": {"receivers": []}, "occluders": {"sources": []}})
+                                "lightmap_ao": {"receivers": []}, "ao_fields": {"receivers": [], "measure": []},
+                                "character_ao": {"receivers": []}, "level_volume": {"receivers": []}, "occluders": {"sources": []}})
     level = load_level(level_path, cfg.tags)
     plan = pipeline.make_plan(level, cfg, tmp / "out")
     pipeline.run(plan, jobs)
@@ -247,8 +247,8 @@ def bake_lightmaps(tmp: Path, objects: list[dict], jobs: int = 1, **settings):
     tmp.mkdir(parents=True, exist_ok=True)
     level_path = write_level(tmp / "level.glb", objects)
     cfg = config.Config(stages={"vertex_ao": {"receivers": []}, "lightmap_ao": settings,
-                                "ao_fields": {"receivers": []},
-                                "character_ao": {"receivers": []}, "occluders": {"sources": []}})
+                                "ao_fields": {"receivers": [], "measure": []},
+                                "character_ao": {"receivers": []}, "level_volume": {"receivers": []}, "occluders": {"sources": []}})
     level = load_level(level_path, cfg.tags)
     plan = pipeline.make_plan(level, cfg, tmp / "out")
     return plan, pipeline.run(plan, jobs)

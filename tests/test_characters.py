@@ -244,7 +244,7 @@ def test_inertia_rule_gives_back_an_ellipsoid_and_a_box_its_known_ellipsoid():
 def market_bake(tmp_path_factory):
     out = tmp_path_factory.mktemp("chars")
     cfg = config.Config(stages={"vertex_ao": {"receivers": []}, "lightmap_ao": {"receivers": []},
-                                "ao_fields": {"receivers": []}})
+                                "ao_fields": {"receivers": [], "measure": []}})
     level = load_level(MARKET_GLB, cfg.tags)
     plan = pipeline.make_plan(level, cfg, out)
     return plan, pipeline.run(plan, 2)
@@ -386,7 +386,7 @@ def test_unskinned_character_gets_one_ellipsoid_and_no_characters_no_table(tmp_p
     characters folder and says why the stage is left out."""
     s = trimesh.creation.capsule(height=1.0, radius=0.2)
     cfg = config.Config(stages={"vertex_ao": {"receivers": []}, "lightmap_ao": {"receivers": []},
-                                "ao_fields": {"receivers": []}})
+                                "ao_fields": {"receivers": [], "measure": []}})
     level = write_level(tmp_path / "l.glb", [{"name": "statue", "vertices": s.vertices, "faces": s.faces,
                                               "tags": ["character"]}])
     plan = pipeline.make_plan(load_level(level, cfg.tags), cfg, tmp_path / "o")

@@ -61,7 +61,7 @@ def test_a_worker_killed_mid_task_is_retried_with_the_same_bytes(tmp_path, farm)
         {"name": "floor", "vertices": v, "faces": f, "normals": n, "tags": ["structural"]},
         {"name": "top", "vertices": top_v, "faces": top_f, "tags": ["structural"]}])
     stages = {"vertex_ao": {"samples": 1024, "method": "point", "receivers": ["structural"], "coarse": "warn"},
-              "lightmap_ao": {"receivers": []}, "ao_fields": {"receivers": []}, "occluders": {"sources": []}}
+              "lightmap_ao": {"receivers": []}, "ao_fields": {"receivers": [], "measure": []}, "occluders": {"sources": []}}
     pipeline.run(_plan(level, tmp_path / "local", stages), 2)
     pids = farm.client.run(os.getpid)
     done: dict = {}

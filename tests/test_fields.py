@@ -14,9 +14,12 @@ from bake.ao import analytic, estimator, sampling
 from bake.raytrace import rays
 from bake import config, fields, pipeline, tasks as tasks_mod
 from bake.formats import gltf
-from bake.fields import field as field_mod, grid as grid_mod, stage as ao_fields
+from bake.fields import field as field_mod, grid as grid_mod, moments, stage as ao_fields
 from bake.formats.images import read_exr
 from bake.scene import add_mesh, load_level
+from click.testing import CliRunner
+
+from bake.cli import main
 from conftest import FAMILY_ALPHA, assert_within_error, box, merge, write_level
 
 #: Half-float storage error of a read AO: each of a and rgb is rounded to 11 significant bits (relative
@@ -52,7 +55,7 @@ def corner_max(field: fields.Field, node_values: np.ndarray, points: np.ndarray,
     most the largest error of its corners)."""
     inside, i0, _ = field_mod._cell(field, points, transform)
     worst = np.zeros((len(inside), node_values.shape[-1]))
-    for idx in field_mod._corners(i0):
+    for idx in field_mod.corners(i0):
         worst = np.maximum(worst, node_values[idx[:, 2], idx[:, 1], idx[:, 0]])
     return np.where(inside[:, None], worst, 0.0)
 
@@ -182,13 +185,13 @@ TABLE = dict(distance=1.0, falloff=0.0, voxel_size=0.1, samples=256)
 
 def reference_ao(obj, points, normals, samples, **settings):
     """Independent references at world points from Embree against `obj` alone: the hemisphere AO
-    (`estimator.estimate`, the ground truth) and the 2-band value with no grid (`ao_fields.visibility`);
+    (`estimator.estimate`, the ground truth) and the 2-band value with no grid (`moments.visibility`);
     each with its SE, and the 2-band reference's Vbar."""
     scene = tasks_mod.occluder_scene([obj])
     key = sampling.object_key(7, "reference")
     truth = estimator.estimate(scene, points, normals, key,
                                estimator.RaySettings(samples=samples, inside_threshold=None, **settings))
-    vis = ao_fields.visibility(scene, points, ao_fields.Settings(samples=samples, **settings), key ^ np.uint64(1))
+    vis = moments.visibility(scene, points, ao_fields.Settings(samples=samples, **settings), key ^ np.uint64(1))
     return truth.ao, truth.se, fields.evaluate(vis.values, normals), vis.se, vis.values[:, 3]
 
 
@@ -282,7 +285,7 @@ def test_composition_of_two_fields_matches_the_field_of_their_union(tmp_path):
     point = {}
     for name, objects in (("a", plan.level.objects[:1]), ("b", plan.level.objects[1:]), ("u", plan_u.level.objects)):
         scene = tasks_mod.occluder_scene(objects)
-        point[name] = ao_fields.visibility(scene, pts, ao_fields.Settings(**{**settings, "samples": 1024}), key)
+        point[name] = moments.visibility(scene, pts, ao_fields.Settings(**{**settings, "samples": 1024}), key)
     # Unclamped AO: clamping noisy values to [0, 1] would bias the comparison where 2-band AO exceeds 1.
     def raw(values):
         return values[:, 3] + (2.0 / math.sqrt(3.0)) * np.einsum("ij,ij->i", values[:, :3], normals)
@@ -548,7 +551,7 @@ def test_outputs_manifest_report_determinism_and_pruning(tmp_path):
     plan2, _ = bake_fields(tmp_path / "b", objs, jobs=2, distance=0.5, voxel_size=0.2, samples=64)
     for name in ("prop.exr", "prop.json", "table.exr", "table.json"):
         assert (out / "fields" / name).read_bytes() == (plan2.out / "fields" / name).read_bytes()
-    objs[1]["tags"] = []
+    objs[1]["tags"] = ["no_field"]
     write_level(tmp_path / "a" / "level.glb", objs)
     cfg = config.Config(stages={"vertex_ao": {"receivers": []}, "lightmap_ao": {"receivers": []},
                                 "ao_fields": {"distance": 0.5, "voxel_size": 0.2, "samples": 64}})
@@ -639,11 +642,41 @@ def test_nodes_on_a_props_surface_are_receivers():
     on = np.array([[0.0, 0.25, 0.5], [-0.5, 0.0, 0.25], [0.0, 0.5, 0.5], [0.5, 0.25, -0.5], [0.5, 0.5, 0.5],
                    [-0.5, -0.5, 0.5]])
     exact = np.array([0.5, 0.5, 0.75, 0.75, 0.875, 0.875])
-    vis = ao_fields.visibility(scene, on, s, np.uint64(3))
+    vis = moments.visibility(scene, on, s, np.uint64(3))
     assert not vis.inside.any()
     tol = 4.5 * np.sqrt(exact * (1 - exact) / vis.samples)
     assert np.all(np.abs(vis.values[:, 3] - exact) <= tol), (vis.values[:, 3], tol)
     axis = np.linspace(-0.5, 0.5, 5)
     lattice = np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), -1).reshape(-1, 3)
-    inside = ao_fields.visibility(scene, lattice, s, np.uint64(3)).inside
+    inside = moments.visibility(scene, lattice, s, np.uint64(3)).inside
     np.testing.assert_array_equal(inside, np.all(np.abs(lattice) < 0.49, axis=1))
+
+
+def test_fields_by_measurement_and_tags(tmp_path):
+    """Untagged (rigid) props get a field when their darkening at one voxel reaches the threshold: a 0.6 m
+    crate does, a 4 cm pebble does not (no file, the report says why); `field` forces one on a pebble,
+    `no_field` keeps one off a crate (no task). The darkening is the 2-band worst-normal AO of the prop's
+    own visibility at its grown bounds: a crate's face one voxel away reads far more than the threshold.
+    ("chest": the pipeline file tags crate* as field.)"""
+    crate_v, crate_f = box((0, 0, 0), (0.6, 0.6, 0.6))
+    pebble_v, pebble_f = box((0, 0, 0), (0.04, 0.04, 0.04))
+    objects = [{"name": "chest", "vertices": crate_v, "faces": crate_f},
+               {"name": "pebble", "vertices": pebble_v + 3, "faces": pebble_f},
+               {"name": "gem", "vertices": pebble_v - 3, "faces": pebble_f, "tags": ["field"]},
+               {"name": "box_kept_off", "vertices": crate_v + [0, 0, 5], "faces": crate_f, "tags": ["no_field"]}]
+    level = write_level(tmp_path / "lvl.glb", objects)
+    out = tmp_path / "out"
+    res = CliRunner().invoke(main, ["level", str(level), "-o", str(out), "-c", "pipeline.yaml", "--only", "ao_fields",
+                                    "--set", "ao_fields.samples=64"])
+    assert res.exit_code == 0, res.output
+    rows = {r["name"]: r for r in json.loads((out / "report.json").read_text())["stages"]["ao_fields"]["objects"]}
+    assert set(rows) == {"chest", "pebble", "gem"}
+    assert rows["chest"]["field"] == "measured" and rows["chest"]["darkening"] > 0.3
+    assert rows["pebble"]["field"] == "none" and rows["pebble"]["darkening"] < 0.05 and rows["pebble"]["nodes"] == 0
+    assert rows["gem"]["field"] == "tagged" and rows["gem"]["darkening"] is None
+    assert sorted(p.name for p in (out / "fields").glob("*.json")) == ["chest.json", "gem.json"]
+    # The threshold decides: above the crate's darkening, no field; the decision is cached with it.
+    res = CliRunner().invoke(main, ["level", str(level), "-o", str(out), "-c", "pipeline.yaml", "--only", "ao_fields",
+                                    "--set", "ao_fields.samples=64", "--set", "ao_fields.threshold=1.0"])
+    assert res.exit_code == 0, res.output
+    assert sorted(p.name for p in (out / "fields").glob("*.json")) == ["gem.json"]

@@ -236,7 +236,7 @@ def _bake_all(level_path, out, jobs: int, **ray):
     cfg = config.Config(stages={"vertex_ao": {"receivers": ["rigid"], "coarse": "warn", "method": "point", **common},
                                 "lightmap_ao": {"texels_per_unit": 8.0, **common},
                                 "ao_fields": {"voxel_size": 0.2, **common},
-                                "character_ao": {"receivers": []}, "occluders": {"sources": []}})
+                                "character_ao": {"receivers": []}, "level_volume": {"receivers": []}, "occluders": {"sources": []}})
     plan = pipeline.make_plan(load_level(level_path, cfg.tags), cfg, out)
     pipeline.run(plan, jobs)
     return plan

@@ -44,8 +44,8 @@ def _bake(level_path, out, jobs=1, **settings):
     """Bake vertex_ao with `settings` (lightmaps and fields off: tests/test_lightmaps.py and
     tests/test_fields.py cover them; coarse objects keep their vertex AO)."""
     cfg = config.Config(stages={"vertex_ao": {"coarse": "warn", **settings}, "lightmap_ao": {"receivers": []},
-                                "ao_fields": {"receivers": []},
-                                "character_ao": {"receivers": []}, "occluders": {"sources": []}})
+                                "ao_fields": {"receivers": [], "measure": []},
+                                "character_ao": {"receivers": []}, "level_volume": {"receivers": []}, "occluders": {"sources": []}})
     return pipeline.run(pipeline.make_plan(load_level(level_path, cfg.tags), cfg, out), jobs)
 
 
@@ -251,7 +251,7 @@ def test_only_refuses_when_another_stage_is_partly_cached(tmp_path):
     objs = _scene()
     level = write_level(tmp_path / "level.glb", objs)
     cfg = config.Config(stages={"vertex_ao": {"samples": 16}, "lightmap_ao": {"receivers": []},
-                                "ao_fields": {"receivers": []}})
+                                "ao_fields": {"receivers": [], "measure": []}})
     out = tmp_path / "out"
     pipeline.run(pipeline.make_plan(load_level(level, cfg.tags), cfg, out))
     before = _hashes(out)
@@ -286,7 +286,7 @@ def _prop_level(path, translation):
 def _self_ao(level, out):
     on = {"receivers": ["rigid"], "samples": 32}
     cfg = config.Config(stages={"vertex_ao": {**on, "coarse": "warn"}, "lightmap_ao": {**on, "texels_per_unit": 8.0},
-                                "ao_fields": on, "character_ao": {"receivers": []}, "occluders": {"sources": []}})
+                                "ao_fields": on, "character_ao": {"receivers": []}, "level_volume": {"receivers": []}, "occluders": {"sources": []}})
     return pipeline.run(pipeline.make_plan(load_level(level, cfg.tags), cfg, out), 1)
 
 

@@ -173,3 +173,62 @@ def test_character_ellipsoids_equal_the_reference_at_the_pixels(ctx, tmp_path, m
     got = img["field"][ok]
     assert math.sqrt(np.mean((got - ref) ** 2)) <= 0.01
     assert ref.min() < 0.8 and np.all(got[pid == ch.own] == 1.0) and (pid == ch.own).any()
+
+
+@pytest.fixture(scope="module")
+def baked_arcade(tmp_path_factory):
+    """A floor and a roof on four posts (structural), a table (field) and a crate (rigid) under the roof:
+    the fields and the level volume baked."""
+    tmp = tmp_path_factory.mktemp("arcade")
+    floor_v, floor_f = box((-5, -0.1, -5), (5, 0.0, 5))
+    roof_v, roof_f = merge(box((-2, 2.5, -2), (2, 2.7, 2)), *[box((x - 0.1, 0, z - 0.1), (x + 0.1, 2.5, z + 0.1))
+                                                             for x in (-1.9, 1.9) for z in (-1.9, 1.9)])
+    top = box((-0.6, 0.7, -0.4), (0.6, 0.75, 0.4))
+    legs = [box((x - 0.03, 0.0, z - 0.03), (x + 0.03, 0.7, z + 0.03)) for x in (-0.55, 0.55) for z in (-0.35, 0.35)]
+    table_v, table_f = merge(top, *legs)
+    crate_v, crate_f = box((0.9, 0.0, 0.6), (1.5, 0.6, 1.2))
+    level = write_level(tmp / "lvl.glb", [
+        {"name": "ground", "vertices": floor_v, "faces": floor_f, "tags": ["structural"]},
+        {"name": "roof", "vertices": roof_v, "faces": roof_f, "tags": ["structural"]},
+        {"name": "table_0", "vertices": table_v, "faces": table_f, "tags": ["field"]},
+        {"name": "crate", "vertices": crate_v, "faces": crate_f, "tags": ["no_field"]}])
+    out = tmp / "out"
+    res = CliRunner().invoke(main, ["level", str(level), "-o", str(out), "-c", "pipeline.yaml", "--only", "ao_fields",
+                                    "--only", "level_volume", "--set", "ao_fields.samples=64",
+                                    "--set", "level_volume.samples=64", "--set", "level_volume.voxel_size=0.25",
+                                    "--set", "level_volume.distance=2"])
+    assert res.exit_code == 0, res.output
+    return out
+
+
+def test_level_volume_composes_with_a_field_by_the_product_rule(ctx, baked_arcade):
+    """Props under the roof read the level volume B times the table's field A by the product rule written
+    out (fixed: rgb = B.a A.rgb + A.a B.rgb, a = A.a B.a), at the previewer's pixels within RMS 0.01; the
+    structural objects do not read the volume (their baked AO holds it); the crate under the roof darkens."""
+    from bake.fields import bricks
+    parts, splats, pages = composite.level_scene(baked_arcade)
+    vol = composite.level_volume(baked_arcade)
+    assert vol is not None and set(vol.structural) == {"ground", "roof"} and len(splats) == 1
+    w, h = 160, 120
+    comp = composite.Compositor(ctx, w, h, scale=1)
+    comp.load(parts, splats, pages, vol)
+    img = comp.render(hzb.look_at((3.5, 1.4, 3.2), (0.0, 0.4, 0.0)), hzb.perspective(math.radians(70), w / h, 0.05))
+    ok = img["id"] > 0
+    pts, nrm, ids = img["position"][ok], img["normal"][ok].astype(np.float64), img["id"][ok]
+    names = np.array([""] + [p.obj.name for p in parts])[ids]
+    a = field_mod.sample(splats[0].field, pts, splats[0].transform)
+    a[ids == splats[0].own] = field_mod.IDENTITY
+    b = bricks.sample(vol, pts)
+    b[np.isin(names, vol.structural)] = field_mod.IDENTITY
+    product = np.c_[b[:, 3:] * a[:, :3] + a[:, 3:] * b[:, :3], a[:, 3] * b[:, 3]]
+    ref = field_mod.evaluate(product, nrm)
+    got = img["field"][ok]
+    assert math.sqrt(np.mean((got - ref) ** 2)) <= 0.01, math.sqrt(np.mean((got - ref) ** 2))
+    crate = names == "crate"
+    assert crate.any() and got[crate].mean() < 0.9 and np.abs(got[crate] - ref[crate]).max() < 0.01
+    assert (names == "roof").any() and np.all(got[names == "roof"] == 1.0)
+    comp.draw(hzb.look_at((3.5, 1.4, 3.2), (0.0, 0.4, 0.0)), hzb.perspective(math.radians(70), w / h, 0.05),
+              volume=False)
+    off = comp.read()["field"][ok]
+    assert np.abs(off - field_mod.evaluate(a, nrm)).max() < 1e-3  # without the volume: the table's field alone
+    assert off[crate].mean() > got[crate].mean() + 0.05

@@ -14,8 +14,8 @@ from bake.stage import Cost, Outputs, Row, Stage
 from bake.tasks import Task
 from conftest import box, write_level
 
-OFF = {"vertex_ao": {"receivers": []}, "lightmap_ao": {"receivers": []}, "ao_fields": {"receivers": []},
-       "character_ao": {"receivers": []}, "occluders": {"sources": []}}
+OFF = {"vertex_ao": {"receivers": []}, "lightmap_ao": {"receivers": []}, "ao_fields": {"receivers": [], "measure": []},
+       "character_ao": {"receivers": []}, "level_volume": {"receivers": []}, "occluders": {"sources": []}}
 
 
 @dataclass(frozen=True)

@@ -16,6 +16,7 @@ import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -65,10 +66,7 @@ def load(path: Path) -> Field:
     """A field from its JSON sidecar (`OUT/fields/<object>.json`) and the EXR atlas it names."""
     path = Path(path)
     meta = json.loads(path.read_text())
-    channels, _ = images.read_exr(path.parent / meta["texture"])
-    # OpenEXR's File API reads R, G, B, A back as one interleaved "RGBA" channel.
-    image = channels["RGBA"] if "RGBA" in channels else np.stack([channels[c] for c in "RGBA"], axis=2)
-    image = image.astype(np.float32)
+    image = images.rgba(images.read_exr(path.parent / meta["texture"])[0])
     dims = tuple(meta["dims"])
     return Field(meta["object"], grid_mod.from_atlas(image, dims), np.array(meta["bounds_object"][0]),
                  np.array(meta["bounds_object"][1]), np.array(meta["transform"]), float(meta["distance"]),
@@ -89,10 +87,21 @@ def _cell(field: Field, points: np.ndarray, transform: np.ndarray | None):
     return inside, i0, g - i0
 
 
-def _corners(i0: np.ndarray):
+def corners(i0: np.ndarray):
     """The 8 node indices (n, 3) of each cell, x fastest: corner k has offset ((k & 1), (k >> 1) & 1, k >> 2)."""
     for k in range(8):
         yield i0 + np.array([k & 1, (k >> 1) & 1, k >> 2])
+
+
+def trilinear(read: Callable[[np.ndarray], np.ndarray], i0: np.ndarray, frac: np.ndarray) -> np.ndarray:
+    """Trilinear values (n, c) float64 in cells with lower node i0 (n, 3) (x, y, z) at fractions frac (n, 3);
+    read(i) gives the values (n, c) of nodes i (n, 3). The lerps a + t (b - a), along x, then y, then z,
+    return equal corners exactly."""
+    c = [read(i).astype(np.float64) for i in corners(i0)]
+    for axis in range(3):
+        t = frac[:, axis:axis + 1]
+        c = [a + t * (b - a) for a, b in zip(c[0::2], c[1::2])]
+    return c[0]
 
 
 def sample(field: Field, points: np.ndarray, transform: np.ndarray | None = None) -> np.ndarray:
@@ -104,11 +113,7 @@ def sample(field: Field, points: np.ndarray, transform: np.ndarray | None = None
     """
     m = field.transform if transform is None else np.asarray(transform, np.float64)
     inside, i0, frac = _cell(field, points, m)
-    c = [field.values[i[:, 2], i[:, 1], i[:, 0]].astype(np.float64) for i in _corners(i0)]
-    for axis in range(3):
-        t = frac[:, axis:axis + 1]
-        c = [a + t * (b - a) for a, b in zip(c[0::2], c[1::2])]
-    out = c[0]
+    out = trilinear(lambda i: field.values[i[:, 2], i[:, 1], i[:, 0]], i0, frac)
     out[~inside] = IDENTITY
     out[:, :3] = out[:, :3] @ rotation(m[:3, :3]).T
     return out

@@ -1,15 +1,16 @@
 """ao_fields stage: a directional AO volume per `field` object (Hill 2010: "average + directional visibility,
 like second order SH"), so a moving table still darkens the floor under it.
 
-Per node of the object's grid (`grid`): full-sphere RQMC rays (uniform directions from the shared Sobol
-net, rotated per node and replicate) against the object alone, occlusion weighted by w(t) = (1 - t/D)^p
-(docs/ARCHITECTURE.md, "The AO quantity"). Kept per replicate: mean w and mean w * direction, so
-Vbar = 1 - mean(w) and v = -mean(w * direction): the integral of the direction over the sphere is exactly
-0, so a node nothing occludes is exactly the identity. Boundary nodes are the identity by construction
-(`grid`) and cast no rays. A node whose probe rays mostly hit closed back faces is inside the object: it
-takes the mean of its outside 6-neighbours, ring by ring inward (extrapolation from outside, so a
-receiver beside the object is not darkened by the inside, which nobody sees).
-A receiver's AO error, whatever its normal, is at most se(Vbar) + 2 |se(v)| (AO = Vbar + 2 v.n).
+Per node of the object's grid (`grid`): the full-sphere visibility moments against the object alone
+(`moments.visibility`; docs/ARCHITECTURE.md, "The AO quantity"). Boundary nodes are the identity by
+construction (`grid`) and cast no rays. A node whose probe rays mostly hit closed back faces is inside the
+object: it takes the mean of its outside 6-neighbours, ring by ring inward (extrapolation from outside, so
+a receiver beside the object is not darkened by the inside, which nobody sees).
+
+Which props get a field: those tagged `field` always; rigid props tagged neither `field` nor `no_field`
+when they measurably darken their surroundings (`darkening`: the most its field would darken a receiver
+one voxel from its bounds, against `threshold`), so a level nobody tagged has contact shadows under its
+props and a pebble costs nothing. The report row says which (`field`: tagged, measured or none).
 """
 from __future__ import annotations
 
@@ -29,7 +30,7 @@ from ..geometry import affine
 from ..scene import Level, SceneObject
 from ..stage import Context, Cost, Outputs, Row, Stage, error_figures
 from ..tasks import Task
-from . import field as field_mod, grid as grid_mod
+from . import field as field_mod, grid as grid_mod, moments
 
 NAME = "ao_fields"
 #: Where the fields are written, inside OUT.
@@ -49,6 +50,8 @@ class Settings(estimator.RaySettings):
     """ao_fields parameters (pipeline.yaml `stages.ao_fields`, or `extras.bake.ao_fields` per object).
 
     `distance` is the field's reach D (world units, finite): the box is the object's bounds grown by D.
+    `receivers`: tags whose props always get a field; `measure`: tags whose props (not `no_field`, not
+    skinned, not structural or characters) get one when their `darkening` reaches `threshold`.
     `inside_threshold`: a node whose 16 probe rays hit closed back faces more often than this is inside
     the object and is filled from its outside neighbours (None: no test, every node is traced). A node on
     the object's surface (aligned sizes put whole faces of nodes there) is a receiver, not inside: under
@@ -58,6 +61,8 @@ class Settings(estimator.RaySettings):
     """
 
     receivers: tuple[str, ...] = ("field",)
+    measure: tuple[str, ...] = ("rigid",)  # tags of the props whose field is decided by `darkening`
+    threshold: float = 0.05  # the darkening (AO) at one voxel from a measured prop that earns it a field
     voxel_size: float = 0.25  # largest node spacing, world units
     resolution: int | None = None  # nodes along the box's longest side instead (None: voxel_size)
     max_resolution: int = 64  # most nodes per axis; a bigger box gets wider voxels, with a warning
@@ -73,25 +78,31 @@ class Settings(estimator.RaySettings):
             raise ValueError(f"'voxel_size' must be a finite number > 0, got {self.voxel_size}")
         if not 2 <= self.max_resolution <= MAX_NODES:
             raise ValueError(f"'max_resolution' must be in [2, {MAX_NODES}], got {self.max_resolution}")
+        if not 0 <= self.threshold <= 1:
+            raise ValueError(f"'threshold' must be in [0, 1] (a darkening of AO), got {self.threshold}")
         if self.resolution is not None and not 2 <= self.resolution <= self.max_resolution:
             raise ValueError(f"'resolution' must be in [2, max_resolution = {self.max_resolution}] or null, "
                              f"got {self.resolution}")
 
 
-#: Per ray: occlusion weight, and weight times direction; error bound of the AO whatever the normal.
-MOMENTS = estimator.Moments(4, lambda w, d: np.concatenate([w[:, None], w[:, None] * d], axis=1),
-                            lambda se: se[:, 0] + 2.0 * np.linalg.norm(se[:, 1:4], axis=1))
+#: Why a prop has a field, or has none (`Result.decision`).
+TAGGED, MEASURED, NONE = "tagged", "measured", "none"
+#: Tags that keep a prop from a measured field (structure and characters have their own AO terms).
+NOT_MEASURED = frozenset({"structural", "character", "no_field"})
+#: Probe points along each side of each face of a measured prop's grown bounds (`darkening`).
+PROBE_SIDE = 7
 
 
 @dataclass
 class Result(Cost):
-    """One field: grid (object space), the world voxel size used, A per node (count, 4) float32 in storage
-    order (x fastest), flags per node (BOUNDARY, INSIDE); per interior (non-boundary) node, ids ascending in
-    `interior`: the AO error bound (an inside node's is its neighbours') and the rays that counted;
-    check: the field's error against hemisphere AO measured beside some nodes (`check_error`);
-    warnings: clamped or under-resolved grids."""
+    """One field: grid (object space; None when a measured prop got none), the world voxel size used, A per
+    node (count, 4) float32 in storage order (x fastest), flags per node (BOUNDARY, INSIDE); per interior
+    (non-boundary) node, ids ascending in `interior`: the AO error bound (an inside node's is its
+    neighbours') and the rays that counted; check: the field's error against hemisphere AO measured beside
+    some nodes (`check_error`); decision (TAGGED, MEASURED or NONE) and the measured `darkening` (None when
+    tagged); warnings: clamped or under-resolved grids."""
 
-    grid: grid_mod.Grid
+    grid: grid_mod.Grid | None
     voxel: float
     values: np.ndarray
     flags: np.ndarray
@@ -99,12 +110,18 @@ class Result(Cost):
     se: np.ndarray
     samples: np.ndarray
     check: dict = field(default_factory=dict)
+    decision: str = TAGGED
+    darkening: float | None = None
 
     def row(self) -> Row:
-        """Per field: dims, nodes, world voxel size, nodes inside the object, rays per node that counted, and
-        the mean visibility Vbar over all nodes; the AO error bound per interior node (noise) and the
-        sampled field against hemisphere AO (representation, `check_error`)."""
-        return Row({"dims": list(self.grid.dims), "nodes": self.grid.count, "voxel_size": self.voxel,
+        """Per prop: whether it got a field and why (`field`, `darkening`); per field: dims, nodes, world
+        voxel size, nodes inside the object, rays per node that counted, and the mean visibility Vbar over
+        all nodes; the AO error bound per interior node (noise) and the sampled field against hemisphere AO
+        (representation, `check_error`)."""
+        why = {"field": self.decision, "darkening": self.darkening}
+        if self.grid is None:
+            return Row({**why, "dims": [], "nodes": 0, "voxel_size": self.voxel, "inside_nodes": 0})
+        return Row({**why, "dims": list(self.grid.dims), "nodes": self.grid.count, "voxel_size": self.voxel,
                     "inside_nodes": int(np.count_nonzero(self.flags & INSIDE)),
                     "samples": float(self.samples.mean()) if self.samples.size else 0.0,
                     "mean_visibility": float(self.values[:, 3].mean())}, noise=self.se, representation=self.check)
@@ -122,17 +139,46 @@ def object_grid(obj: SceneObject, s: Settings) -> tuple[grid_mod.Grid, float]:
     return grid_mod.make_grid(_local(obj), obj.linear, s.distance, voxel, s.resolution, s.max_resolution)
 
 
+def measured(obj: SceneObject, s: Settings) -> bool:
+    """Whether `obj`'s field is decided by measurement: it carries a `measure` tag, no `receivers` tag, none
+    of NOT_MEASURED, and is not skinned (a field baked at one pose would not follow it)."""
+    return bool(obj.tags & set(s.measure)) and not obj.tags & (set(s.receivers) | NOT_MEASURED) and not obj.skinned
+
+
 def tasks(level: Level, settings_for: Callable[[SceneObject], Settings]) -> list[Task]:
-    """One task per field object, instances of one mesh with the same shape sharing it (`bake.tasks.group`);
-    the occluder is always the object alone, even when it is also structural; the first instance's
-    linear part is part of the cache key (its translation is not: `Task.subject`)."""
-    out = tasks_mod.group(level, settings_for, NAME, STAGE.version)
+    """One task per field object (tagged, then measured), instances of one mesh with the same shape sharing
+    it (`bake.tasks.group`); the occluder is always the object alone, even when it is also structural; the
+    first instance's linear part, and whether it is measured, are part of the cache key (its translation
+    is not: `Task.subject`)."""
+    out = tasks_mod.group(level, settings_for, NAME, STAGE.version) + \
+        tasks_mod.group(level, settings_for, NAME, STAGE.version, measured)
     for t in out:
         t.occluders, t.structural = [t.objects[0]], False
         # The result is in the object's frame, baked at the origin (`Task.subject`): equal shapes under
         # another linear part are another field, a move is the same one.
-        t.key_extra = sha256_bytes(t.objects[0].linear.tobytes())
+        t.key_extra = sha256_bytes(t.objects[0].linear.tobytes() + bytes([measured(t.objects[0], t.settings)]))
     return out
+
+
+def darkening(scene: rays.RayScene, obj: SceneObject, s: Settings, voxel: float, key: np.uint64,
+              jobs: int = 1) -> tuple[float, int]:
+    """The most a field of `obj` would darken a receiver one voxel from its bounds (a field's nodes come no
+    closer): over points on its world bounds grown by `voxel` (PROBE_SIDE^2 on each face), the 2-band AO
+    of the worst normal, 1 - clip(Vbar - 2 |v|, 0, 1) (the receiver facing the prop). Returns (it, rays)."""
+    lo, hi = obj.vertices.min(axis=0) - voxel, obj.vertices.max(axis=0) + voxel
+    t = np.linspace(0.0, 1.0, PROBE_SIDE)
+    u, w = (a.ravel() for a in np.meshgrid(t, t, indexing="ij"))
+    faces = []
+    for axis in range(3):
+        a, b = [i for i in range(3) if i != axis]
+        for side in (0.0, 1.0):
+            f = np.empty((len(u), 3))
+            f[:, axis], f[:, a], f[:, b] = side, u, w
+            faces.append(f)
+    points = lo + np.unique(np.concatenate(faces), axis=0) * (hi - lo)
+    vis = moments.visibility(scene, points, s, key, jobs)
+    worst = vis.values[:, 3] - 2.0 / field_mod.SQRT3 * np.linalg.norm(vis.values[:, :3], axis=1)
+    return float(np.max(1.0 - np.clip(worst, 0.0, 1.0))), vis.rays
 
 
 def grid_warnings(name: str, s: Settings, voxel: float) -> list[str]:
@@ -148,60 +194,26 @@ def grid_warnings(name: str, s: Settings, voxel: float) -> list[str]:
     return out
 
 
-@dataclass
-class Visibility:
-    """Full-sphere visibility at points: A (n, 4) with rgb in the world frame, the AO error bound (n,)
-    (an inside point's is its neighbours' once filled), whether each point is inside the object, the rays
-    that counted per point, and all rays cast."""
-
-    values: np.ndarray
-    se: np.ndarray
-    inside: np.ndarray
-    samples: np.ndarray
-    rays: int
-
-
-def visibility(scene: rays.RayScene, points: np.ndarray, s: Settings, key: np.uint64, jobs: int = 1,
-               progress: Callable[[int], None] | None = None) -> Visibility:
-    """The encoded visibility moments at world points (n, 3) against `scene` (the field's nodes, or any
-    point a test wants the 2-band value of without a grid). Points inside (`inside_threshold`) cast no AO
-    rays and read the identity here; `bake` fills them. A point's rays depend on its index and `key`."""
-    # Rays start at the node itself. A node on a face's plane (aligned sizes make that common) is on the
-    # surface, a receiver like a point just outside it: the contact rule (`rays.contacts`) counts the face
-    # for the rays going into the object and carries the others past, so it is not taken as inside.
-    origins = scene.to_local(points)
-
-    def rays_for(net: np.ndarray | sampling.Sequence, rotations: np.uint64) -> estimator.RaysFor:
-        def make(chunk: np.ndarray, replicate_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            dirs = sampling.sphere_directions(*sampling.pass_samples(net, rotations, chunk, replicate_ids))
-            return np.repeat(origins[chunk], len(dirs) // max(len(chunk), 1), axis=0), dirs
-        return make
-
-    n = len(points)
-    inside = np.zeros(n, bool)
-    probe_rays = 0
-    if s.inside_threshold is not None and n:
-        probe = rays_for(estimator.probe_net(), estimator.INSIDE_SALT)
-        fraction, probe_rays = estimator.back_fraction(scene, probe, np.arange(n), jobs, progress, s.inside_threshold)
-        inside = fraction > s.inside_threshold
-    # Shared directions: nodes lie on no surface, so the peel bias is eps0 alone; the whole sphere (no normals).
-    acc = estimator.run(scene, n, np.flatnonzero(~inside), s, key, jobs, progress, rays_for(s.sequence(), key),
-                        lambda: (origins, None), moments=MOMENTS)
-    means = acc.means()  # points without rays read 0 occlusion: the identity
-    return Visibility(field_mod.encode(1.0 - means[:, 0], -means[:, 1:4]), MOMENTS.error(acc.errors()), inside,
-                      acc.used, acc.rays + probe_rays)
-
-
 def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = None,
-         scene: rays.RayScene | None = None) -> Result:
-    """Trace the interior nodes of one object's field, fill inside nodes, encode in the object's frame."""
+         scene: rays.RayScene | None = None, measure: bool = True) -> Result:
+    """A measured prop's `darkening` against the threshold first (measure=False: bake its field anyway);
+    then trace the interior nodes of the object's field, fill inside nodes, encode in the object's frame."""
     start = time.perf_counter()
     obj, s = task.subject, task.settings
     grid, voxel = object_grid(obj, s)
     scene = scene or tasks_mod.occluder_scene(task.scene_objects)
+    decision, dark, probe_rays = TAGGED, None, 0
+    if measure and measured(task.objects[0], s):
+        dark, probe_rays = darkening(scene, obj, s, voxel, sampling.object_key(s.seed, task.name + "\0measure"), jobs)
+        decision = MEASURED if dark >= s.threshold else NONE
+        if decision == NONE:
+            empty = np.zeros(0)
+            return Result(None, voxel, np.zeros((0, 4), np.float32), empty.astype(np.uint8), empty.astype(np.int64),
+                          empty.astype(np.float32), empty.astype(np.int32), decision=NONE, darkening=dark,
+                          rays=probe_rays, seconds=time.perf_counter() - start)
     flags = np.where(grid.boundary(), BOUNDARY, 0).astype(np.uint8)
     interior = np.flatnonzero(flags == 0)
-    vis = visibility(scene, grid.nodes()[interior] @ obj.linear.T + obj.translation, s,
+    vis = moments.visibility(scene, grid.nodes()[interior] @ obj.linear.T + obj.translation, s,
                      sampling.object_key(s.seed, task.name), jobs, progress)
     flags[interior[vis.inside]] |= INSIDE
     values = np.tile(field_mod.IDENTITY, (grid.count, 1))
@@ -218,8 +230,8 @@ def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = Non
     check, check_rays = check_error(baked, scene, grid, occluded, s,
                                     sampling.object_key(s.seed, task.name + "\0check"))
     return Result(grid, voxel, values, flags, interior,
-                  filled[interior, 4].astype(np.float32), vis.samples.astype(np.int32), check,
-                  warnings=grid_warnings(task.name, s, voxel), rays=vis.rays + check_rays,
+                  filled[interior, 4].astype(np.float32), vis.samples.astype(np.int32), check, decision, dark,
+                  warnings=grid_warnings(task.name, s, voxel), rays=probe_rays + vis.rays + check_rays,
                   seconds=time.perf_counter() - start)
 
 
@@ -275,19 +287,21 @@ def result_bytes(result: Result) -> bytes:
     """A result as cache bytes (`files.npy_bundle`: grid, check and warnings as JSON, then the arrays). No
     timings."""
     g = result.grid
-    return npy_bundle({"lo": g.lo.tolist(), "hi": g.hi.tolist(), "dims": list(g.dims), "voxel": result.voxel,
-                       "check": result.check, "warnings": result.warnings},
+    box = {"lo": g.lo.tolist(), "hi": g.hi.tolist(), "dims": list(g.dims)} if g is not None else {"dims": None}
+    return npy_bundle({**box, "voxel": result.voxel, "check": result.check, "warnings": result.warnings,
+                       "decision": result.decision, "darkening": result.darkening},
                       [result.values, result.flags, result.interior, result.se, result.samples])
 
 
 def load_result(task: Task, data: bytes) -> Result:
     """A cached result of `task` (0 rays and 0 s this run), from `result_bytes` output."""
     meta, (values, flags, interior, se, samples) = read_npy_bundle(data, 5, f"{task.name}: cached field")
-    grid = grid_mod.Grid(np.array(meta["lo"]), np.array(meta["hi"]), tuple(meta["dims"]))
-    if values.shape != (grid.count, 4):
+    grid = grid_mod.Grid(np.array(meta["lo"]), np.array(meta["hi"]), tuple(meta["dims"])) \
+        if meta["dims"] is not None else None
+    if values.shape != ((grid.count if grid is not None else 0), 4):
         raise BakeError(f"{task.name}: cached field does not match its grid; delete OUT/cache and re-bake")
-    return Result(grid, meta["voxel"], values, flags, interior, se, samples, meta["check"],
-                  warnings=meta["warnings"], cached=True)
+    return Result(grid, meta["voxel"], values, flags, interior, se, samples, meta["check"], meta["decision"],
+                  meta["darkening"], warnings=meta["warnings"], cached=True)
 
 
 def files(task: Task, result: Result, folder: str, attributes: dict[str, str],
@@ -322,12 +336,13 @@ def files(task: Task, result: Result, folder: str, attributes: dict[str, str],
 
 
 def outputs(rows: list[tuple[Task, Result]], context: Context) -> Outputs:
-    """Each field's EXR atlas and per-instance JSON sidecars (`files`); the EXR header carries the object's
-    own settings (with its overrides)."""
+    """Each field's EXR atlas and per-instance JSON sidecars (`files`; none for a measured prop that got
+    no field); the EXR header carries the object's own settings (with its overrides)."""
     stems = file_stems([o.name for t, _ in rows for o in t.objects])
     out: dict[str, bytes] = {}
     for t, r in rows:
-        out.update(files(t, r, FOLDER, context.exr_attributes(t.settings), stems))
+        if r.grid is not None:
+            out.update(files(t, r, FOLDER, context.exr_attributes(t.settings), stems))
     return Outputs(out)
 
 

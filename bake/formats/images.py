@@ -48,6 +48,13 @@ def read_exr(path: Path) -> tuple[dict[str, np.ndarray], dict]:
         return {k: np.array(c.pixels) for k, c in f.channels().items()}, dict(f.header())
 
 
+def rgba(channels: dict[str, np.ndarray]) -> np.ndarray:
+    """The R, G, B, A pixels (H, W, 4) float32 of `read_exr`'s channels."""
+    # OpenEXR's File API reads R, G, B, A back as one interleaved "RGBA" channel.
+    image = channels["RGBA"] if "RGBA" in channels else np.stack([channels[c] for c in "RGBA"], axis=2)
+    return image.astype(np.float32)
+
+
 def _chunk(kind: bytes, data: bytes) -> bytes:
     return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
 

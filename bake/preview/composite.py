@@ -6,6 +6,7 @@ G-buffer's own points and normals (`tests/test_preview_composite.py`)."""
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -14,6 +15,7 @@ import numpy as np
 from ..formats import gltf, images
 from ..fields import field as field_mod
 from ..scene import load_level
+from ..fields import bricks
 from . import shaders
 from ..visibility.culling import _flip_y, _mat, _translate
 
@@ -108,6 +110,12 @@ def level_scene(out: Path) -> tuple[list[Part], list[Splat], dict[int, np.ndarra
     return parts, splats, pages
 
 
+def level_volume(out: Path) -> bricks.Volume | None:
+    """The level volume of OUT/volume (`bake.fields.bricks.load`), or None when the bake has none."""
+    meta = Path(out) / "volume" / "level_volume.json"
+    return bricks.load(meta) if meta.is_file() else None
+
+
 #: Which of (lo, hi) each of a box's corners k = 0..7 takes per axis: x = k & 1, y = k >> 1 & 1, z = k >> 2.
 _CORNER_BITS = np.array([[k & 1, k >> 1 & 1, k >> 2] for k in range(8)], bool)
 
@@ -145,13 +153,18 @@ class Compositor:
         self.splat = ctx.program(vertex_shader=shaders.SPLAT_VS, fragment_shader=shaders.SPLAT_FS)
         self.compose = ctx.program(vertex_shader=shaders.COMPOSE_VS, fragment_shader=shaders.COMPOSE_FS)
         self.ellipsoid = ctx.program(vertex_shader=shaders.SPLAT_VS, fragment_shader=shaders.ELLIPSOID_FS)
+        self.volume_prog = ctx.program(vertex_shader=shaders.SPLAT_VS,
+                                       fragment_shader=shaders.VOLUME_FS % bricks.BRICK)
+        self._volume = None
         self._ellipsoids: list = []
         self.fullscreen = ctx.vertex_array(self.compose, [])
         self._level = None
         self._boxes: list = []
 
-    def load(self, parts: list[Part], splats: list[Splat], pages: dict[int, np.ndarray] | None = None) -> None:
-        """Upload the level (`level_scene`'s parts and lightmap pages) and the field splats."""
+    def load(self, parts: list[Part], splats: list[Splat], pages: dict[int, np.ndarray] | None = None,
+             volume: bricks.Volume | None = None) -> None:
+        """Upload the level (`level_scene`'s parts and lightmap pages), the field splats and the level volume
+        (read by every object but the ones it names structural)."""
         objs = [p.obj for p in parts]
         verts = np.concatenate([o.vertices for o in objs]) if objs else np.zeros((0, 3))
         self.centre = (verts.min(axis=0) + verts.max(axis=0)) / 2 if len(verts) else np.zeros(3)
@@ -189,6 +202,32 @@ class Compositor:
                                                            "in_uv", "in_id")], index_buffer=self.ibo,
                                             index_element_size=4)
         self._boxes = [self._box(s) for s in splats]
+        self._volume = self._volume_objects(volume, [p.obj.name for p in parts]) if volume is not None else None
+
+    def _volume_objects(self, vol: bricks.Volume, names: list[str]):
+        """The level volume's GL objects: its lattice box, the bricks' nodes and their validity as 3D textures
+        (bricks x fastest, about a cube of them), the brick grid's lookup (index + 1), which object ids read
+        it."""
+        lay = vol.layout
+        top = lay.lo + np.array(lay.dims) * bricks.BRICK * lay.spacing
+        vbo = self.ctx.buffer((box_corners(lay.lo, top)[_BOX.ravel()] - self.centre).astype(np.float32).tobytes())
+        vao = self.ctx.vertex_array(self.volume_prog, [(vbo, "3f", "in_pos")])
+        count, n = max(1, len(lay.ids)), bricks.NODES
+        side = math.ceil(count ** (1 / 3))
+        per_axis = (side, side, math.ceil(count / side ** 2))
+        blocks = np.tile(bricks.FILL, (math.prod(per_axis), n, n, n, 1))
+        blocks[:len(lay.ids)] = np.concatenate([vol.values, vol.valid[..., None]], axis=-1)
+        # Bricks x fastest, each a NODES^3 block: texel (X, Y, Z) of the atlas, Z slowest.
+        nodes = blocks.reshape(per_axis[2], per_axis[1], per_axis[0], n, n, n, 5).transpose(0, 3, 1, 4, 2, 5, 6)
+        size = tuple(a * n for a in per_axis)
+        tex = self.ctx.texture3d(size, 4, np.ascontiguousarray(nodes[..., :4], np.float32).tobytes(), dtype="f4")
+        valid = self.ctx.texture3d(size, 1, np.ascontiguousarray(nodes[..., 4], np.float32).tobytes(), dtype="f4")
+        lookup = self.ctx.texture3d(lay.dims, 1, (vol.lookup + 1).astype(np.uint32).tobytes(), dtype="u4")
+        reads = np.zeros(((len(names) + 1) // 4096 + 1) * 4096, np.uint32)
+        structural = set(vol.structural)
+        reads[1:len(names) + 1] = [name not in structural for name in names]
+        reads_tex = self.ctx.texture((4096, len(reads) // 4096), 1, reads.tobytes(), dtype="u4")
+        return vao, vbo, tex, lookup, reads_tex, valid, lay, per_axis
 
     def load_characters(self, chars: list[Character]) -> None:
         """Upload the characters' ellipsoids (after `load`): each a box proxy of its bounds grown by
@@ -239,10 +278,11 @@ class Compositor:
         return self.read()
 
     def draw(self, view: np.ndarray, proj: np.ndarray, fields: bool = True, characters: bool = True,
-             drawn: np.ndarray | None = None) -> None:
+             drawn: np.ndarray | None = None, volume: bool = True) -> None:
         """The passes of one frame into `result` (R composite AO, G field term, B baked, A coverage), on
-        the GPU: without `fields` no field is splatted, without `characters` no ellipsoid; `drawn` (bool per
-        object, default all) leaves the others out of the G-buffer, as a runtime leaves out culled objects."""
+        the GPU: without `fields` no field is splatted, without `characters` no ellipsoid, without `volume`
+        no level volume; `drawn` (bool per object, default all) leaves the others out of the G-buffer, as a
+        runtime leaves out culled objects."""
         import moderngl
 
         ctx = self.ctx
@@ -280,6 +320,20 @@ class Compositor:
             self.splat["turn"].write(np.asarray(turn, np.float64).T.astype(np.float32).tobytes())
             self.splat["dims"].value = tuple(int(d) for d in tex.size)
             self.splat["own"].value = own
+            vao.render()
+        if self._volume is not None and volume:
+            vao, _, tex, lookup, reads, valid, lay, per_axis = self._volume
+            tex.use(2)
+            lookup.use(3)
+            reads.use(4)
+            valid.use(5)
+            prog = self.volume_prog
+            prog["mvp"].write(mvp)
+            prog["scale"].value = self.scale
+            prog["origin"].value = tuple(float(v) for v in lay.lo - self.centre)
+            prog["spacing"].value = lay.spacing
+            prog["brick_dims"].value = tuple(int(d) for d in lay.dims)
+            prog["per_axis"].value = per_axis
             vao.render()
         prog = self.ellipsoid
         if self._ellipsoids and characters:

@@ -47,13 +47,14 @@ class Previewer:
         self.proj = hzb.perspective(views.FOV, self.w / self.h, views.NEAR)
 
     def load(self) -> None:
-        """(Re)read OUT: level, fields, lightmap pages and occluders (after a re-bake)."""
+        """(Re)read OUT: level, fields, level volume, lightmap pages and occluders (after a re-bake)."""
         parts, self.splats, self.pages = composite.level_scene(self.out)
         self.objects = [p.obj for p in parts]
         if not self.objects:
             raise BakeError(f"{self.out}: level.glb has no meshes to preview")
         self.comp = composite.Compositor(self.ctx, self.w, self.h, self.scale)
-        self.comp.load(parts, self.splats, self.pages)
+        self.volume = composite.level_volume(self.out)
+        self.comp.load(parts, self.splats, self.pages, self.volume)
         self.characters = composite.characters(self.out, {o.name: k + 1 for k, o in enumerate(self.objects)})
         self.comp.load_characters(self.characters)
         meta, occ_v, occ_f = validate.read_occluders(self.out)

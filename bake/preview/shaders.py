@@ -59,23 +59,32 @@ in vec3 in_pos;
 uniform mat4 mvp;
 void main() { gl_Position = mvp * vec4(in_pos, 1.0); }
 """
-SPLAT_FS = """
+#: What every splat's fragment shader starts with: the G-buffer, the nodes, the target; `gbuffer(p)` gives
+#: the pixel's object id + 1 (0: none) and its point (relative to the centre).
+_SPLAT_HEAD = """
 #version 430
 layout(binding = 0) uniform sampler2D gpos;
 layout(binding = 1) uniform usampler2D gid;
 layout(binding = 2) uniform sampler3D nodes;
+uniform int scale;
+layout(location = 0) out vec4 f_value;
+uint gbuffer(out vec3 p) {
+    ivec2 px = ivec2(gl_FragCoord.xy) * scale;
+    p = texelFetch(gpos, px, 0).xyz;
+    return texelFetch(gid, px, 0).r;
+}
+"""
+SPLAT_FS = _SPLAT_HEAD + """
 uniform mat4 to_grid;
 uniform mat3 turn;
 uniform ivec3 dims;
 uniform uint own;
-uniform int scale;
-layout(location = 0) out vec4 f_value;
 void main() {
-    ivec2 px = ivec2(gl_FragCoord.xy) * scale;
-    uint id = texelFetch(gid, px, 0).r;
+    vec3 p;
+    uint id = gbuffer(p);
     f_value = vec4(0.0, 0.0, 0.0, 1.0);
     if (id == 0u || id == own) return;
-    vec3 g = (to_grid * vec4(texelFetch(gpos, px, 0).xyz, 1.0)).xyz;
+    vec3 g = (to_grid * vec4(p, 1.0)).xyz;
     vec3 top = vec3(dims - 1);
     if (any(lessThan(g, vec3(0.0))) || any(greaterThan(g, top))) return;
     ivec3 i0 = min(ivec3(floor(g)), dims - 2);
@@ -86,6 +95,49 @@ void main() {
     for (int k = 0; k < 2; k++) c[k] = c[2 * k] + f.y * (c[2 * k + 1] - c[2 * k]);
     vec4 a = c[0] + f.z * (c[1] - c[0]);
     f_value = vec4(turn * a.rgb, a.a);
+}
+"""
+#: The level volume (`bake.fields.bricks.sample`), splatted like a field over its lattice's box: per pixel
+#: of an object that reads it (`reads`, per object id, 4096 ids a row), the G-buffer's point on the lattice,
+#: its brick through `lookup` (stored brick index + 1, 0: none, the identity), then the trilinear over that
+#: brick's valid nodes (`valid`), renormalised (all invalid: the plain trilinear), in the `nodes` atlas
+#: (bricks laid x fastest, `per_axis` bricks a side). World frame.
+VOLUME_FS = _SPLAT_HEAD + """
+layout(binding = 3) uniform usampler3D lookup;
+layout(binding = 4) uniform usampler2D reads;
+layout(binding = 5) uniform sampler3D valid;
+uniform vec3 origin;
+uniform float spacing;
+uniform ivec3 brick_dims;
+uniform ivec3 per_axis;
+const int BRICK = %d;
+void main() {
+    vec3 p;
+    uint id = gbuffer(p);
+    f_value = vec4(0.0, 0.0, 0.0, 1.0);
+    if (id == 0u || texelFetch(reads, ivec2(int(id) %% 4096, int(id) / 4096), 0).r == 0u) return;
+    vec3 g = (p - origin) / spacing;
+    if (any(lessThan(g, vec3(0.0))) || any(greaterThan(g, vec3(brick_dims * BRICK)))) return;
+    ivec3 b = min(ivec3(floor(g / float(BRICK))), brick_dims - 1);
+    int k = int(texelFetch(lookup, b, 0).r) - 1;
+    if (k < 0) return;
+    ivec3 base = ivec3(k %% per_axis.x, (k / per_axis.x) %% per_axis.y, k / (per_axis.x * per_axis.y)) * (BRICK + 1);
+    vec3 local = g - vec3(b * BRICK);
+    ivec3 i0 = min(ivec3(floor(local)), ivec3(BRICK - 1));
+    vec3 f = local - vec3(i0);
+    vec4 sum = vec4(0.0), plain = vec4(0.0);
+    float total = 0.0;
+    for (int c = 0; c < 8; c++) {
+        ivec3 o = ivec3(c & 1, (c >> 1) & 1, c >> 2);
+        vec3 t = mix(1.0 - f, f, vec3(o));
+        float w = t.x * t.y * t.z;
+        vec4 node = texelFetch(nodes, base + i0 + o, 0);
+        float v = texelFetch(valid, base + i0 + o, 0).r;
+        sum += w * v * node;
+        total += w * v;
+        plain += w * node;
+    }
+    f_value = total > 0.0 ? sum / total : plain;
 }
 """
 #: The full-resolution composite: the field product upsampled from `scale` (bilinear weights of the 4

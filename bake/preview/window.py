@@ -27,7 +27,7 @@ from .headless import Previewer, cameras
 
 #: Key -> toggle. 1-3: the composite's components; F: freeze culling; O: occluders; C: culled boxes;
 #: T: the timings text.
-KEYS = {"1": "baked", "2": "fields", "3": "characters", "f": "freeze", "o": "occluders", "c": "culled",
+KEYS = {"1": "baked", "2": "fields", "3": "characters", "4": "volume", "f": "freeze", "o": "occluders", "c": "culled",
         "t": "timings"}
 #: Held key -> movement in the camera's axes (right, up, back); up and down along world +y.
 MOVES = {"w": (0, 0, -1), "s": (0, 0, 1), "a": (-1, 0, 0), "d": (1, 0, 0), "q": (0, -1, 0), "e": (0, 1, 0)}
@@ -106,7 +106,7 @@ class Session:
 
     def __init__(self, preview: Previewer, camera: FlyCamera, text: bool = True):
         self.preview, self.camera = preview, camera
-        self.toggles = {"baked": True, "fields": True, "characters": True, "freeze": False, "occluders": False,
+        self.toggles = {"baked": True, "fields": True, "characters": True, "volume": True, "freeze": False, "occluders": False,
                         "culled": False, "timings": text}
         self.frozen: np.ndarray | None = None
         self.visible = np.ones(len(preview.objects), bool)
@@ -154,7 +154,7 @@ class Session:
             self.stats.gpu_ms = p.cull.timings.culling()
         self.stats.culled = int((~self.visible).sum())
         composed = time.perf_counter()
-        p.comp.draw(view, p.proj, t["fields"], t["characters"], self.visible)
+        p.comp.draw(view, p.proj, t["fields"], t["characters"], self.visible, t["volume"])
         p.ctx.finish()
         self.stats.composite_ms = (time.perf_counter() - composed) * 1e3
         ctx = p.ctx
@@ -186,7 +186,7 @@ class Session:
 
     def caption(self) -> str:
         """The timings line: frame and composite wall ms, culling GPU ms, objects culled, toggles off."""
-        off = [k for k in ("baked", "fields", "characters") if not self.toggles[k]]
+        off = [k for k in ("baked", "fields", "characters", "volume") if not self.toggles[k]]
         return (self.stats.summary() + ("  FROZEN" if self.frozen is not None else "")
                 + (f"  off: {' '.join(off)}" if off else ""))
 

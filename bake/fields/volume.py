@@ -1,0 +1,312 @@
+"""level_volume stage: the structural meshes' occlusion on a sparse lattice of bricks (`bricks`), for the
+receivers the lightmaps and structural vertex AO do not cover: props (static or moving) and characters.
+Anchors: Unity's Adaptive Probe Volumes sky occlusion (L0 + L1 visibility per probe, bricks), Godot's
+LightmapGI probes. Stored in the fields' 2-band encoding (`bake.fields.field`), so the runtime composes
+it by the same product as the fields and the characters: self AO x level volume x props' fields x
+characters. Structural objects do not read it: their own bake already holds the structural occlusion.
+
+Which bricks: the lattice covers the structure's bounds grown by D (not below its floor). A brick farther than D from every
+structural triangle reads exactly the identity and is not stored; nor is one whose every cell centre is
+inside geometry (16 probe rays, `inside_threshold`). Per node of the stored bricks: full-sphere RQMC rays
+against every structural object (`moments.visibility`: the fields' estimator with this stage's D and
+p); nodes inside geometry take the mean of their outside lattice neighbours, ring by ring.
+A receiver's AO error, whatever its normal, is at most se(Vbar) + 2 |se(v)| (`moments.MOMENTS`).
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+from scipy import ndimage
+
+from ..ao import estimator, sampling
+from ..formats import images
+from ..raytrace import rays
+from .. import tasks as tasks_mod
+from ..files import BakeError, canonical_json, npy_bundle, read_npy_bundle
+from ..scene import Level, SceneObject
+from ..stage import Context, Cost, Outputs, Row, Stage, error_figures
+from ..tasks import Task
+from . import bricks, field as field_mod, moments
+
+NAME = "level_volume"
+#: Where the volume is written, inside OUT: <FOLDER>/<STEM>.exr and .json.
+FOLDER, STEM = "volume", "level_volume"
+#: The task's name (one per level).
+TASK = "level"
+#: Default node spacing, as a share of D: the falloff (1 - t/D)^p is resolved by 8 nodes.
+SPACING_PER_D = 1.0 / 8.0
+
+
+@dataclass(frozen=True)
+class Settings(estimator.RaySettings):
+    """level_volume parameters (pipeline.yaml `stages.level_volume`; one bake per level, so per-object
+    overrides do not apply).
+
+    `receivers`: tags of the objects that read the volume (the stage is left out when the level has none,
+    or no structural object). `voxel_size`: node spacing, world units (None: D / 8). `max_nodes`: the most
+    nodes baked; a denser lattice is widened to fit, with a warning. `check_points` held-out points in the
+    stored bricks' open cells, random normals, each against hemisphere AO of `check_samples` rays.
+    """
+
+    receivers: tuple[str, ...] = ("rigid", "field", "character")
+    voxel_size: float | None = None
+    max_nodes: int = 1 << 19
+    samples: int = 128
+    distance: float = 4.0
+    falloff: float = 1.0
+    check_points: int = 1024
+    check_samples: int = 1024
+
+    def __post_init__(self):
+        super().__post_init__()
+        if not 0 < self.distance < math.inf:
+            raise ValueError(f"'distance' must be finite and > 0 (the volume covers the structure grown by D), "
+                             f"got {self.distance}")
+        if self.voxel_size is not None and not 0 < self.voxel_size < math.inf:
+            raise ValueError(f"'voxel_size' must be a finite number > 0 or null, got {self.voxel_size}")
+        if not bricks.NODES ** 3 <= self.max_nodes <= 1 << 26:
+            raise ValueError(f"'max_nodes' must be in [{bricks.NODES ** 3}, {1 << 26}], got {self.max_nodes}")
+        if not 0 <= self.check_points <= 1 << 16 or not 1 <= self.check_samples <= estimator.MAX_SAMPLES:
+            raise ValueError(f"'check_points' must be in [0, 65536] and 'check_samples' in "
+                             f"[1, {estimator.MAX_SAMPLES}]")
+
+
+@dataclass
+class Result(Cost):
+    """The level volume: its layout, A per stored brick's nodes (b, NODES, NODES, NODES, 4) float32 and
+    whether each is valid (outside geometry, (b, NODES, NODES, NODES)), bricks near structure before the inside test (`candidates`), and per distinct lattice node (ascending ids):
+    the AO error bound, the rays that counted, whether it is inside geometry; check: the volume against
+    hemisphere AO at held-out points (`check_error`)."""
+
+    layout: bricks.Layout
+    values: np.ndarray
+    valid: np.ndarray
+    candidates: int
+    se: np.ndarray
+    samples: np.ndarray
+    inside: np.ndarray
+    check: dict = field(default_factory=dict)
+
+    def row(self) -> Row:
+        """Bricks stored (of those near structure), distinct nodes, node spacing, nodes inside geometry,
+        rays per node that counted, runtime memory (half RGBA bricks + 32-bit brick grid), mean Vbar; the
+        AO error bound per node (noise) and the volume against traced AO at held-out points (representation)."""
+        return Row({"bricks": len(self.layout.ids), "candidate_bricks": self.candidates, "nodes": len(self.se),
+                    "voxel_size": self.layout.spacing, "inside_nodes": int(np.count_nonzero(self.inside)),
+                    "samples": float(self.samples.mean()) if self.samples.size else 0.0,
+                    "memory_bytes": bricks.memory_bytes(self.layout),
+                    "mean_visibility": float(self.values[..., 3].mean()) if self.values.size else 1.0},
+                   noise=self.se, representation=self.check)
+
+
+def tasks(level: Level, settings_for: Callable[[SceneObject], Settings]) -> list[Task]:
+    """One task for the level when it has structural objects and objects carrying a `receivers` tag that
+    are not structural: the structural objects are its objects and its occluders."""
+    structural = [o for o in level.objects if "structural" in o.tags]
+    if not structural:
+        return []
+    s = settings_for(structural[0])
+    if not any(o.tags & set(s.receivers) and "structural" not in o.tags for o in level.objects):
+        return []
+    return [Task(NAME, STAGE.version(s), TASK, structural, s, structural, True)]
+
+
+def idle(settings: Settings) -> str:
+    """Why the stage has nothing to do."""
+    return (f"no structural objects, or none tagged {', '.join(settings.receivers)} to receive their occlusion"
+            if settings.receivers else "receivers: [] (off)")
+
+
+def _near(objects: list[SceneObject], lo: np.ndarray, spacing: float, dims: np.ndarray, d: float) -> np.ndarray:
+    """Bricks (bool, z, y, x) within D of some triangle of `objects`: bricks its box touches, dilated by a
+    ball of bricks whose boxes come within D (Euclidean gap between brick boxes)."""
+    size = bricks.BRICK * spacing
+    touched = np.zeros(tuple(dims[::-1]), bool)
+    for o in objects:
+        tri = o.vertices[o.faces]
+        a = np.clip(np.floor((tri.min(axis=1) - lo) / size).astype(np.int64), 0, dims - 1)
+        b = np.clip(np.floor((tri.max(axis=1) - lo) / size).astype(np.int64), 0, dims - 1)
+        span = b - a + 1
+        count = span.prod(axis=1)
+        first = np.repeat(np.arange(len(a)), count)
+        k = np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count)
+        sx, sy = span[first, 0], span[first, 1]
+        ijk = a[first] + np.stack([k % sx, k // sx % sy, k // (sx * sy)], axis=1)
+        touched[ijk[:, 2], ijk[:, 1], ijk[:, 0]] = True
+    r = math.ceil(d / size)
+    off = np.arange(-r - 1, r + 2)
+    gap = np.maximum(np.abs(off) - 1, 0) * size
+    ball = gap[:, None, None] ** 2 + gap[None, :, None] ** 2 + gap[None, None, :] ** 2 < d * d
+    return ndimage.binary_dilation(touched, ball)
+
+
+def layout(objects: list[SceneObject], s: Settings, scene: rays.RayScene, jobs: int = 1,
+           progress: Callable[[int], None] | None = None) -> tuple[bricks.Layout, int, np.ndarray, list[str], int]:
+    """The stored bricks over `objects` (structural, world): (layout, bricks near structure, open cell
+    centres (c, 3) world of the stored bricks, warnings, probe rays cast). The lattice spans the
+    structure's bounds grown by a whole number of spacings >= D, but not below its lowest point (receivers
+    stand on the level, not under it), so its lowest faces (a floor) lie on the bottom layer of nodes."""
+    verts = np.concatenate([o.vertices for o in objects])
+    bmin, bmax = verts.min(axis=0), verts.max(axis=0)
+    spacing = s.voxel_size if s.voxel_size is not None else s.distance * SPACING_PER_D
+    warnings = []
+    while True:
+        pad = math.ceil(s.distance / spacing * (1 - 1e-9)) * spacing
+        # Nothing stands below the lowest structure (glTF's +Y is up): the lattice starts on its floor.
+        lo = bmin - pad * np.array([1.0, 0.0, 1.0])
+        dims = np.maximum(1, np.ceil((bmax + pad - lo) / (spacing * bricks.BRICK) * (1 - 1e-9)).astype(np.int64))
+        near = _near(objects, lo, spacing, dims, s.distance)
+        nodes = int(near.sum()) * bricks.BRICK ** 3
+        if nodes <= s.max_nodes:
+            break
+        spacing *= (nodes / s.max_nodes) ** (1 / 3) * 1.01
+    asked = s.voxel_size if s.voxel_size is not None else s.distance * SPACING_PER_D
+    if spacing > asked * (1 + 1e-9):
+        warnings.append(f"level volume: node spacing raised from {asked:.4g} to {spacing:.4g} to fit max_nodes "
+                        f"{s.max_nodes}")
+    z, y, x = np.nonzero(near)
+    candidates = bricks.Layout(lo, float(spacing), tuple(int(v) for v in dims),
+                               np.sort(x + dims[0] * (y + dims[1] * z)))
+    k, j, i = np.meshgrid(*[np.arange(bricks.BRICK)] * 3, indexing="ij")
+    cells = np.stack([i.ravel(), j.ravel(), k.ravel()], axis=1) + 0.5
+    centres = lo + spacing * (candidates.coords[:, None, :] * bricks.BRICK + cells[None])  # (b, BRICK^3, 3)
+    inside, cast = moments.inside_points(scene, centres.reshape(-1, 3), s.inside_threshold, jobs, progress)
+    open_ = ~inside.reshape(len(candidates.ids), -1)
+    keep = open_.any(axis=1)
+    kept = bricks.Layout(lo, float(spacing), candidates.dims, candidates.ids[keep])
+    return kept, len(candidates.ids), centres[keep][open_[keep]], warnings, cast
+
+
+def _lattice_edges(ids: np.ndarray, node_dims: np.ndarray) -> np.ndarray:
+    """Pairs of positions (e, 2) in the sorted lattice node ids `ids` that are neighbours along an axis."""
+    nx, ny, _ = node_dims
+    ijk = np.stack([ids % nx, ids // nx % ny, ids // (nx * ny)], axis=1)
+    pairs = []
+    for axis, stride in enumerate((1, nx, nx * ny)):
+        ok = ijk[:, axis] < node_dims[axis] - 1
+        pos = np.searchsorted(ids, ids[ok] + stride)
+        pos = np.minimum(pos, len(ids) - 1)
+        hit = ids[pos] == ids[ok] + stride
+        pairs.append(np.stack([np.flatnonzero(ok)[hit], pos[hit]], axis=1))
+    return np.concatenate(pairs) if pairs else np.zeros((0, 2), np.int64)
+
+
+def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = None,
+         scene: rays.RayScene | None = None) -> Result:
+    """Lay out the bricks, trace their distinct nodes, fill inside nodes, check at held-out points."""
+    start = time.perf_counter()
+    s = task.settings
+    scene = scene or tasks_mod.occluder_scene(task.scene_objects)
+    lay, candidates, open_cells, warnings, probe_rays = layout(task.scene_objects, s, scene, jobs, progress)
+    node_ids = lay.nodes()
+    ids, inverse = np.unique(node_ids, return_inverse=True)
+    vis = moments.visibility(scene, lay.positions(ids), s, sampling.object_key(s.seed, NAME), jobs, progress)
+    filled, _ = tasks_mod.fill_from_neighbours(np.c_[vis.values, vis.se], ~vis.inside,
+                                               _lattice_edges(ids, lay.node_dims))
+    n = bricks.NODES
+    values = filled[:, :4].astype(np.float32)[inverse.reshape(-1)].reshape(len(lay.ids), n, n, n, 4)
+    valid = ~vis.inside[inverse.reshape(-1)].reshape(len(lay.ids), n, n, n)
+    # The check reads what a runtime reads: the values rounded to half, as stored.
+    volume = bricks.Volume(lay, values.astype(np.float16).astype(np.float32), valid, s.distance, s.falloff)
+    check, check_rays = check_error(volume, scene, open_cells, s)
+    return Result(lay, values, valid, candidates, filled[:, 4].astype(np.float32), vis.samples.astype(np.int32),
+                  vis.inside, check, warnings=warnings, rays=probe_rays + vis.rays + check_rays,
+                  seconds=time.perf_counter() - start)
+
+
+def check_error(volume: bricks.Volume, scene: rays.RayScene, open_cells: np.ndarray, s: Settings
+                ) -> tuple[dict, int]:
+    """The volume's error where receivers read it: at up to `check_points` held-out points, each uniform in
+    a cell (of size spacing) about an open cell centre chosen at random, with a random unit normal, the
+    sampled volume's AO against hemisphere AO there (`estimator.estimate`, same D and p, `check_samples`
+    rays; points it finds inside geometry are left out). 2-band representation, interpolation, half
+    storage and sampling error together. Returns (`error_figures`, rays cast)."""
+    count = min(s.check_points, len(open_cells))
+    if not count:
+        return error_figures(np.zeros(0), np.zeros(0)), 0
+    rng = np.random.default_rng(s.seed)
+    pick = np.sort(rng.choice(len(open_cells), count, replace=False))
+    points = open_cells[pick] + (rng.random((count, 3)) - 0.5) * volume.layout.spacing
+    normals = rng.normal(size=(count, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    truth = estimator.estimate(scene, points, normals, sampling.object_key(s.seed, NAME + "\0check"),
+                               estimator.RaySettings(samples=s.check_samples, distance=s.distance,
+                                                     falloff=s.falloff, seed=s.seed))
+    ok = ~truth.inside
+    diff = field_mod.evaluate(bricks.sample(volume, points[ok]), normals[ok]) - truth.ao[ok]
+    return error_figures(diff, truth.se[ok]), truth.rays
+
+
+def estimate_rays(task: Task) -> int:
+    """About the rays the bake casts: its structure's near bricks' nodes (before the inside test) times
+    rays per node and probe."""
+    s = task.settings
+    objects = task.scene_objects
+    verts = np.concatenate([o.vertices for o in objects])
+    spacing = s.voxel_size if s.voxel_size is not None else s.distance * SPACING_PER_D
+    extent = verts.max(axis=0) - verts.min(axis=0) + 2 * s.distance
+    nodes = min(s.max_nodes, int(np.prod(np.ceil(extent / spacing) + 1)))
+    return nodes * (s.replicates * s.net_size + estimator.INSIDE_RAYS)
+
+
+def bake_tasks(tasks: list[Task], jobs: int = 1, progress: Callable[[int], None] | None = None) -> list[Result]:
+    """Bake the level's task with every thread."""
+    return [bake(t, jobs, progress) for t in tasks]
+
+
+def result_bytes(result: Result) -> bytes:
+    """A result as cache bytes (`files.npy_bundle`: layout, check and warnings as JSON, then the arrays)."""
+    lay = result.layout
+    return npy_bundle({"origin": lay.lo.tolist(), "spacing": lay.spacing, "dims": list(lay.dims),
+                       "candidates": result.candidates, "check": result.check, "warnings": result.warnings},
+                      [lay.ids, result.values, result.valid, result.se, result.samples, result.inside])
+
+
+def load_result(task: Task, data: bytes) -> Result:
+    """A cached result of `task` (0 rays and 0 s this run), from `result_bytes` output."""
+    meta, (ids, values, valid, se, samples, inside) = read_npy_bundle(data, 6, "cached level volume")
+    if len(values) != len(ids) or valid.shape != values.shape[:-1]:
+        raise BakeError("cached level volume does not match its bricks; delete OUT/cache and re-bake")
+    lay = bricks.Layout(np.array(meta["origin"]), float(meta["spacing"]), tuple(meta["dims"]), ids)
+    return Result(lay, values, valid, meta["candidates"], se, samples, inside, meta["check"], warnings=meta["warnings"],
+                  cached=True)
+
+
+def outputs(rows: list[tuple[Task, Result]], context: Context) -> Outputs:
+    """OUT/volume/level_volume.exr (half RGBA brick atlas, `bricks.to_atlas`) and its JSON sidecar."""
+    out: dict[str, bytes] = {}
+    for task, r in rows:
+        lay, s = r.layout, task.settings
+        columns, rows_ = bricks.atlas_shape(len(lay.ids))
+        out[f"{FOLDER}/{STEM}.exr"] = images.exr_bytes(bricks.atlas_channels(r.values, r.valid),
+                                                       context.exr_attributes(s))
+        out[f"{FOLDER}/{STEM}.json"] = canonical_json({
+            "texture": f"{STEM}.exr", "encoding": field_mod.ENCODING.replace("(object frame)", "(world frame)"),
+            "origin": lay.lo.tolist(), "spacing": lay.spacing, "brick_cells": bricks.BRICK,
+            "brick_nodes": bricks.NODES, "brick_dims": list(lay.dims), "bricks": lay.ids.tolist(),
+            "grid": "node (i, j, k) at origin + spacing (i, j, k); brick (x, y, z) holds nodes x brick_cells .. "
+                    "(x + 1) brick_cells (and so on), its faces repeated in its neighbours; bricks: the stored "
+                    "bricks' ids x + brick_dims[0] (y + brick_dims[1] z), ascending; a point in no stored brick "
+                    "reads the identity (0, 0, 0, 1)",
+            "atlas": {"columns": columns, "rows": rows_, "width": columns * bricks.NODES ** 2,
+                      "height": rows_ * bricks.NODES,
+                      "order": "brick k is the tile at column k % columns, row k // columns, row 0 at the top; in "
+                               "a tile, slice z is the brick_nodes-wide strip z from the left, in it column = x "
+                               "node, row = y node",
+                      "channels": "R, G, B, A: the encoding; V: 1 where the node is valid, 0 inside geometry "
+                                  "(drop its trilinear weight and renormalise; a cell with no valid node reads "
+                                  "the plain trilinear)"},
+            "bounds_world": [lay.lo.tolist(), (lay.lo + np.array(lay.dims) * bricks.BRICK * lay.spacing).tolist()],
+            "structural": sorted(o.name for o in task.objects),
+            "distance": s.distance, "falloff": s.falloff, "samples": s.samples,
+            "memory_bytes": bricks.memory_bytes(lay),
+        })
+    return Outputs(out)
+
+
+STAGE = Stage(NAME, __name__, Settings, tasks, bake_tasks, estimate_rays, result_bytes, load_result, outputs,
+              idle=idle, folder=FOLDER, patterns=("*.exr", "*.json"), counts=("bricks", "nodes"))
