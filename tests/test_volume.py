@@ -177,7 +177,8 @@ def test_outputs_plan_and_cache(roofed, tmp_path):
     """The bake writes OUT/volume/level_volume.{exr,json} (listed in the manifest; the sidecar names the
     structural objects, which do not read it); re-baking after moving the crate re-bakes nothing; jobs 1
     and 2 write the same bytes; a level with no receiver leaves the stage out and says why."""
-    sets = ["--set", "level_volume.samples=32", "--set", "level_volume.check_points=64"]
+    sets = ["--set", "level_volume.samples=32", "--set", "level_volume.check_points=512",
+            "--set", "level_volume.check_samples=256"]
     out1, out2 = tmp_path / "a", tmp_path / "b"
     for out, jobs in ((out1, 1), (out2, 2)):
         res = _run("level", roofed, "-o", out, "-c", "pipeline.yaml", "--only", "level_volume", "--jobs", jobs, *sets)
@@ -195,6 +196,9 @@ def test_outputs_plan_and_cache(roofed, tmp_path):
     row = report["stages"]["level_volume"]["objects"][0]
     assert row["bricks"] == len(vol.layout.ids) and row["representation"]["points"] > 0
     assert row["memory_bytes"] == bricks.memory_bytes(vol.layout)
+    held = row["held_out"]
+    assert sum(held[f"{p}_points"] for p in volume_stage.PLACES) == row["representation"]["points"]
+    assert held["covered_points"] > 0 and held["open_points"] > 0, held  # under the roof, and beside it
     # Moving the crate: the volume is cached.
     moved = tmp_path / "moved.glb"
     level = load_level(roofed)
@@ -212,3 +216,21 @@ def test_outputs_plan_and_cache(roofed, tmp_path):
                                                   "tags": ["structural"]}])
     res = _run("plan", alone, "-o", tmp_path / "c", "-c", "pipeline.yaml")
     assert res.exit_code == 0 and "none tagged rigid, field, character" in res.output, res.output
+
+
+def test_invalid_nodes_are_not_read():
+    """A node inside geometry (invalid) holds whatever its fill gave it; a read drops its trilinear weight
+    and renormalises the others (what a point beside a solid wall reads), and a cell with no valid corner
+    reads the plain trilinear."""
+    n = bricks.NODES
+    values = np.tile(np.array([0.0, 0.0, 0.0, 0.5], np.float32), (1, n, n, n, 1))
+    valid = np.ones((1, n, n, n), bool)
+    values[0, 0, 0, 1] = [0.3, 0.3, 0.3, 0.0]  # node x = 1, y = 0, z = 0: garbage, and invalid
+    valid[0, 0, 0, 1] = False
+    lay = bricks.Layout(np.zeros(3), 1.0, (1, 1, 1), np.array([0]))
+    vol = bricks.Volume(lay, values, valid, 1.0, 1.0)
+    pts = np.array([[0.7, 0.2, 0.1], [0.99, 0.01, 0.01], [2.5, 2.5, 2.5]])
+    np.testing.assert_allclose(bricks.sample(vol, pts), np.tile([0.0, 0.0, 0.0, 0.5], (3, 1)), atol=1e-12)
+    values[0] = [0.0, 0.0, 0.0, 0.25]
+    valid[:] = False
+    np.testing.assert_allclose(bricks.sample(vol, pts)[:, 3], 0.25, atol=1e-12)

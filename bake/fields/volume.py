@@ -93,14 +93,16 @@ class Result(Cost):
 
     def row(self) -> Row:
         """Bricks stored (of those near structure), distinct nodes, node spacing, nodes inside geometry,
-        rays per node that counted, runtime memory (half RGBA bricks + 32-bit brick grid), mean Vbar; the
-        AO error bound per node (noise) and the volume against traced AO at held-out points (representation)."""
+        rays per node that counted, runtime memory (half RGBA bricks + 32-bit brick grid), mean Vbar, the
+        held-out error per place (`places`); the AO error bound per node (noise) and the volume against
+        traced AO at held-out points (representation)."""
         return Row({"bricks": len(self.layout.ids), "candidate_bricks": self.candidates, "nodes": len(self.se),
                     "voxel_size": self.layout.spacing, "inside_nodes": int(np.count_nonzero(self.inside)),
                     "samples": float(self.samples.mean()) if self.samples.size else 0.0,
                     "memory_bytes": bricks.memory_bytes(self.layout),
-                    "mean_visibility": float(self.values[..., 3].mean()) if self.values.size else 1.0},
-                   noise=self.se, representation=self.check)
+                    "mean_visibility": float(self.values[..., 3].mean()) if self.values.size else 1.0,
+                    "held_out": self.check.get("places", {})},
+                   noise=self.se, representation={k: v for k, v in self.check.items() if k != "places"})
 
 
 def tasks(level: Level, settings_for: Callable[[SceneObject], Settings]) -> list[Task]:
@@ -224,10 +226,11 @@ def check_error(volume: bricks.Volume, scene: rays.RayScene, open_cells: np.ndar
     a cell (of size spacing) about an open cell centre chosen at random, with a random unit normal, the
     sampled volume's AO against hemisphere AO there (`estimator.estimate`, same D and p, `check_samples`
     rays; points it finds inside geometry are left out). 2-band representation, interpolation, half
-    storage and sampling error together. Returns (`error_figures`, rays cast)."""
+    storage and sampling error together. Returns (`error_figures` with `places`: the RMS and points per
+    place a point stands, `places`; rays cast)."""
     count = min(s.check_points, len(open_cells))
     if not count:
-        return error_figures(np.zeros(0), np.zeros(0)), 0
+        return {**error_figures(np.zeros(0), np.zeros(0)), "places": {}}, 0
     rng = np.random.default_rng(s.seed)
     pick = np.sort(rng.choice(len(open_cells), count, replace=False))
     points = open_cells[pick] + (rng.random((count, 3)) - 0.5) * volume.layout.spacing
@@ -238,7 +241,30 @@ def check_error(volume: bricks.Volume, scene: rays.RayScene, open_cells: np.ndar
                                                      falloff=s.falloff, seed=s.seed))
     ok = ~truth.inside
     diff = field_mod.evaluate(bricks.sample(volume, points[ok]), normals[ok]) - truth.ao[ok]
-    return error_figures(diff, truth.se[ok]), truth.rays
+    place, place_rays = places(scene, points[ok], volume.layout.spacing, s.distance)
+    by_place = {}
+    for name in PLACES:
+        figures = error_figures(diff[place == name], truth.se[ok][place == name])
+        by_place.update({f"{name}_rms": figures["rms"], f"{name}_points": figures["points"]})
+    return {**error_figures(diff, truth.se[ok]), "places": by_place}, truth.rays + place_rays
+
+
+#: Where a held-out point stands (`places`).
+PLACES = ("near_walls", "covered", "open")
+#: The axis directions the places are told by.
+_AXES = np.concatenate([np.eye(3), -np.eye(3)]).astype(np.float32)
+
+
+def places(scene: rays.RayScene, points: np.ndarray, spacing: float, distance: float) -> tuple[np.ndarray, int]:
+    """Per world point (n, 3), where it stands: "near_walls" when structure lies within 2 node spacings along
+    one of the six axes (a cell of its may straddle a wall: where leaks show), else "covered" when the ray
+    up (+Y) meets structure within D (under a roof or an arcade, inside a room), else "open"; and the rays
+    cast."""
+    org = np.repeat(scene.to_local(points).astype(np.float32), len(_AXES), axis=0)
+    t = rays.first_hit(scene, org, np.tile(_AXES, (len(points), 1)), np.inf).reshape(len(points), len(_AXES))
+    near = t.min(axis=1, initial=np.inf) <= 2 * spacing
+    covered = t[:, 1] <= distance
+    return np.where(near, PLACES[0], np.where(covered, PLACES[1], PLACES[2])), t.size
 
 
 def estimate_rays(task: Task) -> int:
