@@ -6,7 +6,11 @@ left out) compares the volume's AO (`bricks.sample` + `fields.evaluate`, values 
 with hemisphere AO traced against the structural meshes (4096 rays, its noise taken out in quadrature).
 "Near walls": points of the open-space set whose nearest structural hit along the 6 axes is within 1 m.
 
+With --preview OUT (a baked market): the previewer's field term (fields and volume, characters off, full
+resolution) against `bake.fields` at the same pixels, on three market views.
+
 Usage: PYTHONPATH=. python benchmarks/level_volume_error.py [--samples 64,128,256] [--points 1500]
+       PYTHONPATH=. python benchmarks/level_volume_error.py --preview OUT
 """
 from __future__ import annotations
 
@@ -47,6 +51,37 @@ def near_walls(scene: rays.RayScene, points: np.ndarray, within: float = 1.0) ->
     return t.reshape(-1, 6).min(axis=1) <= within
 
 
+#: Market views (eye, target): a character under the arcade, the shop, a crate and a lamp post on the square.
+VIEWS = [((-9.5, 1.6, -0.5), (-13.5, 1.0, -3.0)), ((-13.6, 1.6, 16.4), (-16.5, 0.6, 13.3)),
+         ((2.6, 1.5, -4.2), (0.3, 0.4, -9.5))]
+
+
+def preview_agreement(out: Path) -> None:
+    """Print, per view, RMS and max of the previewer's field term minus `bake.fields` at its pixels."""
+    from bake.preview import headless
+    from bake.visibility import hzb
+
+    p = headless.Previewer(out, (640, 360), 1)
+    p.load()
+    names = np.array([""] + [o.name for o in p.objects])
+    for eye, target in VIEWS:
+        p.comp.draw(hzb.look_at(np.array(eye), np.array(target)), p.proj, characters=False)
+        img = p.comp.read()
+        ok = img["id"] > 0
+        pts, nrm, ids = img["position"][ok], img["normal"][ok].astype(np.float64), img["id"][ok]
+        values = []
+        for s in p.splats:
+            v = field_mod.sample(s.field, pts, s.transform)
+            v[ids == s.own] = field_mod.IDENTITY
+            values.append(v)
+        if p.volume is not None:
+            b = bricks.sample(p.volume, pts)
+            b[np.isin(names[ids], p.volume.structural)] = field_mod.IDENTITY
+            values.append(b)
+        d = img["field"][ok] - field_mod.evaluate(field_mod.compose(np.stack(values), "fixed"), nrm)
+        print(f"view from {eye}: {ok.sum()} pixels, RMS {math.sqrt(np.mean(d ** 2)):.2e}, max {np.abs(d).max():.2e}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--samples", default="64,128,256")
@@ -54,7 +89,11 @@ def main() -> None:
     ap.add_argument("--levels", default="market,monastery")
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--max-nodes", type=int, default=None, help="Override level_volume.max_nodes.")
+    ap.add_argument("--preview", type=Path, default=None, help="A baked market OUT: the previewer's agreement.")
     args = ap.parse_args()
+    if args.preview is not None:
+        preview_agreement(args.preview)
+        return
     cfg = config.load(ROOT / "pipeline.yaml", set(STAGES))
     for name in args.levels.split(","):
         level = load_level(LEVELS[name], cfg.tags)
