@@ -187,11 +187,17 @@ def baked_arcade(tmp_path_factory):
     legs = [box((x - 0.03, 0.0, z - 0.03), (x + 0.03, 0.7, z + 0.03)) for x in (-0.55, 0.55) for z in (-0.35, 0.35)]
     table_v, table_f = merge(top, *legs)
     crate_v, crate_f = box((0.9, 0.0, 0.6), (1.5, 0.6, 1.2))
+    # A solid block whose face stands between two lattice nodes (0.25 m apart from x = -5), and a box
+    # against it: the box's top beside the block reads cells with a node inside the block (invalid).
+    block_v, block_f = box((2.6, 0.0, -1.0), (3.6, 1.5, 1.0))
+    pressed_v, pressed_f = box((2.0, 0.0, -0.3), (2.6, 0.6, 0.3))
     level = write_level(tmp / "lvl.glb", [
         {"name": "ground", "vertices": floor_v, "faces": floor_f, "tags": ["structural"]},
         {"name": "roof", "vertices": roof_v, "faces": roof_f, "tags": ["structural"]},
+        {"name": "block", "vertices": block_v, "faces": block_f, "tags": ["structural"]},
         {"name": "table_0", "vertices": table_v, "faces": table_f, "tags": ["field"]},
-        {"name": "crate", "vertices": crate_v, "faces": crate_f, "tags": ["no_field"]}])
+        {"name": "crate", "vertices": crate_v, "faces": crate_f, "tags": ["no_field"]},
+        {"name": "pressed", "vertices": pressed_v, "faces": pressed_f, "tags": ["no_field"]}])
     out = tmp / "out"
     res = CliRunner().invoke(main, ["level", str(level), "-o", str(out), "-c", "pipeline.yaml", "--only", "ao_fields",
                                     "--only", "level_volume", "--set", "ao_fields.samples=64",
@@ -208,7 +214,7 @@ def test_level_volume_composes_with_a_field_by_the_product_rule(ctx, baked_arcad
     from bake.fields import bricks
     parts, splats, pages = composite.level_scene(baked_arcade)
     vol = composite.level_volume(baked_arcade)
-    assert vol is not None and set(vol.structural) == {"ground", "roof"} and len(splats) == 1
+    assert vol is not None and set(vol.structural) == {"ground", "roof", "block"} and len(splats) == 1
     w, h = 160, 120
     comp = composite.Compositor(ctx, w, h, scale=1)
     comp.load(parts, splats, pages, vol)
@@ -232,3 +238,28 @@ def test_level_volume_composes_with_a_field_by_the_product_rule(ctx, baked_arcad
     off = comp.read()["field"][ok]
     assert np.abs(off - field_mod.evaluate(a, nrm)).max() < 1e-3  # without the volume: the table's field alone
     assert off[crate].mean() > got[crate].mean() + 0.05
+
+
+def test_level_volume_drops_nodes_inside_geometry_on_the_gpu(ctx, baked_arcade):
+    """The box pressed against the solid block: its top beside the block lies in cells with a node inside
+    the block (invalid). The previewer drops that node's weight as `bricks.sample` does (within 0.01), and
+    it matters there: the plain trilinear of the same nodes differs by more than 0.05."""
+    from bake.fields import bricks
+    parts, splats, pages = composite.level_scene(baked_arcade)
+    vol = composite.level_volume(baked_arcade)
+    w, h = 160, 120
+    comp = composite.Compositor(ctx, w, h, scale=1)
+    comp.load(parts, [], pages, vol)
+    img = comp.render(hzb.look_at((1.4, 2.0, 1.2), (2.5, 0.6, 0.0)), hzb.perspective(math.radians(60), w / h, 0.05))
+    names = np.array([""] + [p.obj.name for p in parts])[img["id"]]
+    lay = vol.layout
+    pts = img["position"][names == "pressed"]
+    nrm = img["normal"][names == "pressed"].astype(np.float64)
+    g = (pts - lay.lo) / lay.spacing
+    beside = np.floor(g[:, 0]) * lay.spacing + lay.lo[0] > 2.49  # cells reaching x = 2.75, inside the block
+    assert beside.sum() > 20
+    pts, nrm, got = pts[beside], nrm[beside], img["field"][names == "pressed"][beside]
+    ref = field_mod.evaluate(bricks.sample(vol, pts), nrm)
+    assert np.abs(got - ref).max() < 0.01
+    everywhere_valid = bricks.Volume(lay, vol.values, np.ones_like(vol.valid), vol.distance, vol.falloff)
+    assert np.abs(field_mod.evaluate(bricks.sample(everywhere_valid, pts), nrm) - ref).max() > 0.05

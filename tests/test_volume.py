@@ -46,20 +46,32 @@ def _held_out(rng, lo, hi, n=300):
     return lo + rng.random((n, 3)) * (np.array(hi) - np.array(lo))
 
 
+def _corner_se(vol: bricks.Volume, result, points: np.ndarray) -> np.ndarray:
+    """Per point, the largest AO error bound (`Result.se`) of the 8 lattice nodes of its cell."""
+    lay = vol.layout
+    ids = np.unique(lay.nodes())  # Result.se is per distinct node, ascending
+    nx, ny, _ = lay.node_dims
+    i0 = np.minimum(np.floor((points - lay.lo) / lay.spacing).astype(np.int64), lay.node_dims - 2)
+    corner = [i0 + [k & 1, (k >> 1) & 1, k >> 2] for k in range(8)]
+    at = [np.searchsorted(ids, c[:, 0] + nx * (c[:, 1] + ny * c[:, 2])) for c in corner]
+    return np.max([result.se[a] for a in at], axis=0)
+
+
 def _check_against(vol: bricks.Volume, result, points: np.ndarray, expected: np.ndarray, curvature: float):
-    """Sampled A at points against the exact A: within 5 standard errors of the noisiest node (a trilinear
-    read is a weighted mean of nodes: its error is at most theirs), plus the trilinear error h^2/8 |f''|
-    and half-float rounding (2^-11 relative)."""
+    """Sampled A at points against the exact A, per point: within 5 standard errors of its noisiest corner
+    node (a trilinear read is a weighted mean of them, and each channel's standard error is at most the
+    node's AO error bound), plus the trilinear error h^2/8 max |f''| over its cell (`curvature`, summed
+    over the planes) and half-float rounding (2^-11 relative)."""
     got = bricks.sample(vol, points)
-    bound = 5 * float(result.se.max()) / 2 + result.layout.spacing ** 2 / 8 * curvature + 2e-3
-    err = np.abs(got - expected)
-    assert err.max() <= bound, (err.max(), bound)
+    bound = 5 * _corner_se(vol, result, points) + result.layout.spacing ** 2 / 8 * curvature + 2e-3
+    err = np.abs(got - expected).max(axis=1)
+    assert np.all(err <= bound), (err.max(), bound[np.argmax(err - bound)])
     return err
 
 
 def test_between_a_floor_and_an_infinite_slab(tmp_path):
     """A floor (open plane, y = 0) and a slab (closed, its underside at y = 2) 8 m wide, D = 1.5: points at
-    least D inside the edges, 0.5 <= y <= 1.5, read Vbar = 1 - m(y) - m(2 - y) and v = (m1(2 - y) - m1(y))
+    least D inside the edges, 0.75 <= y <= 1.25, read Vbar = 1 - m(y) - m(2 - y) and v = (m1(2 - y) - m1(y))
     along +y (`plane_moments`); nothing is stored more than D above the slab."""
     d = 1.5
     floor = quad((-4, 0, 4), (4, 0, 4), (4, 0, -4), (-4, 0, -4))
@@ -67,16 +79,17 @@ def test_between_a_floor_and_an_infinite_slab(tmp_path):
     result, vol, _ = _bake(tmp_path, [
         {"name": "floor", "vertices": floor[0], "faces": floor[1], "tags": ["structural"]},
         {"name": "slab", "vertices": slab_v, "faces": slab_f, "tags": ["structural"]}, _pebble((0, 1, 0))],
-        distance=d, voxel_size=0.25, samples=256)
+        distance=d, voxel_size=0.25, samples=1024)
     rng = np.random.default_rng(1)
-    pts = _held_out(rng, (-2.4, 0.5, -2.4), (2.4, 1.5, 2.4))
+    pts = _held_out(rng, (-2.4, 0.75, -2.4), (2.4, 1.25, 2.4))
     m_floor, m1_floor = plane_moments(pts[:, 1], d)
     m_slab, m1_slab = plane_moments(2.0 - pts[:, 1], d)
     expected = np.zeros((len(pts), 4))
     expected[:, 3] = 1 - m_floor - m_slab
     expected[:, 1] = math.sqrt(3) * (m1_floor - m1_slab)  # v = -mean(w dir): away from the nearer plane
-    # |d2/dy2 of ((1 - r) + r ln r) / 2| = 1 / (2 r D^2), largest at r = 0.5 / D.
-    _check_against(vol, result, pts, expected, 1 / (2 * (0.5 / d) * d * d))
+    # |d2/dy2 of ((1 - r) + r ln r) / 2| = 1 / (2 r D^2) per plane (v's, 1 / (2 D^2) times sqrt(3), is
+    # less), largest where a cell comes nearest a plane: r = (0.75 - 0.25) / D, for both planes.
+    _check_against(vol, result, pts, expected, 2 / (2 * (0.5 / d) * d * d))
     top = vol.layout.lo[1] + (vol.layout.coords[:, 1] * bricks.BRICK) * vol.layout.spacing
     assert top.max() < 2.2 + d, "a brick starts more than D above the structure"
     far = np.array([[0.0, 2.2 + d + 0.3, 0.0], [6.5, 1.0, 0.0]])
@@ -84,19 +97,20 @@ def test_between_a_floor_and_an_infinite_slab(tmp_path):
 
 
 def test_beside_an_infinite_wall(tmp_path):
-    """A closed wall 0.2 m thick (x in [0, 0.2]), 6 m high and wide, D = 1.5: points 0.3-1.2 m in front of it
+    """A closed wall 0.2 m thick (x in [0, 0.2]), 6 m high and wide, D = 1.5: points 0.55-1.2 m in front of it
     and at least D from its edges read Vbar = 1 - m(h), v = -m1(h) along +x; the AO of a receiver facing it
     from the volume equals the 2-band value of those moments."""
     d = 1.5
     wall_v, wall_f = box((0.0, 0.0, -3.0), (0.2, 6.0, 3.0))
     result, vol, _ = _bake(tmp_path, [{"name": "wall", "vertices": wall_v, "faces": wall_f, "tags": ["structural"]},
-                                      _pebble((-1, 1, 0))], distance=d, voxel_size=0.25, samples=256)
+                                      _pebble((-1, 1, 0))], distance=d, voxel_size=0.25, samples=1024)
     rng = np.random.default_rng(2)
-    pts = _held_out(rng, (-1.2, 2.0, -1.2), (-0.3, 4.0, 1.2))
+    pts = _held_out(rng, (-1.2, 2.0, -1.2), (-0.55, 4.0, 1.2))
     m, m1 = plane_moments(-pts[:, 0], d)
     expected = np.zeros((len(pts), 4))
     expected[:, 3] = 1 - m
     expected[:, 0] = -math.sqrt(3) * m1
+    # A cell comes within 0.55 - 0.25 m of the wall: r = 0.3 / D.
     _check_against(vol, result, pts, expected, 1 / (2 * (0.3 / d) * d * d))
     facing = np.tile([1.0, 0.0, 0.0], (len(pts), 1))
     ao = field_mod.evaluate(bricks.sample(vol, pts), facing)
@@ -234,3 +248,20 @@ def test_invalid_nodes_are_not_read():
     values[0] = [0.0, 0.0, 0.0, 0.25]
     valid[:] = False
     np.testing.assert_allclose(bricks.sample(vol, pts)[:, 3], 0.25, atol=1e-12)
+
+
+def test_node_budget_is_kept_and_per_object_overrides_are_refused(roofed, tmp_path):
+    """max_nodes bounds the distinct nodes baked (the spacing widened, with a warning naming both); an
+    object's extras.bake.level_volume is one error line (exit 2: the volume is one bake per level)."""
+    level = load_level(roofed)
+    s = volume_stage.Settings(samples=16, check_points=0, max_nodes=2000)
+    (task,) = volume_stage.tasks(level, lambda o: s)
+    r = volume_stage.bake(task, jobs=2)
+    assert len(r.se) <= 2000 and r.layout.spacing > 0.5
+    assert any("node spacing raised from 0.5" in w and "max_nodes 2000" in w for w in r.warnings)
+    objs = [{"name": o.name, "vertices": o.vertices, "faces": o.faces, "tags": sorted(o.tags - {"rigid"})}
+            for o in level.objects]
+    objs[1]["settings"] = {"level_volume": {"samples": 64}}
+    bad = write_level(tmp_path / "bad.glb", objs)
+    res = _run("plan", bad, "-o", tmp_path / "o", "-c", "pipeline.yaml")
+    assert res.exit_code == 2 and res.output.count("\n") == 1 and "one bake per level" in res.output, res.output

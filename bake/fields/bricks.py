@@ -6,7 +6,8 @@ bricks of BRICK cells a side; only some bricks are stored (`bake.fields.volume`:
 not wholly inside it). A stored brick holds its NODES^3 nodes, the ones on its faces repeated in the
 neighbouring brick (as Unity's Adaptive Probe Volumes and Godot's probe bricks do), so a point is sampled
 trilinearly inside one brick. A point in no stored brick reads the identity (0, 0, 0, 1): nothing
-structural lies within D of it (its value there is exactly the identity), or it is inside a wall.
+structural lies within D of it (its value there is exactly the identity), or every node of its brick is
+inside geometry (it is inside a wall, or in a gap thinner than the spacing within one).
 Values are the fields' encoding (`bake.fields.field`): A = (sqrt(3) v, Vbar), rgb in the world frame.
 A node inside geometry is invalid (it holds its outside neighbours' mean, for readers that ignore
 validity): the trilinear weights of a cell's invalid corners are dropped and the others renormalised

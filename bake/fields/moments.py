@@ -54,16 +54,18 @@ def inside_points(scene: rays.RayScene, points: np.ndarray, threshold: float | N
 
 
 def visibility(scene: rays.RayScene, points: np.ndarray, s: estimator.RaySettings, key: np.uint64, jobs: int = 1,
-               progress: Callable[[int], None] | None = None) -> Visibility:
+               progress: Callable[[int], None] | None = None, inside: np.ndarray | None = None) -> Visibility:
     """The encoded visibility moments at world points (n, 3) against `scene` (the field's nodes, or any
-    point a test wants the 2-band value of without a grid). Points inside (`inside_threshold`) cast no AO
-    rays and read the identity here; `bake` fills them. A point's rays depend on its index and `key`."""
+    point a test wants the 2-band value of without a grid). Points inside (`inside_threshold`; or `inside`
+    (n,) when the caller has probed them already) cast no AO rays and read the identity here; the stages
+    fill them. A point's rays depend on its index and `key`."""
     # Rays start at the node itself. A node on a face's plane (aligned sizes make that common) is on the
     # surface, a receiver like a point just outside it: the contact rule (`rays.contacts`) counts the face
     # for the rays going into the object and carries the others past, so it is not taken as inside.
     origins = scene.to_local(points)
     n = len(points)
-    inside, probe_rays = inside_points(scene, points, s.inside_threshold, jobs, progress)
+    inside, probe_rays = inside_points(scene, points, s.inside_threshold, jobs, progress) if inside is None \
+        else (np.asarray(inside, bool), 0)
     # Shared directions: nodes lie on no surface, so the peel bias is eps0 alone; the whole sphere (no normals).
     acc = estimator.run(scene, n, np.flatnonzero(~inside), s, key, jobs, progress,
                         _sphere_rays(origins, s.sequence(), key), lambda: (origins, None), moments=MOMENTS)

@@ -6,8 +6,8 @@ it by the same product as the fields and the characters: self AO x level volume 
 characters. Structural objects do not read it: their own bake already holds the structural occlusion.
 
 Which bricks: the lattice covers the structure's bounds grown by D (not below its floor). A brick farther than D from every
-structural triangle reads exactly the identity and is not stored; nor is one whose every cell centre is
-inside geometry (16 probe rays, `inside_threshold`). Per node of the stored bricks: full-sphere RQMC rays
+structural triangle reads exactly the identity and is not stored; nor is one whose every node is inside
+geometry (16 probe rays, `inside_threshold`). Per node of the stored bricks: full-sphere RQMC rays
 against every structural object (`moments.visibility`: the fields' estimator with this stage's D and
 p); nodes inside geometry take the mean of their outside lattice neighbours, ring by ring.
 A receiver's AO error, whatever its normal, is at most se(Vbar) + 2 |se(v)| (`moments.MOMENTS`).
@@ -46,8 +46,9 @@ class Settings(estimator.RaySettings):
     """level_volume parameters (pipeline.yaml `stages.level_volume`; one bake per level, so per-object
     overrides do not apply).
 
-    `receivers`: tags of the objects that read the volume (the stage is left out when the level has none,
-    or no structural object). `voxel_size`: node spacing, world units (None: D / 8). `max_nodes`: the most
+    `receivers`: the stage runs when some object that is not structural carries one of these tags (and the
+    level has structural objects); every object that is not structural reads the volume (the sidecar names
+    the structural ones). Judged after: changing it re-bakes nothing. `voxel_size`: node spacing, world units (None: D / 8). `max_nodes`: the most
     nodes baked; a denser lattice is widened to fit, with a warning. `check_points` held-out points in the
     stored bricks' open cells, random normals, each against hemisphere AO of `check_samples` rays.
     """
@@ -60,6 +61,9 @@ class Settings(estimator.RaySettings):
     falloff: float = 1.0
     check_points: int = 1024
     check_samples: int = 1024
+
+    #: Settings that decide whether the stage runs, not what it bakes: not in the cache key.
+    JUDGED_AFTER = ("receivers",)
 
     def __post_init__(self):
         super().__post_init__()
@@ -107,10 +111,15 @@ class Result(Cost):
 
 def tasks(level: Level, settings_for: Callable[[SceneObject], Settings]) -> list[Task]:
     """One task for the level when it has structural objects and objects carrying a `receivers` tag that
-    are not structural: the structural objects are its objects and its occluders."""
+    are not structural: the structural objects are its objects and its occluders. One bake per level, so
+    per-object `extras.bake.level_volume` is refused (BakeError naming the object)."""
     structural = [o for o in level.objects if "structural" in o.tags]
     if not structural:
         return []
+    own = next((o for o in level.objects if NAME in o.settings), None)
+    if own is not None:
+        raise BakeError(f"{own.name}: extras.bake.{NAME}: the level volume is one bake per level; set it in the "
+                        f"pipeline file's stages.{NAME}")
     s = settings_for(structural[0])
     if not any(o.tags & set(s.receivers) and "structural" not in o.tags for o in level.objects):
         return []
@@ -123,64 +132,89 @@ def idle(settings: Settings) -> str:
             if settings.receivers else "receivers: [] (off)")
 
 
-def _near(objects: list[SceneObject], lo: np.ndarray, spacing: float, dims: np.ndarray, d: float) -> np.ndarray:
-    """Bricks (bool, z, y, x) within D of some triangle of `objects`: bricks its box touches, dilated by a
-    ball of bricks whose boxes come within D (Euclidean gap between brick boxes)."""
-    size = bricks.BRICK * spacing
-    touched = np.zeros(tuple(dims[::-1]), bool)
+#: Most bricks in the lattice's bounding grid (a byte each while the stored ones are chosen): a lattice
+#: denser than that is widened first.
+MAX_GRID_BRICKS = 1 << 24
+
+
+def _surface_points(objects: list[SceneObject], step: float) -> np.ndarray:
+    """Points (p, 3) on every triangle of `objects` such that each point of a triangle lies within `step`
+    of one: its barycentric lattice of n = ceil(longest edge / step) steps a side (its vertices alone for
+    most), so a sub-triangle's edges are at most `step`."""
+    out = []
     for o in objects:
         tri = o.vertices[o.faces]
-        a = np.clip(np.floor((tri.min(axis=1) - lo) / size).astype(np.int64), 0, dims - 1)
-        b = np.clip(np.floor((tri.max(axis=1) - lo) / size).astype(np.int64), 0, dims - 1)
-        span = b - a + 1
-        count = span.prod(axis=1)
-        first = np.repeat(np.arange(len(a)), count)
-        k = np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count)
-        sx, sy = span[first, 0], span[first, 1]
-        ijk = a[first] + np.stack([k % sx, k // sx % sy, k // (sx * sy)], axis=1)
-        touched[ijk[:, 2], ijk[:, 1], ijk[:, 0]] = True
-    r = math.ceil(d / size)
-    off = np.arange(-r - 1, r + 2)
-    gap = np.maximum(np.abs(off) - 1, 0) * size
-    ball = gap[:, None, None] ** 2 + gap[None, :, None] ** 2 + gap[None, None, :] ** 2 < d * d
+        edge = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).max(axis=1, initial=0.0)
+        n = np.maximum(1, np.ceil(edge / step)).astype(np.int64)
+        for k in np.unique(n):
+            i, j = np.meshgrid(np.arange(k + 1), np.arange(k + 1), indexing="ij")
+            keep = i + j <= k
+            w = np.stack([i[keep], j[keep]], axis=1) / k
+            t = tri[n == k]
+            out.append((t[:, None, 0] + w[None, :, :1] * (t[:, None, 1] - t[:, None, 0])
+                        + w[None, :, 1:] * (t[:, None, 2] - t[:, None, 0])).reshape(-1, 3))
+    return np.concatenate(out) if out else np.zeros((0, 3))
+
+
+def _near(objects: list[SceneObject], lo: np.ndarray, spacing: float, dims: np.ndarray, d: float) -> np.ndarray:
+    """Bricks (bool, z, y, x) within D of some triangle of `objects`: the bricks holding its surface points
+    (`_surface_points`, one brick apart at most), dilated by a ball of the bricks whose boxes come within
+    D + that step of them (Euclidean gap between brick boxes): conservative."""
+    size = bricks.BRICK * spacing
+    pts = _surface_points(objects, size)
+    ijk = np.clip(np.floor((pts - lo) / size).astype(np.int64), 0, dims - 1)
+    touched = np.zeros(tuple(dims[::-1]), bool)
+    touched[ijk[:, 2], ijk[:, 1], ijk[:, 0]] = True
+    reach = d + size
+    r = math.ceil(reach / size)
+    gap = np.maximum(np.abs(np.arange(-r - 1, r + 2)) - 1, 0) * size
+    ball = gap[:, None, None] ** 2 + gap[None, :, None] ** 2 + gap[None, None, :] ** 2 < reach * reach
     return ndimage.binary_dilation(touched, ball)
 
 
+def _grid(bmin: np.ndarray, bmax: np.ndarray, spacing: float, d: float) -> tuple[np.ndarray, np.ndarray]:
+    """The lattice's node (0, 0, 0) and brick dims: the structure's bounds grown by a whole number of
+    spacings >= D, but not below its lowest point (glTF's +Y is up: receivers stand on the level, not under
+    it), so its lowest faces (a floor) lie on the bottom layer of nodes."""
+    pad = math.ceil(d / spacing * (1 - 1e-9)) * spacing
+    lo = bmin - pad * np.array([1.0, 0.0, 1.0])
+    dims = np.maximum(1, np.ceil((bmax + pad - lo) / (spacing * bricks.BRICK) * (1 - 1e-9)).astype(np.int64))
+    return lo, dims
+
+
 def layout(objects: list[SceneObject], s: Settings, scene: rays.RayScene, jobs: int = 1,
-           progress: Callable[[int], None] | None = None) -> tuple[bricks.Layout, int, np.ndarray, list[str], int]:
-    """The stored bricks over `objects` (structural, world): (layout, bricks near structure, open cell
-    centres (c, 3) world of the stored bricks, warnings, probe rays cast). The lattice spans the
-    structure's bounds grown by a whole number of spacings >= D, but not below its lowest point (receivers
-    stand on the level, not under it), so its lowest faces (a floor) lie on the bottom layer of nodes."""
+           progress: Callable[[int], None] | None = None
+           ) -> tuple[bricks.Layout, int, np.ndarray, np.ndarray, list[str], int]:
+    """The stored bricks over `objects` (structural, world) (module docstring): (layout, bricks near
+    structure, the stored bricks' distinct lattice node ids (ascending) and whether each is inside
+    geometry, warnings, probe rays cast). A brick is stored when one of its nodes is outside geometry, so
+    an open sliver against a wall keeps its brick. The spacing is widened (with a warning) until the
+    near bricks' distinct nodes fit `max_nodes`."""
     verts = np.concatenate([o.vertices for o in objects])
     bmin, bmax = verts.min(axis=0), verts.max(axis=0)
-    spacing = s.voxel_size if s.voxel_size is not None else s.distance * SPACING_PER_D
-    warnings = []
-    while True:
-        pad = math.ceil(s.distance / spacing * (1 - 1e-9)) * spacing
-        # Nothing stands below the lowest structure (glTF's +Y is up): the lattice starts on its floor.
-        lo = bmin - pad * np.array([1.0, 0.0, 1.0])
-        dims = np.maximum(1, np.ceil((bmax + pad - lo) / (spacing * bricks.BRICK) * (1 - 1e-9)).astype(np.int64))
-        near = _near(objects, lo, spacing, dims, s.distance)
-        nodes = int(near.sum()) * bricks.BRICK ** 3
-        if nodes <= s.max_nodes:
-            break
-        spacing *= (nodes / s.max_nodes) ** (1 / 3) * 1.01
     asked = s.voxel_size if s.voxel_size is not None else s.distance * SPACING_PER_D
-    if spacing > asked * (1 + 1e-9):
-        warnings.append(f"level volume: node spacing raised from {asked:.4g} to {spacing:.4g} to fit max_nodes "
-                        f"{s.max_nodes}")
-    z, y, x = np.nonzero(near)
-    candidates = bricks.Layout(lo, float(spacing), tuple(int(v) for v in dims),
-                               np.sort(x + dims[0] * (y + dims[1] * z)))
-    k, j, i = np.meshgrid(*[np.arange(bricks.BRICK)] * 3, indexing="ij")
-    cells = np.stack([i.ravel(), j.ravel(), k.ravel()], axis=1) + 0.5
-    centres = lo + spacing * (candidates.coords[:, None, :] * bricks.BRICK + cells[None])  # (b, BRICK^3, 3)
-    inside, cast = moments.inside_points(scene, centres.reshape(-1, 3), s.inside_threshold, jobs, progress)
-    open_ = ~inside.reshape(len(candidates.ids), -1)
-    keep = open_.any(axis=1)
+    spacing = asked
+    while True:
+        lo, dims = _grid(bmin, bmax, spacing, s.distance)
+        if math.prod(dims.tolist()) > MAX_GRID_BRICKS:
+            spacing *= (math.prod(dims.tolist()) / MAX_GRID_BRICKS) ** (1 / 3) * 1.01
+            continue
+        near = _near(objects, lo, spacing, dims, s.distance)
+        z, y, x = np.nonzero(near)
+        candidates = bricks.Layout(lo, float(spacing), tuple(int(v) for v in dims),
+                                   np.sort(x + dims[0] * (y + dims[1] * z)))
+        node_ids, inverse = np.unique(candidates.nodes(), return_inverse=True)
+        if len(node_ids) <= s.max_nodes:
+            break
+        spacing *= (len(node_ids) / s.max_nodes) ** (1 / 3) * 1.01
+    warnings = [] if spacing <= asked * (1 + 1e-9) else [
+        f"level volume: node spacing raised from {asked:.4g} to {spacing:.4g} to fit max_nodes {s.max_nodes}"]
+    inside, cast = moments.inside_points(scene, candidates.positions(node_ids), s.inside_threshold, jobs, progress)
+    keep = ~inside[inverse.reshape(len(candidates.ids), -1)].all(axis=1) if len(candidates.ids) else \
+        np.zeros(0, bool)
     kept = bricks.Layout(lo, float(spacing), candidates.dims, candidates.ids[keep])
-    return kept, len(candidates.ids), centres[keep][open_[keep]], warnings, cast
+    ids = np.unique(kept.nodes())
+    return kept, len(candidates.ids), ids, inside[np.searchsorted(node_ids, ids)], warnings, cast
 
 
 def _lattice_edges(ids: np.ndarray, node_dims: np.ndarray) -> np.ndarray:
@@ -203,10 +237,10 @@ def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = Non
     start = time.perf_counter()
     s = task.settings
     scene = scene or tasks_mod.occluder_scene(task.scene_objects)
-    lay, candidates, open_cells, warnings, probe_rays = layout(task.scene_objects, s, scene, jobs, progress)
-    node_ids = lay.nodes()
-    ids, inverse = np.unique(node_ids, return_inverse=True)
-    vis = moments.visibility(scene, lay.positions(ids), s, sampling.object_key(s.seed, NAME), jobs, progress)
+    lay, candidates, ids, inside, warnings, probe_rays = layout(task.scene_objects, s, scene, jobs, progress)
+    inverse = np.searchsorted(ids, lay.nodes())
+    vis = moments.visibility(scene, lay.positions(ids), s, sampling.object_key(s.seed, NAME), jobs, progress,
+                             inside=inside)
     filled, _ = tasks_mod.fill_from_neighbours(np.c_[vis.values, vis.se], ~vis.inside,
                                                _lattice_edges(ids, lay.node_dims))
     n = bricks.NODES
@@ -214,31 +248,32 @@ def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = Non
     valid = ~vis.inside[inverse.reshape(-1)].reshape(len(lay.ids), n, n, n)
     # The check reads what a runtime reads: the values rounded to half, as stored.
     volume = bricks.Volume(lay, values.astype(np.float16).astype(np.float32), valid, s.distance, s.falloff)
-    check, check_rays = check_error(volume, scene, open_cells, s)
+    check, check_rays = check_error(volume, scene, lay.positions(ids[~inside]), s)
     return Result(lay, values, valid, candidates, filled[:, 4].astype(np.float32), vis.samples.astype(np.int32),
                   vis.inside, check, warnings=warnings, rays=probe_rays + vis.rays + check_rays,
                   seconds=time.perf_counter() - start)
 
 
-def check_error(volume: bricks.Volume, scene: rays.RayScene, open_cells: np.ndarray, s: Settings
+def check_error(volume: bricks.Volume, scene: rays.RayScene, open_nodes: np.ndarray, s: Settings
                 ) -> tuple[dict, int]:
     """The volume's error where receivers read it: at up to `check_points` held-out points, each uniform in
-    a cell (of size spacing) about an open cell centre chosen at random, with a random unit normal, the
-    sampled volume's AO against hemisphere AO there (`estimator.estimate`, same D and p, `check_samples`
-    rays; points it finds inside geometry are left out). 2-band representation, interpolation, half
-    storage and sampling error together. Returns (`error_figures` with `places`: the RMS and points per
-    place a point stands, `places`; rays cast)."""
-    count = min(s.check_points, len(open_cells))
+    a cube of one spacing about an outside node chosen at random (`open_nodes` (c, 3), world), with a
+    random unit normal, the sampled volume's AO against hemisphere AO there (`estimator.estimate`, same D,
+    p, inside test and replicates, `check_samples` rays; points it finds inside geometry are left out).
+    2-band representation, interpolation, half storage and sampling error together. Returns
+    (`error_figures` with `places`: the RMS and points per place a point stands, `places`; rays cast)."""
+    count = min(s.check_points, len(open_nodes))
     if not count:
         return {**error_figures(np.zeros(0), np.zeros(0)), "places": {}}, 0
     rng = np.random.default_rng(s.seed)
-    pick = np.sort(rng.choice(len(open_cells), count, replace=False))
-    points = open_cells[pick] + (rng.random((count, 3)) - 0.5) * volume.layout.spacing
+    pick = np.sort(rng.choice(len(open_nodes), count, replace=False))
+    points = open_nodes[pick] + (rng.random((count, 3)) - 0.5) * volume.layout.spacing
     normals = rng.normal(size=(count, 3))
     normals /= np.linalg.norm(normals, axis=1, keepdims=True)
     truth = estimator.estimate(scene, points, normals, sampling.object_key(s.seed, NAME + "\0check"),
                                estimator.RaySettings(samples=s.check_samples, distance=s.distance,
-                                                     falloff=s.falloff, seed=s.seed))
+                                                     falloff=s.falloff, seed=s.seed, replicates=s.replicates,
+                                                     inside_threshold=s.inside_threshold))
     ok = ~truth.inside
     diff = field_mod.evaluate(bricks.sample(volume, points[ok]), normals[ok]) - truth.ao[ok]
     place, place_rays = places(scene, points[ok], volume.layout.spacing, s.distance)
