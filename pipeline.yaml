@@ -44,7 +44,9 @@ stages:
   lightmap_ao:
     receivers: [structural]
     texels_per_unit: 4.0  # texels per world unit (metres): 25 cm texels
-    max_resolution: 1024  # largest side of one object's rectangle; bigger objects get a lower density (warned)
+    max_resolution: 1024  # largest side of one object's rectangle; bigger objects are split over pieces of it
+    max_texels: null      # most texels per object at texels_per_unit: more lowers its density (warned, flagged)
+    max_error: 0.08       # representation RMS above which an object is flagged (bake validate --strict fails)
     page_size: 1024       # side of the shared pages
     padding: 2            # texels around each chart, dilated for bilinear filtering and mips
     use_existing_uvs: false  # true: keep the input TEXCOORD_1 islands as charts (rescaled, repacked)

@@ -135,7 +135,10 @@ def level(level: Path, config_path, out, sets, only, jobs, as_json, scheduler) -
         click.echo(canonical_json(rep).decode(), nl=False)
     else:
         click.echo(report.format_table(report.summary_rows(rep)))
-        click.echo(f"wrote {the_plan.out} in {rep['seconds']:.2f} s")
+        for f in rep["flags"]:
+            click.echo(f"flag: {f}")
+        click.echo(f"wrote {the_plan.out} in {rep['seconds']:.2f} s"
+                   + (f", {len(rep['flags'])} flag(s) (bake validate --strict fails on them)" if rep["flags"] else ""))
 
 
 @main.command()
@@ -159,18 +162,20 @@ def plan(level: Path, config_path, out, sets, only) -> None:
               help="Fail when the occluders cull less than this share of what their sources cull.")
 @click.option("--gpu", is_flag=True, help="Run the visibility check on the GPU (OpenGL 4.3 through EGL; "
               "llvmpipe without one), its decisions checked against the numpy reference.")
+@click.option("--strict", is_flag=True, help="The bake's flags (an object's error above max_error, unresolved "
+              "texels, a lowered density) are errors, not warnings.")
 @click.option("--validator", type=click.Path(file_okay=False, path_type=Path),
               help="The Khronos glTF-Validator's npm package folder (default: $BAKE_GLTF_VALIDATOR, the source "
                    "checkout's node_modules, or the user cache, where npm installs it on first use).")
 def validate(out: Path, json_path: Path | None, cameras: int, seed: int, min_power: float | None,
-             gpu: bool, validator: Path | None) -> None:
+             gpu: bool, strict: bool, validator: Path | None) -> None:
     """Check a baked directory: files against the manifest, inputs unchanged, glTF valid, and no object
     culled by the occluders while visible. Exit 0 clean, 1 on errors, 2 on bad usage."""
     from bake import validate as validate_mod
     from bake.files import atomic_write
 
     try:
-        rep = validate_mod.validate(out, cameras, seed, min_power, gpu, validator)
+        rep = validate_mod.validate(out, cameras, seed, min_power, gpu, validator, strict)
     except BakeError as e:
         _fail(str(e))
     for m in rep.messages:

@@ -33,7 +33,8 @@ def _representation(rows: list[Row]) -> dict:
     weighted = {k: sum(r[k] * r["points"] for r in reps) / points if points else 0.0
                 for k in ("mean", "mean_se", "too_dark")}
     rms = math.sqrt(sum(r["rms"] ** 2 * r["points"] for r in reps) / points) if points else 0.0
-    return {"representation": {"points": points, "rms": rms, **weighted, "rms_max": max(r["rms"] for r in reps),
+    raw = math.sqrt(sum(r["rms_raw"] ** 2 * r["points"] for r in reps) / points) if points else 0.0
+    return {"representation": {"points": points, "rms": rms, "rms_raw": raw, **weighted, "rms_max": max(r["rms"] for r in reps),
                                "p95_max": max(r["p95"] for r in reps), "max": max(r["max"] for r in reps)}}
 
 
@@ -48,11 +49,12 @@ def _object_row(task, res, row: Row) -> dict:
 
 def stage_stats(stage, rows: list[tuple]) -> dict:
     """A stage's totals that hold no timings (the manifest's): tasks, objects, its `counts` summed, noise
-    and representation error totals."""
+    and representation error totals, and its flags (`Stage.flags`), in task order."""
     table = [res.row() for _, res in rows]
+    flags = [f for t, res in rows for f in stage.flags(t, res)] if stage.flags else []
     return {"tasks": len(rows), "objects": sum(len(t.objects) for t, _ in rows),
             **{k: sum(r.fields[k] for r in table) for k in stage.counts}, **_noise(table),
-            **_representation(table)}
+            **_representation(table), "flags": flags}
 
 
 def build(plan, results: dict[str, list[tuple]], walls: dict[str, float], jobs: int, seconds: float,
@@ -81,11 +83,12 @@ def build(plan, results: dict[str, list[tuple]], walls: dict[str, float], jobs: 
             "totals": {"objects": len(objects), "baked": sum(not o["cached"] for o in objects),
                        "cached": sum(o["cached"] for o in objects), "rays": ray_total, "seconds": round(secs, 6),
                        "rays_per_second": ray_total / secs if secs > 0 else 0.0,
-                       **{k: v for k, v in stats[sp.name].items() if k not in ("tasks", "objects")}},
+                       **{k: v for k, v in stats[sp.name].items() if k not in ("tasks", "objects", "flags")}},
             **entries.get(sp.name, {}),
         }
+    flags = [f"{name}: {f}" for name in stages for f in stats.get(name, {}).get("flags", [])]
     return {"level": plan.level.name, "input": str(plan.level.path), "out": str(plan.out), "jobs": jobs,
-            "seconds": round(seconds, 6), "warnings": warnings, "stages": stages}
+            "seconds": round(seconds, 6), "flags": flags, "warnings": warnings, "stages": stages}
 
 
 def summary_rows(report: dict) -> list[list[str]]:
@@ -99,7 +102,9 @@ def summary_rows(report: dict) -> list[list[str]]:
             continue
         t = st["totals"]
         noise = [f"{t['mean_se']:.4f}", f"{t['p95_se']:.4f}"] if "mean_se" in t else ["-", "-"]
-        representation = f"{t['representation']['rms']:.4f}" if "representation" in t else "-"
+        # The figure with the trace's noise taken out, and as measured: it never reads 0 alone.
+        representation = f"{t['representation']['rms']:.4f} ({t['representation']['rms_raw']:.4f} raw)" \
+            if "representation" in t else "-"
         rows.append([name, str(t["objects"]), str(t["baked"]), str(t["cached"]), f"{t['rays']:,}",
                      f"{t['seconds']:.2f}", f"{t['rays_per_second'] / 1e6:.2f}", *noise, representation])
     return rows
@@ -130,6 +135,9 @@ def html_bytes(report: dict, pictures: list[tuple[str, bytes]] = ()) -> str:
              "<style>body{font:14px sans-serif}table{border-collapse:collapse;margin:1em 0}"
              "td,th{border:1px solid #ccc;padding:2px 6px;text-align:right}td:first-child{text-align:left}</style>",
              f"<h1>{esc(report['level'])}</h1><p>{report['seconds']:.2f} s, {report['jobs']} job(s)</p>"]
+    if report.get("flags"):
+        parts.append(f"<h2 style='color:#b00'>{len(report['flags'])} flag(s)</h2><ul>"
+                     + "".join(f"<li style='color:#b00'>{esc(f)}</li>" for f in report["flags"]) + "</ul>")
 
     def table(rows):
         head = "".join(f"<th>{esc(c)}</th>" for c in rows[0])

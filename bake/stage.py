@@ -163,7 +163,10 @@ class Stage:
     task. idle(settings): why the stage has nothing to do when it has no tasks. folder and patterns: the
     files in OUT/folder it owns, pruned when a run no longer writes them. counts: per-object report fields
     summed in the stage's totals. memory(task) -> (bytes its result keeps until the outputs are
-    written, bytes its bake needs besides): lower bounds (`bake.pipeline.check_memory`).
+    written, bytes its bake needs besides): lower bounds (`bake.pipeline.check_memory`). flags(task,
+    result) -> what is wrong with a baked object that a user must see (an error above its bound, texels
+    left unresolved, a lowered density): one line each, at the top of the report, in the manifest, and
+    errors of `bake validate --strict`.
 
     Stages that hand work on (vertex_ao passes the props too coarse for vertex AO to the lightmaps): the
     upstream stage's hands_over(rows) gives the tasks it hands on; the downstream stage names it in
@@ -188,6 +191,7 @@ class Stage:
     after: str | None = None
     hands_over: Callable[[list[tuple[Task, Any]]], list[Task]] | None = None
     memory: Callable[[Task], tuple[int, int]] | None = None
+    flags: Callable[[Task, Any], list[str]] | None = None
 
     @functools.cached_property
     def code_version(self) -> str:

@@ -211,13 +211,21 @@ def check_visibility(out: Path, level_path: Path, rep: Report, count: int, seed:
                         "chunks": meta["chunks"], "chunk_triangles": meta["chunk_triangles"]})
 
 
+def check_flags(manifest: dict, rep: Report, strict: bool) -> None:
+    """Each stage's flags (`bake.stage.Stage.flags`: errors above their bound, unresolved texels, lowered
+    densities): warnings, or errors when `strict`."""
+    for name, stage in manifest.get("stages", {}).items():
+        for flag in stage.get("flags", []):
+            rep.add("error" if strict else "warning", "FLAGGED", f"{name}: {flag}")
+
+
 def validate(out: Path, count: int = 64, seed: int = 0, min_power: float | None = None, gpu: bool = False,
-             validator: Path | None = None) -> Report:
+             validator: Path | None = None, strict: bool = False) -> Report:
     """Check a baked directory (module docstring). Raises BakeError when it has no manifest. min_power: an
     occluder power (culls against the sources' own visual mesh as occluder) below it is an error. gpu: the
     visibility check on the GPU (`bake.visibility.culling`: rasterized depth and ids, compute pyramid and
     tests, each view's decisions checked against `bake.visibility.hzb` on the same depth). validator: the Khronos
-    validator's package folder (default: `gltf_validator.find`)."""
+    validator's package folder (default: `gltf_validator.find`). strict: the bake's flags are errors."""
     out = Path(out)
     path = out / "manifest.json"
     if not path.is_file():
@@ -225,6 +233,7 @@ def validate(out: Path, count: int = 64, seed: int = 0, min_power: float | None 
     manifest = json.loads(path.read_text())
     rep = Report()
     check_files(out, manifest, rep)
+    check_flags(manifest, rep, strict)
     check_gltf(out, manifest, rep, validator)
     inputs = [Path(i["path"]) for i in manifest.get("inputs", []) if Path(i["path"]).is_file()]
     if inputs and not any(m["code"] == "STALE" for m in rep.messages):

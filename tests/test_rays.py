@@ -127,7 +127,8 @@ def test_the_contact_rule_is_the_same_for_every_query_and_backend(backend, brute
 def test_faces_lying_on_another_surface_are_covered():
     """A closed wall standing on an open floor: the wall's bottom faces lie on the floor facing into it and
     are covered; no other face of the wall is (its side faces meet the floor only along an edge). The
-    floor's faces under the wall are inside the wall (the inside probes' business), not covered."""
+    floor's faces, each only partly under the wall, are not (the inside probes' business, per texel). On a
+    closed floor slab, a box's bottom is covered too."""
     import trimesh
 
     floor_v, floor_f, floor_n = grid(8, -2, 2, -2, 2)
@@ -137,3 +138,9 @@ def test_faces_lying_on_another_surface_are_covered():
     on_wall = rays.covered_faces(scene, wall.vertices, wall.faces, wall.vertex_normals)
     np.testing.assert_array_equal(on_wall, wall.face_normals[:, 2] < -0.9)
     assert not rays.covered_faces(scene, floor_v, floor_f, floor_n).any()
+    slab = trimesh.creation.box(bounds=[[-2.0, -2.0, -0.2], [2.0, 2.0, 0.0]])
+    scene = rays.build_scene([(slab.vertices, slab.faces, slab.vertex_normals),
+                              (wall.vertices, wall.faces, wall.vertex_normals)])
+    on_slab = rays.covered_faces(scene, wall.vertices, wall.faces, wall.vertex_normals)
+    np.testing.assert_array_equal(on_slab, wall.face_normals[:, 2] < -0.9)
+    assert not rays.covered_faces(scene, slab.vertices, slab.faces, slab.vertex_normals).any()

@@ -81,3 +81,36 @@ def test_tampered_output_is_an_error(baked, tmp_path, tamper, code, text):
 def test_not_a_baked_directory_is_exit_2(tmp_path):
     res = CliRunner().invoke(main, ["validate", str(tmp_path)])
     assert res.exit_code == 2 and "no manifest.json" in res.output
+
+
+def test_flags_at_the_top_and_strict_validation(tmp_path):
+    """An object whose lightmap error exceeds max_error is flagged: one line in the bake's output, at the top
+    of report.html, in the report and the manifest; `bake validate` warns, `--strict` exits 1 on it. A
+    max_error the bake meets flags nothing, and changing it re-bakes nothing (judged after)."""
+    from conftest import box
+    floor_v, floor_f = box((-2, -0.1, -2), (2, 0.0, 2))
+    wall_v, wall_f = box((-1, 0, -1), (1, 1.5, -0.8))
+    level = write_level(tmp_path / "lvl.glb", [
+        {"name": "floor", "vertices": floor_v, "faces": floor_f, "tags": ["structural"]},
+        {"name": "corner", "vertices": wall_v, "faces": wall_f, "tags": ["structural"]}])
+    out = tmp_path / "out"
+    base = ["level", str(level), "-o", str(out), "-c", "pipeline.yaml", "--only", "lightmap_ao",
+            "--set", "lightmap_ao.samples=32", "--set", "lightmap_ao.texels_per_unit=2"]
+    res = CliRunner().invoke(main, base + ["--set", "lightmap_ao.max_error=0.001"])
+    assert res.exit_code == 0, res.output
+    flags = [line for line in res.output.splitlines() if line.startswith("flag: ")]
+    assert flags and all("exceeds max_error 0.001" in f and "as measured" in f for f in flags)
+    report = json.loads((out / "report.json").read_text())
+    assert report["flags"] == [f[len("flag: "):] for f in flags]
+    page = (out / "report.html").read_text()
+    assert page.index("flag(s)") < page.index("<table>")
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["stages"]["lightmap_ao"]["flags"] == [f.split(": ", 1)[1] for f in report["flags"]]
+    loose = CliRunner().invoke(main, ["validate", str(out), "--cameras", "4"])
+    assert loose.exit_code == 0 and "warning: FLAGGED" in loose.output, loose.output
+    strict = CliRunner().invoke(main, ["validate", str(out), "--cameras", "4", "--strict"])
+    assert strict.exit_code == 1 and "error: FLAGGED: lightmap_ao: floor" in strict.output, strict.output
+    res = CliRunner().invoke(main, base + ["--set", "lightmap_ao.max_error=1.0"])
+    assert res.exit_code == 0 and "flag: " not in res.output
+    assert json.loads((out / "report.json").read_text())["stages"]["lightmap_ao"]["totals"]["cached"] == 2
+    assert CliRunner().invoke(main, ["validate", str(out), "--cameras", "4", "--strict"]).exit_code == 0

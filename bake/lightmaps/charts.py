@@ -2,9 +2,10 @@
 
 Each object gets its own rectangle (its charts packed by xatlas at the object's texel density, plus a
 margin of `padding` texels on every side); `bake.lightmaps.pages` then packs the rectangles of all receiver
-objects into shared pages. An object whose charts do not fit `max_resolution` even at a lower density
-(tens of thousands of small charts, each with its padding) has the charts xatlas cut shelf-packed into
-pieces of that size, stacked into one tall rectangle of `pieces` equal pieces that go onto pages one by one. A rectangle depends only on its object's geometry and settings, so an unchanged
+objects into shared pages. An object whose charts do not fit one rectangle of `max_resolution` at the
+density asked (a big building, tens of thousands of small charts each with its padding) has the charts
+xatlas cut shelf-packed into pieces of that size, stacked into one tall rectangle of `pieces` equal pieces
+that go onto pages one by one: the density asked is kept. A rectangle depends only on its object's geometry and settings, so an unchanged
 object keeps its baked texels when other objects change (the cache stays valid), and moving a rectangle by
 whole texels on a page leaves every texel value exact.
 """
@@ -18,10 +19,6 @@ import xatlas
 
 from ..geometry import face_areas
 from ..scene import SceneObject
-
-#: Tries at shrinking an object's density until its rectangle fits `max_resolution` (then: pieces).
-_FIT_TRIES = 8
-
 
 @dataclass
 class Layout:
@@ -75,13 +72,14 @@ def surface_area(obj: SceneObject) -> float:
 
 
 def layout(obj: SceneObject, texels_per_unit: float, max_resolution: int, padding: int,
-           use_existing_uvs: bool = False) -> tuple[Layout, list[str]]:
-    """Chart and pack `obj` at `texels_per_unit`; a rectangle wider or taller than `max_resolution` texels
-    (margins included) is refitted at a lower density, with a warning naming the object; when that stops
-    helping, the charts are split over pieces of `max_resolution` (module docstring), with a warning
-    giving the density and the pieces. With
-    `use_existing_uvs`, the input's TEXCOORD_1 islands are the charts when it has a usable set (every
-    primitive, finite); else xatlas cuts charts, with a warning. Returns the layout and the warnings."""
+           use_existing_uvs: bool = False, max_texels: int | None = None) -> tuple[Layout, list[str]]:
+    """Chart and pack `obj` at `texels_per_unit`, the density asked: a rectangle wider or taller than
+    `max_resolution` texels (margins included) is split over as many pieces of `max_resolution` as its
+    charts need (module docstring). The density is lowered only when the object's surface at it exceeds
+    `max_texels` (None: no budget), or when one chart alone is larger than a piece, each with a warning
+    giving the density used. With `use_existing_uvs`, the input's TEXCOORD_1 islands are the charts when it
+    has a usable set (every primitive, finite); else xatlas cuts charts, with a warning. Returns the layout
+    and the warnings."""
     warnings = []
     uvs = obj.uv1 if use_existing_uvs else None
     if use_existing_uvs and (uvs is None or not np.isfinite(uvs).all()):
@@ -89,39 +87,28 @@ def layout(obj: SceneObject, texels_per_unit: float, max_resolution: int, paddin
                         f"a VEC2 per vertex, or not finite): charts generated")
         uvs = None
     density = float(texels_per_unit)
-    # A first guess from the area keeps a huge mesh from asking xatlas for a gigapixel atlas.
     area = surface_area(obj)
-    if math.sqrt(area) * density > 4 * max_resolution:
-        density = 2 * max_resolution / math.sqrt(area)
-    pieces, before, fits = 1, math.inf, False
-    for _ in range(_FIT_TRIES):
-        atlas, tried = _xatlas(obj, density, padding, uvs), density
-        side = max(atlas.width, atlas.height)
-        w, h = atlas.width + 2 * padding, atlas.height + 2 * padding
-        fits = max(w, h) <= max_resolution
-        if fits or side > 0.9 * before:
-            break  # fits, or a lower density no longer shrinks it: the padding of many small charts does not
-        before = side
-        density *= 0.97 * (max_resolution - 2 * padding) / side
-        if atlas.chart_count * (1 + 2 * padding) ** 2 > max_resolution ** 2 / 2:
-            break  # each chart takes (1 + 2 padding)^2 texels at least: no density fits them, pieces will
+    if max_texels is not None and area * density ** 2 > max_texels:
+        density = math.sqrt(max_texels / area)
+        warnings.append(f"{obj.name}: lightmap at {texels_per_unit:g} texels/unit would take "
+                        f"{area * texels_per_unit ** 2:.4g} texels, over max_texels {max_texels}: density lowered "
+                        f"to {density:.4g} texels/unit")
+    atlas = _xatlas(obj, density, padding, uvs)
     vmap, faces, uv = atlas.get_mesh(0)
     _, charts = atlas.get_mesh_vertex_assignment(0)
     uv = uv.astype(np.float64) * [atlas.width, atlas.height]
     chart = charts.astype(np.int64)[faces[:, 0]]
     chart[chart == np.iinfo(np.uint32).max] = -1  # xatlas's "no chart"
-    if not fits:
-        uv, density, pieces = _pieces(uv, charts.astype(np.int64), density / tried, padding, max_resolution)
-        density *= tried
-        w, h = max_resolution, pieces * max_resolution
-        warnings.append(f"{obj.name}: {atlas.chart_count} charts do not "
-                        f"fit one rectangle of max_resolution {max_resolution}: split over {pieces} rectangles "
-                        f"of {w}x{h // pieces} at {density:.4g} texels/unit")
-    else:
+    w, h, pieces = atlas.width + 2 * padding, atlas.height + 2 * padding, 1
+    if max(w, h) <= max_resolution:
         uv += padding
-        if density < texels_per_unit:
-            warnings.append(f"{obj.name}: lightmap at {texels_per_unit:g} texels/unit would exceed max_resolution "
-                            f"{max_resolution}: density clamped to {density:.4g} texels/unit ({w}x{h} texels)")
+    else:
+        uv, scale, pieces = _pieces(uv, charts.astype(np.int64), 1.0, padding, max_resolution)
+        w, h = max_resolution, pieces * max_resolution
+        if scale < 1.0:
+            density *= scale
+            warnings.append(f"{obj.name}: a chart of its lightmap at {texels_per_unit:g} texels/unit would exceed "
+                            f"max_resolution {max_resolution}: density lowered to {density:.4g} texels/unit")
     return Layout(vmap.astype(np.int64), faces.astype(np.int64), uv, chart, int(w), int(h), density,
                   uvs is not None, pieces), warnings
 

@@ -58,8 +58,11 @@ class Settings(estimator.RaySettings):
     receivers: tuple[str, ...] = ("structural",)
     #: Texel density, texels per world unit (per side).
     texels_per_unit: float = 4.0
-    #: Largest side of one object's texel rectangle; a bigger object gets a lower density, with a warning.
+    #: Largest side of one object's texel rectangle; a bigger object is split over pieces of this side.
     max_resolution: int = 1024
+    #: Most texels one object's surface may take at `texels_per_unit`; more lowers its density, with a
+    #: warning and a flag (None: no budget; the memory check still refuses what cannot fit).
+    max_texels: int | None = None
     #: Side of the shared atlas pages (a page shrinks to the power of two its content needs).
     page_size: int = 1024
     #: Texels of space around every chart, dilated so bilinear taps and mips never read unbaked texels.
@@ -71,12 +74,21 @@ class Settings(estimator.RaySettings):
     #: Held-out surface points where the representation error (bilinear texel reads against traced AO) is
     #: measured, traced with `samples` rays each.
     check_points: int = 1024
+    #: Representation RMS above which an object is flagged (`flags`; None: never).
+    max_error: float | None = 0.08
+
+    #: Settings applied to a baked result (`flags`), not in the cache key: changing them re-bakes nothing.
+    JUDGED_AFTER = ("max_error",)
 
     def __post_init__(self):
         super().__post_init__()
         for name in ("texels_per_unit", "props_texels_per_unit"):
             if not 0 < getattr(self, name) < math.inf:
                 raise ValueError(f"'{name}' must be a finite number > 0, got {getattr(self, name)}")
+        if self.max_texels is not None and not 1 <= self.max_texels <= 1 << 34:
+            raise ValueError(f"'max_texels' must be in [1, 2^34] or null, got {self.max_texels}")
+        if self.max_error is not None and not 0 < self.max_error <= 1:
+            raise ValueError(f"'max_error' must be in (0, 1] or null, got {self.max_error}")
         if not 16 <= self.check_points <= 1 << 20:
             raise ValueError(f"'check_points' must be in [16, {1 << 20}], got {self.check_points}")
         if not 16 <= self.page_size <= MAX_PAGE or self.page_size & (self.page_size - 1):
@@ -179,7 +191,8 @@ def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = Non
     clock = _Phases()
     obj, s = task.subject, task.settings
     try:
-        lay, warnings = charts.layout(obj, s.texels_per_unit, s.max_resolution, s.padding, s.use_existing_uvs)
+        lay, warnings = charts.layout(obj, s.texels_per_unit, s.max_resolution, s.padding, s.use_existing_uvs,
+                                      s.max_texels)
     except ValueError as e:
         raise BakeError(str(e)) from None
     clock.lap("charts")
@@ -279,20 +292,25 @@ class _Phases:
         self.last = now
 
 
+def _texels(task: Task) -> float:
+    """The texels of `task`'s surface at its density (within `max_texels`)."""
+    s = task.settings
+    texels = charts.surface_area(task.subject) * s.texels_per_unit ** 2
+    return min(texels, s.max_texels) if s.max_texels is not None else texels
+
+
 def estimate_rays(task: Task) -> int:
     """Rays the first pass of `task` will cast, from its area at its density (for progress bars)."""
     s = task.settings
-    texels = charts.surface_area(task.subject) * s.texels_per_unit ** 2
     probe = estimator.INSIDE_RAYS if s.inside_threshold is not None else 0
-    return int(min(texels, s.max_resolution ** 2) * (s.replicates * s.net_size + probe))
+    return int(_texels(task) * (s.replicates * s.net_size + probe))
 
 
 def memory(task: Task) -> tuple[int, int]:
     """Lower bounds of a task's memory (`Stage.memory`): its rectangle's texels (at least its surface at
-    the density, or a quarter of max_resolution^2 when that is less) kept as float32 AO, flags, SE and
-    samples (13 bytes), and while baking at least the float64 image, values and probe fractions (40)."""
-    s = task.settings
-    texels = min(charts.surface_area(task.subject) * s.texels_per_unit ** 2, s.max_resolution ** 2 / 4)
+    the density, within `max_texels`) kept as float32 AO, flags, SE and samples (13 bytes), and while
+    baking at least the float64 image, values and probe fractions (40)."""
+    texels = _texels(task)
     return int(13 * texels), int(40 * texels)
 
 
@@ -342,6 +360,24 @@ def outputs(rows: list[tuple[Task, Result]], context: Context) -> Outputs:
                            lambda writer: glb.Lightmaps(writer, atlas, placed).rewrite))
 
 
+def flags(task: Task, result: Result) -> list[str]:
+    """What a user must see of an object's lightmap: its representation error above `max_error` (with the
+    figure as measured beside the one with the trace's noise taken out), texels left unresolved (inside
+    geometry in a chart with no valid texel: they read their fill), and a density lower than asked."""
+    s, rep, out = task.settings, result.representation, []
+    if s.max_error is not None and rep.get("rms", 0.0) > s.max_error:
+        out.append(f"{task.name}: lightmap representation error {rep['rms']:.3f} RMS ({rep['rms_raw']:.3f} as "
+                   f"measured, max {rep['max']:.2f}) exceeds max_error {s.max_error:g}")
+    unresolved = int(np.count_nonzero(result.flags & UNRESOLVED))
+    if unresolved:
+        out.append(f"{task.name}: {unresolved} lightmap texels unresolved (inside geometry, no valid texel in "
+                   f"their chart to fill from)")
+    if result.layout.density < s.texels_per_unit * (1 - 1e-9):
+        out.append(f"{task.name}: lightmap density {result.layout.density:.4g} texels/unit, lower than the "
+                   f"{s.texels_per_unit:g} asked")
+    return out
+
+
 STAGE = Stage(NAME, __name__, Settings, tasks, bake_tasks, estimate_rays, result_bytes, load_result, outputs,
-              folder=FOLDER, patterns=("page_*.exr",), after="vertex_ao", memory=memory,
+              folder=FOLDER, patterns=("page_*.exr",), after="vertex_ao", memory=memory, flags=flags,
               counts=("texels", "invalid_found", "invalid_filled", "invalid_unresolved", "padding_texels"))

@@ -308,23 +308,29 @@ def intersect(scene: RayScene, origins: np.ndarray, dirs: np.ndarray, limit: flo
     return _intersect(scene, origins, dirs, limit)[:2]
 
 
+#: Barycentric weights of the points of a face that must all go into a surface at once for it to be covered:
+#: its centroid and a point near each corner (a big floor triangle partly under a wall is not covered).
+_COVER_POINTS = np.array([[1 / 3, 1 / 3, 1 / 3], [0.8, 0.1, 0.1], [0.1, 0.8, 0.1], [0.1, 0.1, 0.8]])
+
+
 def covered_faces(scene: RayScene, vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray) -> np.ndarray:
     """Per face of a receiver (world vertices (n, 3), faces (m, 3), vertex normals (n, 3)): whether it lies
-    flat on another surface, facing into it (a wall's bottom on the floor, a crate's on the ground), bool
-    (m,): a ray from its centroid along its front goes into a surface at once under the contact rule.
-    Nothing sees such a face; a texel of it read beside the face above would carry its open-space AO into
-    the contact."""
+    flat on another surface, facing into it (a wall's bottom on the floor, a crate's on the ground, open or
+    closed), bool (m,): rays from its centroid and from near each corner along its front all go into a
+    surface at once under the contact rule. Nothing sees such a face; a texel of it read beside the face
+    above would carry its open-space AO into the contact, and its texels, inside what it lies on, would
+    have nothing to be filled from."""
     if not len(faces):
         return np.zeros(0, bool)
     front = _front(np.asarray(vertices, np.float64), faces, np.asarray(normals, np.float64))
     length = np.linalg.norm(front, axis=1, keepdims=True)
     dirs = np.where(length > 0, front / np.maximum(length, 1e-300), 0).astype(np.float32)
-    centroid = scene.to_local(np.asarray(vertices, np.float64)[faces].mean(axis=1))
-    _, ahead = _window(centroid)
-    _, prim, touching = _intersect(scene, centroid, dirs, float(ahead.max()))
-    # A face inside a closed piece (a floor through a box) is inside, not covered: the probes find it.
-    inside = back_hits(scene, offset_origins(centroid, dirs), dirs, math.inf)
-    return touching & (prim >= 0) & (length[:, 0] > 0) & ~inside
+    corners = np.asarray(vertices, np.float64)[faces]  # (m, 3, 3)
+    points = scene.to_local(np.einsum("kc,mcx->mkx", _COVER_POINTS, corners).reshape(-1, 3))
+    k = len(_COVER_POINTS)
+    _, ahead = _window(points)
+    _, prim, touching = _intersect(scene, points, np.repeat(dirs, k, axis=0), float(ahead.max()))
+    return (touching & (prim >= 0)).reshape(-1, k).all(axis=1) & (length[:, 0] > 0)
 
 
 def first_hit(scene: RayScene, origins: np.ndarray, dirs: np.ndarray, limit: float) -> np.ndarray:
