@@ -162,8 +162,8 @@ def plan(level: Path, config_path, out, sets, only) -> None:
               help="Fail when the occluders cull less than this share of what their sources cull.")
 @click.option("--gpu", is_flag=True, help="Run the visibility check on the GPU (OpenGL 4.3 through EGL; "
               "llvmpipe without one), its decisions checked against the numpy reference.")
-@click.option("--strict", is_flag=True, help="The bake's flags (an object's error above max_error, unresolved "
-              "texels, a lowered density) are errors, not warnings.")
+@click.option("--strict", is_flag=True, help="The bake's flags (an object's error above max_error, a lowered "
+              "lightmap density) are errors, not warnings.")
 @click.option("--validator", type=click.Path(file_okay=False, path_type=Path),
               help="The Khronos glTF-Validator's npm package folder (default: $BAKE_GLTF_VALIDATOR, the source "
                    "checkout's node_modules, or the user cache, where npm installs it on first use).")

@@ -164,8 +164,8 @@ class Stage:
     files in OUT/folder it owns, pruned when a run no longer writes them. counts: per-object report fields
     summed in the stage's totals. memory(task) -> (bytes its result keeps until the outputs are
     written, bytes its bake needs besides): lower bounds (`bake.pipeline.check_memory`). flags(task,
-    result) -> what is wrong with a baked object that a user must see (an error above its bound, texels
-    left unresolved, a lowered density): one line each, at the top of the report, in the manifest, and
+    result) -> what is wrong with a baked object that a user must see (an error above its bound, a
+    lowered density): one line each, at the top of the report, in the manifest, and
     errors of `bake validate --strict`.
 
     Stages that hand work on (vertex_ao passes the props too coarse for vertex AO to the lightmaps): the

@@ -212,7 +212,7 @@ def check_visibility(out: Path, level_path: Path, rep: Report, count: int, seed:
 
 
 def check_flags(manifest: dict, rep: Report, strict: bool) -> None:
-    """Each stage's flags (`bake.stage.Stage.flags`: errors above their bound, unresolved texels, lowered
+    """Each stage's flags (`bake.stage.Stage.flags`: errors above their bound, lowered
     densities): warnings, or errors when `strict`."""
     for name, stage in manifest.get("stages", {}).items():
         for flag in stage.get("flags", []):

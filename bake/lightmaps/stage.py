@@ -362,16 +362,13 @@ def outputs(rows: list[tuple[Task, Result]], context: Context) -> Outputs:
 
 def flags(task: Task, result: Result) -> list[str]:
     """What a user must see of an object's lightmap: its representation error above `max_error` (with the
-    figure as measured beside the one with the trace's noise taken out), texels left unresolved (inside
-    geometry in a chart with no valid texel: they read their fill), and a density lower than asked."""
+    figure as measured beside the one with the trace's noise taken out) and a density lower than asked.
+    Unresolved texels (a chart with no texel outside geometry: faces buried in other pieces, as where the
+    market's building boxes join) are counted in the row, not flagged: nobody sees them."""
     s, rep, out = task.settings, result.representation, []
     if s.max_error is not None and rep.get("rms", 0.0) > s.max_error:
         out.append(f"{task.name}: lightmap representation error {rep['rms']:.3f} RMS ({rep['rms_raw']:.3f} as "
                    f"measured, max {rep['max']:.2f}) exceeds max_error {s.max_error:g}")
-    unresolved = int(np.count_nonzero(result.flags & UNRESOLVED))
-    if unresolved:
-        out.append(f"{task.name}: {unresolved} lightmap texels unresolved (inside geometry, no valid texel in "
-                   f"their chart to fill from)")
     if result.layout.density < s.texels_per_unit * (1 - 1e-9):
         out.append(f"{task.name}: lightmap density {result.layout.density:.4g} texels/unit, lower than the "
                    f"{s.texels_per_unit:g} asked")

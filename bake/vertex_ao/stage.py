@@ -295,15 +295,12 @@ def hands_over(rows: list[tuple[Task, Result]]) -> list[Task]:
 
 def flags(task: Task, result: Result) -> list[str]:
     """What a user must see of an object's vertex AO: a representation error above `max_error` that it
-    keeps (`coarse: warn`; one handed to the lightmaps is judged there), and vertices left unresolved
-    (buried, with no free neighbour to borrow from)."""
+    keeps (`coarse: warn`; one handed to the lightmaps is judged there). Unresolved (buried) vertices are
+    counted in the row, not flagged."""
     s, rep, out = task.settings, result.representation, []
     if s.max_error is not None and rep.get("rms", 0.0) > s.max_error and not result.coarse:
         out.append(f"{task.name}: vertex AO representation error {rep['rms']:.3f} RMS ({rep['rms_raw']:.3f} as "
                    f"measured, max {rep['max']:.2f}) exceeds max_error {s.max_error:g}")
-    if result.unresolved:
-        out.append(f"{task.name}: {result.unresolved} vertices unresolved (buried, no free neighbour to take "
-                   f"their AO from)")
     return out
 
 
