@@ -87,7 +87,7 @@ stages:
   level_volume:
     receivers: [rigid, field, character]  # tags of the objects that read it (none: the stage is left out)
     voxel_size: null      # node spacing, world units (null: distance / 8)
-    max_nodes: 524288     # a denser lattice is widened to fit (warned)
+    max_nodes: 1048576    # distinct nodes at most: a denser lattice is widened to fit (warned)
     samples: 128
     distance: 4.0         # keep equal to lightmap_ao.distance: the same structural AO quantity
     falloff: 1.0

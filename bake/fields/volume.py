@@ -44,18 +44,19 @@ SPACING_PER_D = 1.0 / 8.0
 @dataclass(frozen=True)
 class Settings(estimator.RaySettings):
     """level_volume parameters (pipeline.yaml `stages.level_volume`; one bake per level, so per-object
-    overrides do not apply).
+    overrides are refused).
 
     `receivers`: the stage runs when some object that is not structural carries one of these tags (and the
     level has structural objects); every object that is not structural reads the volume (the sidecar names
-    the structural ones). Judged after: changing it re-bakes nothing. `voxel_size`: node spacing, world units (None: D / 8). `max_nodes`: the most
-    nodes baked; a denser lattice is widened to fit, with a warning. `check_points` held-out points in the
-    stored bricks' open cells, random normals, each against hemisphere AO of `check_samples` rays.
+    the structural ones). Judged after: changing it re-bakes nothing. `voxel_size`: node spacing, world
+    units (None: D / 8). `max_nodes`: the most distinct nodes baked; a denser lattice is widened to fit,
+    with a warning. `check_points` held-out points about the stored bricks' outside nodes, random normals,
+    each against hemisphere AO of `check_samples` rays.
     """
 
     receivers: tuple[str, ...] = ("rigid", "field", "character")
     voxel_size: float | None = None
-    max_nodes: int = 1 << 19
+    max_nodes: int = 1 << 20
     samples: int = 128
     distance: float = 4.0
     falloff: float = 1.0
