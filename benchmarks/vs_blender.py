@@ -333,7 +333,8 @@ def blender_runs(kind: str, level_glb: Path, work: Path, args, pages: dict[int, 
     cmd = [str(args.blender_python), str(CYCLES_SCRIPT), kind, str(level_glb), str(out),
            "--samples", *map(str, args.blender_samples), "--seeds", *map(str, args.seeds),
            "--distance", str(args.distance), "--threads", str(args.jobs),
-           "--pages", json.dumps({str(k): list(v) for k, v in pages.items()})]
+           "--pages", json.dumps({str(k): list(v) for k, v in pages.items()}),
+           "--margin", str(getattr(args, "blender_margin", 0))]
     summary, wall, others = measured(cmd, None, out, lambda _: json.loads((out / "blender.json").read_text()),
                                      args.reuse)
     runs = []

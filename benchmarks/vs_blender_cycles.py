@@ -75,17 +75,20 @@ def select_only(objects: list[bpy.types.Object]) -> None:
     bpy.context.view_layer.objects.active = objects[0]
 
 
-def timed_bake(samples: int, seed: int, target: str) -> float:
-    """One AO bake of the selection into its active targets; its wall seconds."""
+def timed_bake(samples: int, seed: int, target: str, margin: int = 0) -> float:
+    """One AO bake of the selection into its active targets, `margin` texels of it written around each
+    island (extended: Blender's own dilation; 0 none, so what the bake did not reach shows); its wall
+    seconds."""
     scene = bpy.context.scene
     scene.cycles.samples = samples
     scene.cycles.seed = seed
     scene.render.bake.target = target
-    scene.render.bake.margin = 0
-    # Keep the pixels preset to UNBAKED, so what the bake did not reach shows.
+    scene.render.bake.margin = margin
+    scene.render.bake.margin_type = "EXTEND"
+    # Keep the pixels preset to UNBAKED, so what the bake did not reach (with its margin) shows.
     scene.render.bake.use_clear = False
     t0 = time.perf_counter()
-    bpy.ops.object.bake(type="AO", target=target, margin=0, use_clear=False)
+    bpy.ops.object.bake(type="AO", target=target, margin=margin, margin_type="EXTEND", use_clear=False)
     return time.perf_counter() - t0
 
 
@@ -135,7 +138,7 @@ def bake_lightmaps(objects, args, out: Path) -> list[dict]:
             for image in images.values():
                 w, h = image.size
                 image.pixels.foreach_set(np.full(w * h * 4, UNBAKED, np.float32))
-            seconds = timed_bake(samples, seed, "IMAGE_TEXTURES")
+            seconds = timed_bake(samples, seed, "IMAGE_TEXTURES", args.margin)
             for k, image in images.items():
                 np.save(out / f"page_{k}_s{samples}_seed{seed}.npy", read_page(image))
             runs.append({"samples": samples, "seed": seed, "seconds": seconds})
@@ -203,6 +206,7 @@ def main() -> None:
     ap.add_argument("--distance", type=float, default=2.0)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--pages", default="{}", help='lightmap: JSON {page: [width, height]}')
+    ap.add_argument("--margin", type=int, default=0, help="lightmap: texels written around each island")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     objects, import_seconds = setup_scene(args.level.resolve(), args.distance, args.threads)

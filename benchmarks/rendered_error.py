@@ -1,0 +1,238 @@
+"""Rendered error against time, ours and Blender's Cycles, for lightmaps and vertex AO (issue 30's measure).
+
+The rendered error of a bake is the RMS, over random area-weighted points of the receivers' surfaces, of
+what a renderer shows there minus AO traced independently at that point. What a renderer shows is the
+lightmap read bilinearly at the point's lightmap UV on its page, or the vertex values interpolated. The
+trace uses REFERENCE_RAYS rays against the structural objects, and its noise is taken out in quadrature.
+Points the trace finds inside other geometry are left out.
+
+Both sides bake the same structural-only copy of the level (`vs_blender.structural_copy`) with the same
+quantity: binary occlusion within --distance, cosine weighted (our falloff 0), 2 threads each. Blender
+bakes OUR level.glb (`vs_blender_cycles.py`), so it has our UV layout, our vertices and our normals
+(Cycles' AO follows the shading normals, our imported ones). Its margin is written (`--blender-margin`
+texels, extended, as an artist bakes); a bilinear tap Blender never wrote reads 0, and the share of
+points that touch one is printed. Both sides are read at the same surface points.
+
+Time is our stage's wall seconds from the report (charts, raster, rays, fill, seams: everything) and
+Blender's `bpy.ops.object.bake` seconds. Curves are measured at --our-samples and --blender-samples.
+
+The ratio is read at Blender's rendered error at each of its sample counts: our time at that error,
+interpolated log-log along our curve, over Blender's time. Where even our cheapest bake is below
+Blender's error, the ratio is at least Blender's time over that bake's, marked '>='. Our own reported
+representation error is printed beside the measured one, so the report is seen not to claim less than a
+user sees. The plot is error against seconds per level and kind (--plot).
+
+Usage: PYTHONPATH=. python benchmarks/rendered_error.py [LEVEL ...] [--kinds lightmap vertex]
+       [--our-samples 16 32 64 128 256] [--blender-samples 16 64 256] [--points 8000] [--plot PNG]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+import vs_blender as vb
+from bake import config, tasks as tasks_mod
+from bake.ao import estimator, sampling
+from bake.formats import images
+from bake.preview.composite import level_scene
+from bake.registry import STAGES
+from bake.scene import load_level
+from bake.stage import error_figures
+
+#: Rays of the independent trace at each surface point.
+REFERENCE_RAYS = 4096
+
+
+def surface_points(out: Path, kind: str, count: int, seed: int) -> dict:
+    """Random area-weighted points on the receivers of our baked OUT (lightmapped faces, or faces whose
+    vertices carry `_AO`): world points, unit shading normals, and what reads a value there: per point
+    its lightmap page and texel coordinates, or its 3 vertices (global ids) and barycentric weights."""
+    parts, _, pages = level_scene(out)
+    rng = np.random.default_rng(seed)
+    tri = []
+    offset = 0
+    for part in parts:
+        obj = part.obj
+        if kind == "lightmap":
+            faces = [(np.arange(start, start + n), page) for start, n, page in part.maps]
+        else:
+            has = np.zeros(len(obj.vertices), bool)
+            for p in obj.primitives:
+                has[p.start:p.start + p.count] = True
+            faces = [(np.flatnonzero(has[obj.faces].all(axis=1)), -1)]
+        for ids, page in faces:
+            tri.append((obj.vertices[obj.faces[ids]], obj.normals[obj.faces[ids]], part.uv[obj.faces[ids]],
+                        obj.faces[ids] + offset, np.full(len(ids), page)))
+        offset += len(obj.vertices)
+    v, n, uv, fv, page = (np.concatenate([t[i] for t in tri]) for i in range(5))
+    area = 0.5 * np.linalg.norm(np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]), axis=1)
+    pick = rng.choice(len(v), count, p=area / area.sum())
+    r1, r2 = rng.random(count), rng.random(count)
+    s = np.sqrt(r1)
+    w = np.stack([1 - s, s * (1 - r2), s * r2], axis=1)  # uniform in the triangle
+    pts = np.einsum("pk,pkx->px", w, v[pick])
+    nrm = np.einsum("pk,pkx->px", w, n[pick])
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    out_ = {"points": pts, "normals": nrm, "weights": w, "vertices": fv[pick], "page": page[pick]}
+    if kind == "lightmap":
+        # glTF UVs (origin top left) to texel coordinates of the page: bilinear reads at texel centres.
+        uvp = np.einsum("pk,pkx->px", w, uv[pick])
+        sizes = np.array([pages[k].shape[::-1] for k in page[pick]], float)
+        out_["texel"] = uvp * sizes - 0.5
+    return out_
+
+
+def read_lightmap(pts: dict, page_images: dict[int, np.ndarray]) -> tuple[np.ndarray, float]:
+    """Bilinear reads of each point on its page; pixels below 0 (never written) read 0. (values, share of
+    points with a tap on such a pixel)."""
+    values, touched = np.zeros(len(pts["page"])), np.zeros(len(pts["page"]), bool)
+    for k, image in page_images.items():
+        at = pts["page"] == k
+        xy = pts["texel"][at]
+        x0 = np.clip(np.floor(xy).astype(int), 0, np.array(image.shape[::-1]) - 2)
+        taps = [image[x0[:, 1] + dy, x0[:, 0] + dx] for dy in (0, 1) for dx in (0, 1)]
+        touched[at] = np.any(np.stack(taps) < 0, axis=0)
+        values[at] = images.bilinear(np.maximum(image, 0.0), xy + 0.5)
+    return values, float(touched.mean())
+
+
+def read_vertices(pts: dict, vertex_values: np.ndarray) -> np.ndarray:
+    """The vertex values interpolated at each point (barycentric)."""
+    return np.einsum("pk,pk->p", pts["weights"], vertex_values[pts["vertices"]])
+
+
+def reference(level: Path, cfg: config.Config, pts: dict, distance: float, jobs: int) -> estimator.Estimate:
+    """Binary AO within `distance` at the points against the level's structural objects, REFERENCE_RAYS."""
+    structural = [o for o in load_level(level, cfg.tags).objects if "structural" in o.tags]
+    scene = tasks_mod.occluder_scene(structural)
+    return estimator.estimate(scene, pts["points"], pts["normals"], sampling.object_key(7, "rendered"),
+                              estimator.RaySettings(samples=REFERENCE_RAYS, distance=distance, falloff=0.0),
+                              jobs=jobs)
+
+
+def our_vertex_values(out: Path) -> np.ndarray:
+    """Our `_AO` per vertex of level.glb, in `level_scene`'s vertex order (1 where none)."""
+    parts, _, _ = level_scene(out)
+    return np.concatenate([p.ao for p in parts])
+
+
+def blender_vertex_values(out: Path, table: np.ndarray) -> np.ndarray:
+    """Blender's vertex AO (rows: position, normal, AO) on our vertices, matched by position and normal."""
+    parts, _, _ = level_scene(out)
+    pos = np.concatenate([p.obj.vertices for p in parts])
+    nrm = np.concatenate([p.obj.normals for p in parts])
+    keys = np.column_stack([table[:, :3], vb.NORMAL_WEIGHT * table[:, 3:6]])
+    dist, idx = cKDTree(keys).query(np.column_stack([pos, vb.NORMAL_WEIGHT * nrm]))
+    values = table[idx, 6]
+    values[dist > vb.MATCH_TOLERANCE] = np.nan
+    return values
+
+
+def figures(got: np.ndarray, truth: estimator.Estimate) -> dict:
+    """The rendered error figures over the points outside geometry that have a value."""
+    ok = ~truth.inside & np.isfinite(got)
+    return error_figures(got[ok] - truth.ao[ok], truth.se[ok])
+
+
+def ratio(ours: list[tuple[float, float]], error: float, seconds: float) -> str:
+    """Blender's `seconds` over our time at rendered `error`, from our (seconds, error) curve."""
+    ours = sorted(ours)
+    t, e = np.log([s for s, _ in ours]), np.log([x for _, x in ours])
+    if error >= max(np.exp(e)):
+        return f">= {seconds / min(s for s, _ in ours):.1f}"
+    if error < min(np.exp(e)):
+        return "(ours never that low)"
+    order = np.argsort(e)
+    return f"{seconds / math.exp(np.interp(math.log(error), e[order], t[order])):.1f}"
+
+
+def run(level: Path, kind: str, args, plot: dict) -> None:
+    """Both sides' curves for one level and kind, printed; the points added to `plot`."""
+    work = args.work / level.stem
+    work.mkdir(parents=True, exist_ok=True)
+    cfg = config.load(args.config, set(STAGES))
+    copy = vb.structural_copy(level, cfg, work / "structural.glb")
+    method = "least_squares" if kind == "vertex" else None
+    ours, first = [], None
+    for samples in args.our_samples:
+        out = work / f"ours_{kind}_s{samples}"
+        rep, _, _ = vb.bake_ours(copy, out, args.config, vb.stage_overrides(kind, method, samples, 1, args.distance),
+                                 args.jobs, args.reuse)
+        stage = rep["stages"]["lightmap_ao" if kind == "lightmap" else "vertex_ao"]
+        ours.append((out, samples, stage["totals"]["seconds"], stage["totals"]["representation"]["rms"]))
+        first = first or out
+    pts = surface_points(first, kind, args.points, 3)
+    truth = reference(copy, cfg, pts, args.distance, args.jobs)
+    print(f"{level.stem} {kind}: {len(pts['points'])} points, {int((~truth.inside).sum())} outside geometry, "
+          f"reference mean SE {truth.se[~truth.inside].mean():.4f}")
+    curve = []
+    for out, samples, seconds, reported in ours:
+        got = read_lightmap(pts, {k: p for k, (p, _) in vb.read_pages(out).items()})[0] if kind == "lightmap" \
+            else read_vertices(pts, our_vertex_values(out))
+        f = figures(got, truth)
+        curve.append((seconds, f["rms"]))
+        print(f"  ours    samples {samples:4d}: {seconds:7.2f} s, rendered error {f['rms']:.4f} (raw {f['rms_raw']:.4f}), "
+              f"reported representation {reported:.4f}")
+    pages = {k: p.shape for k, (p, _) in vb.read_pages(first).items()}
+    runs, _ = vb.blender_runs(kind, first / "level.glb", work, args, {k: (s[1], s[0]) for k, s in pages.items()})
+    blender = []
+    for r in runs:
+        if kind == "lightmap":
+            got, unwritten = read_lightmap(pts, r.values)
+        else:
+            got, unwritten = read_vertices(pts, blender_vertex_values(first, r.values[0])), 0.0
+        f = figures(got, truth)
+        blender.append((r.seconds, f["rms"]))
+        print(f"  blender samples {r.samples:4d}: {r.seconds:7.2f} s, rendered error {f['rms']:.4f} (raw {f['rms_raw']:.4f}), "
+              f"unwritten taps {unwritten:.1%}; time ratio at this error: {ratio(curve, f['rms'], r.seconds)}")
+    plot[f"{level.stem} {kind}"] = (curve, blender)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("levels", nargs="*", type=Path,
+                    default=[vb.ROOT / "assets/market/market.glb", vb.ROOT / "assets/monastery/monastery.glb"])
+    ap.add_argument("-c", "--config", type=Path, default=vb.ROOT / "pipeline.yaml")
+    ap.add_argument("--work", type=Path, default=vb.ROOT / "build/rendered_error")
+    ap.add_argument("--blender-python", type=Path, default=Path("/tmp/bpyenv/bin/python"))
+    ap.add_argument("--blender-margin", type=int, default=16)
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--distance", type=float, default=2.0)
+    ap.add_argument("--seeds", type=int, nargs="+", default=[1])
+    ap.add_argument("--kinds", nargs="+", default=["lightmap", "vertex"], choices=("lightmap", "vertex"))
+    ap.add_argument("--our-samples", type=int, nargs="+", default=[16, 32, 64, 128, 256])
+    ap.add_argument("--blender-samples", type=int, nargs="+", default=[16, 64, 256])
+    ap.add_argument("--points", type=int, default=8000)
+    ap.add_argument("--plot", type=Path, default=None)
+    ap.add_argument("--reuse", action="store_true", help="keep the timed runs already in --work")
+    args = ap.parse_args()
+    vb.warm_up(args.work, args)
+    plot: dict = {}
+    for level in args.levels:
+        for kind in args.kinds:
+            run(level, kind, args, plot)
+    if args.plot:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+        fig, axes = plt.subplots(1, len(plot), figsize=(4.5 * len(plot), 4), squeeze=False)
+        for ax, (name, (ours, blender)) in zip(axes[0], plot.items()):
+            for label, pts, style in (("ours", ours, "o-"), ("Blender Cycles", blender, "s--")):
+                ax.loglog([s for s, _ in pts], [e for _, e in pts], style, label=label)
+            ax.set(title=name, xlabel="stage seconds (2 threads)", ylabel="rendered error (RMS)")
+            ax.grid(True, which="both", alpha=0.3)
+            ax.legend()
+        fig.tight_layout()
+        fig.savefig(args.plot, dpi=110)
+        print(f"wrote {args.plot}")
+    (args.work / "rendered_error.json").write_text(json.dumps(
+        {k: {"ours": o, "blender": b} for k, (o, b) in plot.items()}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
