@@ -4,7 +4,8 @@ The rendered error of a bake is the RMS, over random area-weighted points of the
 what a renderer shows there minus AO traced independently at that point. What a renderer shows is the
 lightmap read bilinearly at the point's lightmap UV on its page, or the vertex values interpolated. The
 trace uses REFERENCE_RAYS rays against the structural objects, and its noise is taken out in quadrature.
-Points the trace finds inside other geometry are left out.
+Points the trace finds inside other geometry are left out, and so are points on faces lying flat on
+another surface (a wall's bottom on the floor: nobody sees them).
 
 Both sides bake the same structural-only copy of the level (`vs_blender.structural_copy`) with the same
 quantity: binary occlusion within --distance, cosine weighted (our falloff 0), 2 threads each. Blender
@@ -39,6 +40,7 @@ import vs_blender as vb
 from bake import config, tasks as tasks_mod
 from bake.ao import estimator, sampling
 from bake.formats import images
+from bake.raytrace import rays
 from bake.preview.composite import level_scene
 from bake.registry import STAGES
 from bake.scene import load_level
@@ -78,7 +80,8 @@ def surface_points(out: Path, kind: str, count: int, seed: int) -> dict:
     pts = np.einsum("pk,pkx->px", w, v[pick])
     nrm = np.einsum("pk,pkx->px", w, n[pick])
     nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
-    out_ = {"points": pts, "normals": nrm, "weights": w, "vertices": fv[pick], "page": page[pick]}
+    out_ = {"points": pts, "normals": nrm, "weights": w, "vertices": fv[pick], "page": page[pick],
+            "triangles": v[pick], "triangle_normals": n[pick]}
     if kind == "lightmap":
         # glTF UVs (origin top left) to texel coordinates of the page: bilinear reads at texel centres.
         uvp = np.einsum("pk,pkx->px", w, uv[pick])
@@ -107,12 +110,19 @@ def read_vertices(pts: dict, vertex_values: np.ndarray) -> np.ndarray:
 
 
 def reference(level: Path, cfg: config.Config, pts: dict, distance: float, jobs: int) -> estimator.Estimate:
-    """Binary AO within `distance` at the points against the level's structural objects, REFERENCE_RAYS."""
+    """Binary AO within `distance` at the points against the level's structural objects, REFERENCE_RAYS;
+    points on faces lying on another surface (`rays.covered_faces`: a wall's bottom on the floor, which
+    nobody sees) count as inside geometry, like points the trace finds inside."""
     structural = [o for o in load_level(level, cfg.tags).objects if "structural" in o.tags]
     scene = tasks_mod.occluder_scene(structural)
-    return estimator.estimate(scene, pts["points"], pts["normals"], sampling.object_key(7, "rendered"),
-                              estimator.RaySettings(samples=REFERENCE_RAYS, distance=distance, falloff=0.0),
-                              jobs=jobs)
+    est = estimator.estimate(scene, pts["points"], pts["normals"], sampling.object_key(7, "rendered"),
+                             estimator.RaySettings(samples=REFERENCE_RAYS, distance=distance, falloff=0.0),
+                             jobs=jobs)
+    k = len(pts["points"])
+    covered = rays.covered_faces(scene, pts["triangles"].reshape(-1, 3), np.arange(3 * k).reshape(k, 3),
+                                 pts["triangle_normals"].reshape(-1, 3))
+    est.inside = est.inside | covered
+    return est
 
 
 def our_vertex_values(out: Path) -> np.ndarray:
@@ -180,7 +190,7 @@ def run(level: Path, kind: str, args, plot: dict) -> None:
               f"reported representation {reported:.4f}")
     pages = {k: p.shape for k, (p, _) in vb.read_pages(first).items()}
     runs, _ = vb.blender_runs(kind, first / "level.glb", work, args, {k: (s[1], s[0]) for k, s in pages.items()})
-    blender = []
+    blender, last = [], None
     for r in runs:
         if kind == "lightmap":
             got, unwritten = read_lightmap(pts, r.values)
@@ -188,8 +198,20 @@ def run(level: Path, kind: str, args, plot: dict) -> None:
             got, unwritten = read_vertices(pts, blender_vertex_values(first, r.values[0])), 0.0
         f = figures(got, truth)
         blender.append((r.seconds, f["rms"]))
+        last = got
         print(f"  blender samples {r.samples:4d}: {r.seconds:7.2f} s, rendered error {f['rms']:.4f} (raw {f['rms_raw']:.4f}), "
               f"unwritten taps {unwritten:.1%}; time ratio at this error: {ratio(curve, f['rms'], r.seconds)}")
+    # Where the two sides' largest bakes differ by more than vb.OUTLIER, they treat the geometry
+    # differently (Cycles hits a coplanar neighbour or the surface a face stands on at t = 0: AO 0).
+    # Apart, for the reader: the rendered error above counts them, as a viewer sees them.
+    ours_last = read_lightmap(pts, {k: p for k, (p, _) in vb.read_pages(ours[-1][0]).items()})[0] \
+        if kind == "lightmap" else read_vertices(pts, our_vertex_values(ours[-1][0]))
+    agree = np.abs(last - ours_last) <= vb.OUTLIER
+    fo, fb = figures(np.where(agree, ours_last, np.nan), truth), figures(np.where(agree, last, np.nan), truth)
+    print(f"  where the largest bakes agree within {vb.OUTLIER} ({agree[~truth.inside].mean():.1%} of the points): "
+          f"ours {fo['rms']:.4f}, Blender {fb['rms']:.4f}; the others: Blender reads "
+          f"{np.nanmean(np.where(~agree & ~truth.inside, last, np.nan)):.3f} where the trace reads "
+          f"{np.nanmean(np.where(~agree & ~truth.inside, truth.ao, np.nan)):.3f}")
     plot[f"{level.stem} {kind}"] = (curve, blender)
 
 
@@ -211,6 +233,7 @@ def main() -> None:
     ap.add_argument("--plot", type=Path, default=None)
     ap.add_argument("--reuse", action="store_true", help="keep the timed runs already in --work")
     args = ap.parse_args()
+    args.work.mkdir(parents=True, exist_ok=True)
     vb.warm_up(args.work, args)
     plot: dict = {}
     for level in args.levels:
@@ -223,9 +246,10 @@ def main() -> None:
         fig, axes = plt.subplots(1, len(plot), figsize=(4.5 * len(plot), 4), squeeze=False)
         for ax, (name, (ours, blender)) in zip(axes[0], plot.items()):
             for label, pts, style in (("ours", ours, "o-"), ("Blender Cycles", blender, "s--")):
-                ax.loglog([s for s, _ in pts], [e for _, e in pts], style, label=label)
-            ax.set(title=name, xlabel="stage seconds (2 threads)", ylabel="rendered error (RMS)")
-            ax.grid(True, which="both", alpha=0.3)
+                ax.plot([s for s, _ in pts], [e for _, e in pts], style, label=label)
+            ax.set(title=name, xlabel="stage seconds (2 threads)", ylabel="rendered error (RMS)", xlim=(0, None),
+                   ylim=(0, None))
+            ax.grid(True, alpha=0.3)
             ax.legend()
         fig.tight_layout()
         fig.savefig(args.plot, dpi=110)
