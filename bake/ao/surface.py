@@ -64,18 +64,25 @@ def seeds(seed: int, name: str, purpose: str) -> tuple[int, np.uint64]:
     return int(sampling.object_key(0, f"{name}\0{purpose}")), sampling.object_key(seed, f"{name}\0{purpose}")
 
 
+#: Fewest rays of the held-out check's reference per point (a bake's own count when it is more).
+REFERENCE_SAMPLES = 256
+
+
 def held_out_error(scene: rays.RayScene, vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray,
                    read: Callable[[Points], np.ndarray], settings: estimator.RaySettings, count: int, name: str,
                    jobs: int = 1, progress: Callable[[int], None] | None = None) -> tuple[dict, int]:
     """The representation error a user sees: the baked values `read` at `count` held-out points spread
     over object `name`'s surface (points and rays of their own, `seeds`, independent of anything fitted)
-    against the AO traced there with `settings` (buried points not moved: one inside geometry is not
+    against the AO traced there with `settings`, at least REFERENCE_SAMPLES rays (buried points not moved: one inside geometry is not
     visible surface and is left out), always by the ray backend: with `backend: peel` the error a user
     sees includes the peel's discretisation. (`bake.stage.error_figures`, rays)."""
     seed, key = seeds(settings.seed, name, "held-out points")
     pts = spread(vertices, faces, normals, count, seed)
-    est = estimator.estimate(scene, pts.positions, pts.normals, key, dataclasses.replace(settings, backend="ray"),
-                             jobs, progress)
+    # A reference of at least REFERENCE_SAMPLES rays: with a bake's own 16 its noise, taken out of the
+    # figure, swallowed the error (0.000 reported where a user saw 0.041, benchmarks/rendered_error.py).
+    ref = dataclasses.replace(settings, backend="ray", samples=max(settings.samples, REFERENCE_SAMPLES),
+                              max_samples=max(settings.max_samples, REFERENCE_SAMPLES))
+    est = estimator.estimate(scene, pts.positions, pts.normals, key, ref, jobs, progress)
     ok = ~est.inside
     keep = Points(pts.face[ok], pts.bary[ok], pts.positions[ok], pts.normals[ok], pts.weight[ok])
     return error_figures(read(keep) - est.ao[ok], est.se[ok]), est.rays
