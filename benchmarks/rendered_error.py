@@ -81,7 +81,9 @@ def surface_points(out: Path, kind: str, count: int, seed: int) -> dict:
     nrm = np.einsum("pk,pkx->px", w, n[pick])
     nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
     out_ = {"points": pts, "normals": nrm, "weights": w, "vertices": fv[pick], "page": page[pick],
-            "triangles": v[pick], "triangle_normals": n[pick]}
+            "triangles": v[pick], "triangle_normals": n[pick],
+            "all_vertices": np.concatenate([p.obj.vertices for p in parts]),
+            "all_normals": np.concatenate([p.obj.normals for p in parts])}
     if kind == "lightmap":
         # glTF UVs (origin top left) to texel coordinates of the page: bilinear reads at texel centres.
         uvp = np.einsum("pk,pkx->px", w, uv[pick])
@@ -131,11 +133,10 @@ def our_vertex_values(out: Path) -> np.ndarray:
     return np.concatenate([p.ao for p in parts])
 
 
-def blender_vertex_values(out: Path, table: np.ndarray) -> np.ndarray:
-    """Blender's vertex AO (rows: position, normal, AO) on our vertices, matched by position and normal."""
-    parts, _, _ = level_scene(out)
-    pos = np.concatenate([p.obj.vertices for p in parts])
-    nrm = np.concatenate([p.obj.normals for p in parts])
+def blender_vertex_values(pts: dict, table: np.ndarray) -> np.ndarray:
+    """Blender's vertex AO (rows: position, normal, AO) on our vertices (`surface_points`' level), matched
+    by position and normal."""
+    pos, nrm = pts["all_vertices"], pts["all_normals"]
     keys = np.column_stack([table[:, :3], vb.NORMAL_WEIGHT * table[:, 3:6]])
     dist, idx = cKDTree(keys).query(np.column_stack([pos, vb.NORMAL_WEIGHT * nrm]))
     values = table[idx, 6]
@@ -195,7 +196,7 @@ def run(level: Path, kind: str, args, plot: dict) -> None:
         if kind == "lightmap":
             got, unwritten = read_lightmap(pts, r.values)
         else:
-            got, unwritten = read_vertices(pts, blender_vertex_values(first, r.values[0])), 0.0
+            got, unwritten = read_vertices(pts, blender_vertex_values(pts, r.values[0])), 0.0
         f = figures(got, truth)
         blender.append((r.seconds, f["rms"]))
         last = got

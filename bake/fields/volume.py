@@ -185,10 +185,10 @@ def _grid(bmin: np.ndarray, bmax: np.ndarray, spacing: float, d: float) -> tuple
 
 def layout(objects: list[SceneObject], s: Settings, scene: rays.RayScene, jobs: int = 1,
            progress: Callable[[int], None] | None = None
-           ) -> tuple[bricks.Layout, int, np.ndarray, np.ndarray, list[str], int]:
+           ) -> tuple[bricks.Layout, int, np.ndarray, np.ndarray, np.ndarray, list[str], int]:
     """The stored bricks over `objects` (structural, world) (module docstring): (layout, bricks near
-    structure, the stored bricks' distinct lattice node ids (ascending) and whether each is inside
-    geometry, warnings, probe rays cast). A brick is stored when one of its nodes is outside geometry, so
+    structure, the stored bricks' distinct lattice node ids (ascending), each brick node's position in
+    them (b, NODES^3), whether each is inside geometry, warnings, probe rays cast). A brick is stored when one of its nodes is outside geometry, so
     an open sliver against a wall keeps its brick. The spacing is widened (with a warning) until the
     near bricks' distinct nodes fit `max_nodes`."""
     verts = np.concatenate([o.vertices for o in objects])
@@ -214,8 +214,9 @@ def layout(objects: list[SceneObject], s: Settings, scene: rays.RayScene, jobs: 
     keep = ~inside[inverse.reshape(len(candidates.ids), -1)].all(axis=1) if len(candidates.ids) else \
         np.zeros(0, bool)
     kept = bricks.Layout(lo, float(spacing), candidates.dims, candidates.ids[keep])
-    ids = np.unique(kept.nodes())
-    return kept, len(candidates.ids), ids, inside[np.searchsorted(node_ids, ids)], warnings, cast
+    ids, kept_inverse = np.unique(kept.nodes(), return_inverse=True)
+    return (kept, len(candidates.ids), ids, kept_inverse.reshape(len(kept.ids), -1),
+            inside[np.searchsorted(node_ids, ids)], warnings, cast)
 
 
 def _lattice_edges(ids: np.ndarray, node_dims: np.ndarray) -> np.ndarray:
@@ -238,8 +239,7 @@ def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = Non
     start = time.perf_counter()
     s = task.settings
     scene = scene or tasks_mod.occluder_scene(task.scene_objects)
-    lay, candidates, ids, inside, warnings, probe_rays = layout(task.scene_objects, s, scene, jobs, progress)
-    inverse = np.searchsorted(ids, lay.nodes())
+    lay, candidates, ids, inverse, inside, warnings, probe_rays = layout(task.scene_objects, s, scene, jobs, progress)
     vis = moments.visibility(scene, lay.positions(ids), s, sampling.object_key(s.seed, NAME), jobs, progress,
                              inside=inside)
     filled, _ = tasks_mod.fill_from_neighbours(np.c_[vis.values, vis.se], ~vis.inside,
