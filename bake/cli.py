@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import math
 import sys
 from pathlib import Path
 
@@ -164,18 +165,26 @@ def plan(level: Path, config_path, out, sets, only) -> None:
               "llvmpipe without one), its decisions checked against the numpy reference.")
 @click.option("--strict", is_flag=True, help="The bake's flags (an object's error above max_error, a lowered "
               "lightmap density) are errors, not warnings.")
+@click.option("--shadows", is_flag=True, help="Also cull shadow casters for directional lights (--light, or four "
+              "default suns) and check that no culled caster shades a visible pixel.")
+@click.option("--light", "lights", multiple=True, metavar="X,Y,Z",
+              help="A directional light's travel direction, world (repeatable; implies --shadows).")
 @click.option("--validator", type=click.Path(file_okay=False, path_type=Path),
               help="The Khronos glTF-Validator's npm package folder (default: $BAKE_GLTF_VALIDATOR, the source "
                    "checkout's node_modules, or the user cache, where npm installs it on first use).")
 def validate(out: Path, json_path: Path | None, cameras: int, seed: int, min_power: float | None,
-             gpu: bool, strict: bool, validator: Path | None) -> None:
-    """Check a baked directory: files against the manifest, inputs unchanged, glTF valid, and no object
-    culled by the occluders while visible. Exit 0 clean, 1 on errors, 2 on bad usage."""
+             gpu: bool, strict: bool, shadows: bool, lights: tuple[str, ...], validator: Path | None) -> None:
+    """Check a baked directory: files against the manifest, inputs unchanged, glTF valid, no object
+    culled by the occluders while visible, and with --shadows no shadow caster culled while its shadow is
+    seen. Exit 0 clean, 1 on errors, 2 on bad usage."""
     from bake import validate as validate_mod
     from bake.files import atomic_write
 
+    from bake.visibility import shadows as shadows_mod
+
+    directions = [_vector(v, "--light") for v in lights] or (list(shadows_mod.LIGHTS) if shadows else None)
     try:
-        rep = validate_mod.validate(out, cameras, seed, min_power, gpu, validator, strict)
+        rep = validate_mod.validate(out, cameras, seed, min_power, gpu, validator, strict, directions)
     except BakeError as e:
         _fail(str(e))
     for m in rep.messages:
@@ -186,6 +195,16 @@ def validate(out: Path, json_path: Path | None, cameras: int, seed: int, min_pow
         atomic_write(json_path, canonical_json(rep.as_dict()))
     click.echo(f"{out}: {rep.errors} error(s)")
     sys.exit(1 if rep.errors else 0)
+
+
+def _vector(value: str, option: str) -> list[float]:
+    try:
+        parts = [float(x) for x in value.split(",")]
+    except ValueError:
+        parts = []
+    if len(parts) != 3 or not all(map(math.isfinite, parts)) or not any(parts):
+        raise click.BadParameter(f"expected a nonzero direction x,y,z, got {value!r}", param_hint=option)
+    return parts
 
 
 def _camera(value: str) -> tuple:
@@ -221,25 +240,29 @@ def _camera(value: str) -> tuple:
 @click.option("--report", "with_report", is_flag=True,
               help="Rewrite OUT/report.html with pictures: the views, each lightmap page, a few fields.")
 @click.option("--jobs", default=os.cpu_count() or 1, show_default=True, help="With --watch: bake threads.")
+@click.option("--light", default=None, metavar="X,Y,Z",
+              help="A directional light's travel direction (world): cull its shadow casters each frame too.")
 def preview(out: Path, headless: bool, window_backend, frames, given, count: int, seed: int, size: str,
             full_res: bool, shots, stats_path, device, watch_level, config_path, sets, reloads, jobs,
-            with_report) -> None:
+            with_report, light) -> None:
     """Preview a baked directory: the AO composite and GPU HZB culling, in a window (WASD QE to fly, drag
-    to look; 1 baked AO, 2 fields, 3 characters, 4 level volume, F freeze culling, O occluders, C culled boxes, T timings,
-    Esc) or --headless; with --watch, the artist's loop (save the level, see its new AO)."""
+    to look; 1 baked AO, 2 fields, 3 characters, 4 level volume, F freeze culling, O occluders, C culled boxes,
+    X culled shadow casters (with --light), T timings, Esc) or --headless; with --watch, the artist's loop
+    (save the level, see its new AO)."""
     from bake.preview import headless as headless_mod, watch as watch_mod
 
     try:
         w, h = (int(x) for x in size.lower().split("x"))
         cams = [_camera(c) for c in given]
+        direction = None if light is None else _vector(light, "--light")
         if not headless:
             from bake.preview import window
 
             last = window.open_window(out, (w, h), 1 if full_res else 2, window_backend, frames, seed,
-                                      cams[0] if cams else None)
+                                      cams[0] if cams else None, direction)
             click.echo(last.summary())
             return
-        preview_ = headless_mod.Previewer(out, (w, h), 1 if full_res else 2, device)
+        preview_ = headless_mod.Previewer(out, (w, h), 1 if full_res else 2, device, light=direction)
     except (BakeError, click.BadParameter, ValueError) as e:
         _fail(str(e))
     try:

@@ -13,6 +13,12 @@ validator's (error, warning, info); any error fails.
    makes a lower one an error). With `--gpu` the same check runs on the GPU (`bake.visibility.culling`:
    rasterized depth and object ids, the pyramid and box tests in compute shaders), and each view's GPU
    decisions must equal `bake.visibility.hzb.test_aabbs` on the GPU's own depth buffer (else GPU_MISMATCH, an error).
+5. Shadows (`--shadows`): for each directional light, every object as a shadow caster is culled or drawn
+   per camera (`bake.visibility.shadows`: the occluders' light-space HZB, the shafts clamped to it, tested
+   against the camera's occluder HZB). The exact check: per visible pixel of the visual scene, a ray from
+   the light to it through the visual scene; a pixel something shades but no drawn caster does is lit
+   wrongly, and the culled casters on its ray are false shadow culls (error). Figures: casters culled
+   (share), milliseconds per frame of the numpy reference.
 """
 from __future__ import annotations
 
@@ -23,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from .formats import gltf, gltf_validator
-from .visibility import hzb
+from .visibility import hzb, shadows
 from .raytrace import rays
 from . import tasks
 from .visibility.views import FOV, NEAR, cameras
@@ -211,6 +217,53 @@ def check_visibility(out: Path, level_path: Path, rep: Report, count: int, seed:
                         "chunks": meta["chunks"], "chunk_triangles": meta["chunk_triangles"]})
 
 
+def check_shadows(out: Path, level_path: Path, rep: Report, count: int, seed: int,
+                  lights: list[np.ndarray]) -> None:
+    """Shadow-caster culling from `count` seeded cameras x `lights` (world travel directions), with its
+    exact check (module docstring, 5)."""
+    import time
+
+    meta, ov, of = read_occluders(out)
+    if ov is None:
+        rep.add("info", "NO_OCCLUDERS", "no occluders: shadow casters not checked")
+        return
+    objs = load_level(level_path).objects
+    bounds = np.stack([[o.vertices.min(axis=0), o.vertices.max(axis=0)] for o in objs])
+    level_box = np.stack([bounds[:, 0].min(axis=0), bounds[:, 1].max(axis=0)])
+    visual = tasks.occluder_scene(objs)
+    face_object = np.repeat(np.arange(len(objs)), [len(o.faces) for o in objs])
+    occ_scene = rays.build_scene([(ov, of, vertex_normals(ov, of))])
+    views = cameras(visual, level_box[0], level_box[1], count, seed)
+    w, h = SIZE
+    proj = hzb.perspective(FOV, w / h, NEAR)
+    margin = float(meta["conservative_tolerance"])
+    reach = 2.0 * float(np.linalg.norm(level_box[1] - level_box[0])) + 1.0
+    built = [shadows.build(occ_scene, d, level_box) for d in lights]
+    cast = [shadows.shafts(light, bounds, margin) for light in built]
+    drawn_total, false_culls, seconds = 0, 0, 0.0
+    for k, view in enumerate(views):
+        pyramid = hzb.build_pyramid(hzb.render(occ_scene, view, proj, w, h, NEAR)[0])
+        origins, dirs, _ = hzb.pixel_rays(view, proj, w, h)
+        t, prim = visual.engine.intersect(visual.to_local(origins), dirs.astype(np.float32), rays.MISS)
+        points = (origins + dirs * t[:, None].astype(np.float64))[prim >= 0]
+        for j, (light, (lit, shaft)) in enumerate(zip(built, cast)):
+            start = time.perf_counter()
+            drawn = shadows.drawn(pyramid, view, proj, NEAR, light, lit, shaft, margin)
+            seconds += time.perf_counter() - start
+            bad = np.flatnonzero(shadows.falsely_culled(visual, face_object, points, light.direction, drawn, reach))
+            for b in bad:
+                rep.add("error", "FALSE_SHADOW_CULL", f"{objs[b].name}: culled as a shadow caster from camera {k}, "
+                        f"light {j}, but it shades a visible pixel")
+            false_culls += len(bad)
+            drawn_total += int(drawn.sum())
+    frames = len(views) * len(built)
+    rep.figures.update({"shadow_lights": len(built), "shadow_frames": frames, "shadow_casters": len(objs),
+                        "shadow_false_culls": false_culls,
+                        "shadow_culled": 1.0 - drawn_total / (frames * len(objs)) if frames else 0.0,
+                        "shadow_lit": float(np.mean([lit.mean() for lit, _ in cast])) if cast else 0.0,
+                        "shadow_ms_per_frame": 1000.0 * seconds / frames if frames else 0.0})
+
+
 def check_flags(manifest: dict, rep: Report, strict: bool) -> None:
     """Each stage's flags (`bake.stage.Stage.flags`: errors above their bound, lowered
     densities): warnings, or errors when `strict`."""
@@ -220,12 +273,13 @@ def check_flags(manifest: dict, rep: Report, strict: bool) -> None:
 
 
 def validate(out: Path, count: int = 64, seed: int = 0, min_power: float | None = None, gpu: bool = False,
-             validator: Path | None = None, strict: bool = False) -> Report:
+             validator: Path | None = None, strict: bool = False, lights: list | None = None) -> Report:
     """Check a baked directory (module docstring). Raises BakeError when it has no manifest. min_power: an
     occluder power (culls against the sources' own visual mesh as occluder) below it is an error. gpu: the
     visibility check on the GPU (`bake.visibility.culling`: rasterized depth and ids, compute pyramid and
     tests, each view's decisions checked against `bake.visibility.hzb` on the same depth). validator: the Khronos
-    validator's package folder (default: `gltf_validator.find`). strict: the bake's flags are errors."""
+    validator's package folder (default: `gltf_validator.find`). strict: the bake's flags are errors.
+    lights: directional lights' world travel directions for the shadow-caster check (None: not run)."""
     out = Path(out)
     path = out / "manifest.json"
     if not path.is_file():
@@ -238,6 +292,8 @@ def validate(out: Path, count: int = 64, seed: int = 0, min_power: float | None 
     inputs = [Path(i["path"]) for i in manifest.get("inputs", []) if Path(i["path"]).is_file()]
     if inputs and not any(m["code"] == "STALE" for m in rep.messages):
         check_visibility(out, inputs[0], rep, count, seed, gpu)
+        if lights:
+            check_shadows(out, inputs[0], rep, count, seed, [np.asarray(d, np.float64) for d in lights])
     if min_power is not None and rep.figures.get("power", 1.0) < min_power:
         rep.add("error", "POWER_LOW", f"occluders cull {rep.figures['power']:.2f} of what their sources cull "
                                       f"(min_power {min_power:g})")

@@ -88,7 +88,7 @@ def test_toggles_change_what_they_name(session):
     no_baked = _show(s, win, {"baked": False})[..., 0] / 255.0
     assert np.abs(no_baked - field).max() <= 0.5 / 255 + 1e-6
     assert np.abs(no_fields - both).max() > 0.05 and np.abs(no_baked - both).max() > 0.05
-    assert s.key("2") == "fields" and not s.toggles["fields"] and s.key("x") is None
+    assert s.key("2") == "fields" and not s.toggles["fields"] and s.key("z") is None
 
 
 def test_frozen_culling_keeps_the_frozen_views_decisions(session):

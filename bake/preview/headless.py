@@ -1,7 +1,10 @@
 """`bake preview OUT --headless`: frames of a baked level rendered off screen: the AO composite per camera
 (PNG screenshots) and the GPU HZB's culling of every object's bounds by the baked occluders, checked
 against the frame's own id buffer (false culls) and `bake.visibility.hzb` on the same depth (mismatches), with GPU
-times per pass. Cameras: given (eye, target) pairs or seeded eye-height views (`bake.visibility.views.cameras`)."""
+times per pass; with a directional light, the shadow casters culled (`bake.visibility.shadows`: the light side
+once per light in numpy, each frame's shaft test on the GPU against the camera's pyramid, checked against the
+numpy test on the same depth). Cameras: given (eye, target) pairs or seeded eye-height views
+(`bake.visibility.views.cameras`)."""
 from __future__ import annotations
 
 import hashlib
@@ -11,7 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..visibility import hzb, views
+from ..raytrace import rays
+from ..scene import vertex_normals
+from ..visibility import hzb, shadows, views
 from ..formats import images
 from .. import report, tasks, validate
 from ..files import BakeError, atomic_write, canonical_json
@@ -32,9 +37,10 @@ class Previewer:
     """A baked directory on the GPU: the compositor and the culler for one frame size, reloadable."""
 
     def __init__(self, out: Path, size: tuple[int, int] = (640, 360), scale: int = 2, device: int | None = None,
-                 ctx=None):
+                 ctx=None, light: np.ndarray | None = None):
         """ctx: a window's context to draw in (`bake.preview.window`; closed with its window), else a
-        headless one on EGL `device` (`gl.context`)."""
+        headless one on EGL `device` (`gl.context`). light: a directional light's world travel direction
+        whose shadow casters are culled each frame."""
         self.out, (self.w, self.h), self.scale = Path(out), size, scale
         if not (self.out / "level.glb").is_file():
             raise BakeError(f"{self.out}: no level.glb (not a baked directory)")
@@ -45,6 +51,8 @@ class Previewer:
         self.ctx.gc_mode = "auto"  # a reload's GL objects go with their Python wrappers
         self.comp = self.cull = None
         self.proj = hzb.perspective(views.FOV, self.w / self.h, views.NEAR)
+        self.light_direction = None if light is None else np.asarray(light, np.float64)
+        self.light = None
 
     def load(self) -> None:
         """(Re)read OUT: level, fields, level volume, lightmap pages and occluders (after a re-bake)."""
@@ -62,6 +70,17 @@ class Previewer:
         self.cull = culling.Culler(self.ctx, self.w, self.h) if occ_v is not None else None
         self.occ_mesh = culling.Mesh(self.ctx, occ_v, occ_f) if occ_v is not None else None
         self.margin = float(meta["conservative_tolerance"]) if occ_v is not None else 0.0
+        if self.light_direction is not None and occ_v is not None:
+            occ_scene = rays.build_scene([(occ_v, occ_f, vertex_normals(occ_v, occ_f))])
+            level_box = np.stack([self.bounds[:, 0].min(axis=0), self.bounds[:, 1].max(axis=0)])
+            self.light = shadows.build(occ_scene, self.light_direction, level_box)
+            self.lit, self.shafts = shadows.shafts(self.light, self.bounds, self.margin)
+
+    def casters(self, view: np.ndarray) -> np.ndarray:
+        """The shadow casters (objects) drawn for the light from `view`, on the GPU against the pyramid
+        the culler holds (the camera's, built for this view)."""
+        return self.lit & self.cull.test(view @ self.light.to_world, self.proj, self.shafts, views.NEAR,
+                                         margin=self.margin)
 
     def frames(self, views_: list[np.ndarray], screenshots: Path | None = None) -> dict:
         """Render every view (module docstring); `screenshots/view_<k>.png` (16-bit gray composite AO) when
@@ -85,6 +104,9 @@ class Previewer:
             totals.update({"false_culls": sum(r["false_culls"] for r in rows),
                            "mismatches": sum(r["mismatches"] for r in rows),
                            "cull_rate": culled / hidden if hidden else 0.0})
+        if self.light is not None:
+            totals.update({"casters_culled": sum(r["casters_culled"] for r in rows) / max(len(rows), 1) / len(self.objects),
+                           "shadow_mismatches": sum(r["shadow_mismatches"] for r in rows)})
         return {"totals": totals, "views": rows}
 
     def _cull(self, view: np.ndarray, ids: np.ndarray) -> dict:
@@ -92,9 +114,16 @@ class Previewer:
         mismatches against `bake.visibility.hzb` on the same depth."""
         visible, reference = self.cull.judge(self.occ_mesh, view, self.proj, self.bounds, views.NEAR, self.margin)
         seen = culling.seen(ids, len(self.objects))
-        return {"culled": int((~visible).sum()), "hidden": int((~seen).sum()),
-                "false_culls": int((seen & ~visible).sum()), "mismatches": int((reference != visible).sum()),
-                "gpu_ms": self.cull.timings.culling()}
+        row = {"culled": int((~visible).sum()), "hidden": int((~seen).sum()),
+               "false_culls": int((seen & ~visible).sum()), "mismatches": int((reference != visible).sum()),
+               "gpu_ms": self.cull.timings.culling()}
+        if self.light is not None:
+            drawn = self.casters(view)
+            row["shadow_test_ms"] = self.cull.timings.tests
+            cpu = shadows.drawn(hzb.build_pyramid(self.cull.read_depth()), view, self.proj, views.NEAR, self.light,
+                                self.lit, self.shafts, self.margin)
+            row.update({"casters_culled": int((~drawn).sum()), "shadow_mismatches": int((cpu != drawn).sum())})
+        return row
 
     def close(self) -> None:
         # Wrappers collected after this must not release their GL names: in another context made since
@@ -106,9 +135,9 @@ class Previewer:
 
 def run(out: Path, size: tuple[int, int] = (640, 360), count: int = 4, seed: int = 0,
         given: list[tuple[np.ndarray, np.ndarray]] = (), screenshots: Path | None = None,
-        scale: int = 2, device: int | None = None) -> dict:
+        scale: int = 2, device: int | None = None, light: np.ndarray | None = None) -> dict:
     """Render the frames of OUT once (`Previewer`). Returns the statistics."""
-    preview = Previewer(out, size, scale, device)
+    preview = Previewer(out, size, scale, device, light=light)
     try:
         preview.load()
         return preview.frames(cameras(preview.objects, count, seed, list(given)), screenshots)

@@ -25,16 +25,16 @@ from .composite import box_corners
 from ..visibility.culling import _mat, _translate
 from .headless import Previewer, cameras
 
-#: Key -> toggle. 1-3: the composite's components; F: freeze culling; O: occluders; C: culled boxes;
-#: T: the timings text.
+#: Key -> toggle. 1-4: the composite's components; F: freeze culling; O: occluders; C: culled boxes;
+#: X: the boxes of shadow casters culled for the light; T: the timings text.
 KEYS = {"1": "baked", "2": "fields", "3": "characters", "4": "volume", "f": "freeze", "o": "occluders", "c": "culled",
-        "t": "timings"}
+        "x": "casters", "t": "timings"}
 #: Held key -> movement in the camera's axes (right, up, back); up and down along world +y.
 MOVES = {"w": (0, 0, -1), "s": (0, 0, 1), "a": (-1, 0, 0), "d": (1, 0, 0), "q": (0, -1, 0), "e": (0, 1, 0)}
 #: Radians of turn per pixel of mouse drag.
 TURN = 0.004
-#: Overlay colours (RGBA, blended): occluder triangles, culled objects' box edges.
-OCCLUDER_COLOUR, CULLED_COLOUR = (0.2, 0.5, 1.0, 0.25), (1.0, 0.15, 0.1, 1.0)
+#: Overlay colours (RGBA, blended): occluder triangles, culled objects' box edges, culled casters' box edges.
+OCCLUDER_COLOUR, CULLED_COLOUR, CASTER_COLOUR = (0.2, 0.5, 1.0, 0.25), (1.0, 0.15, 0.1, 1.0), (1.0, 0.8, 0.1, 1.0)
 #: The 12 edges of a box over its corners k (`composite.box_corners`).
 _EDGES = np.array([[0, 1], [2, 3], [4, 5], [6, 7], [0, 2], [1, 3], [4, 6], [5, 7], [0, 4], [1, 5], [2, 6], [3, 7]])
 
@@ -91,6 +91,7 @@ class Stats:
 
     culled: int = 0
     objects: int = 0
+    casters_culled: int | None = None
     gpu_ms: dict = field(default_factory=dict)
     composite_ms: float = 0.0
     frame_ms: float = 0.0
@@ -98,7 +99,8 @@ class Stats:
     def summary(self) -> str:
         gpu = " ".join(f"{k} {v:.2f}" for k, v in self.gpu_ms.items())
         return (f"frame {self.frame_ms:.1f} ms  composite {self.composite_ms:.1f} ms  hzb gpu ms {gpu or '-'}  "
-                f"culled {self.culled}/{self.objects}")
+                f"culled {self.culled}/{self.objects}"
+                + (f"  casters culled {self.casters_culled}/{self.objects}" if self.casters_culled is not None else ""))
 
 
 class Session:
@@ -107,9 +109,10 @@ class Session:
     def __init__(self, preview: Previewer, camera: FlyCamera, text: bool = True):
         self.preview, self.camera = preview, camera
         self.toggles = {"baked": True, "fields": True, "characters": True, "volume": True, "freeze": False, "occluders": False,
-                        "culled": False, "timings": text}
+                        "culled": False, "casters": False, "timings": text}
         self.frozen: np.ndarray | None = None
         self.visible = np.ones(len(preview.objects), bool)
+        self.casters = np.ones(len(preview.objects), bool)
         self.stats = Stats(objects=len(preview.objects))
         ctx = preview.ctx
         self.display = ctx.program(vertex_shader=shaders.COMPOSE_VS, fragment_shader=shaders.DISPLAY_FS)
@@ -152,6 +155,9 @@ class Session:
             p.cull.pyramid()
             self.visible = p.cull.test(at, p.proj, p.bounds, views.NEAR, margin=p.margin)
             self.stats.gpu_ms = p.cull.timings.culling()
+            if p.light is not None:
+                self.casters = p.casters(at)
+                self.stats.casters_culled = int((~self.casters).sum())
         self.stats.culled = int((~self.visible).sum())
         composed = time.perf_counter()
         p.comp.draw(view, p.proj, t["fields"], t["characters"], self.visible, t["volume"])
@@ -176,6 +182,11 @@ class Session:
             self.overlay["colour"].value = CULLED_COLOUR
             for k in np.flatnonzero(~self.visible):
                 self.box_array.render(moderngl.LINES, vertices=24, first=24 * int(k))
+        if t["casters"]:
+            self.overlay["mvp"].write(_mat(proj @ view @ _translate(p.comp.centre)))
+            self.overlay["colour"].value = CASTER_COLOUR
+            for k in np.flatnonzero(~self.casters):
+                self.box_array.render(moderngl.LINES, vertices=24, first=24 * int(k))
         self.stats.frame_ms = (time.perf_counter() - start) * 1e3
         if self.writer is not None and t["timings"]:
             self.writer.text = self.caption()
@@ -193,7 +204,7 @@ class Session:
 
 def open_window(out: Path, size: tuple[int, int] = (1280, 720), scale: int = 2, backend: str | None = None,
                 frames: int | None = None, seed: int = 0,
-                camera: tuple[np.ndarray, np.ndarray] | None = None) -> Stats:
+                camera: tuple[np.ndarray, np.ndarray] | None = None, light=None) -> Stats:
     """Open a window on OUT (moderngl-window's `backend`: pyglet by default, glfw, sdl2, headless...) and
     run frames until it closes (Esc) or `frames` have been shown. Returns the last frame's statistics.
     A window system that cannot open (no display) is one BakeError line."""
@@ -208,7 +219,7 @@ def open_window(out: Path, size: tuple[int, int] = (1280, 720), scale: int = 2, 
         raise BakeError(f"preview: cannot open a {backend or 'pyglet'} window ({type(e).__name__}: "
                         f"{str(e).splitlines()[0] if str(e) else ''}); use --headless") from None
     mglw.activate_context(window=window)
-    preview = Previewer(out, window.buffer_size, scale, ctx=window.ctx)
+    preview = Previewer(out, window.buffer_size, scale, ctx=window.ctx, light=light)
     try:
         preview.load()
         view = hzb.look_at(*camera) if camera is not None else cameras(preview.objects, 1, seed, [])[0]

@@ -184,14 +184,24 @@ def test_aabbs(pyramid: list[np.ndarray], view: np.ndarray, proj: np.ndarray, aa
     sb = project_boxes(view, proj, aabbs, near, width, height)
     if sb.nan.any():
         warnings.warn(f"{int(sb.nan.sum())} box(es) with NaN bounds: treated as visible", HZBWarning, stacklevel=2)
+    farthest = farthest_over(pyramid, sb.x0, sb.x1, sb.y0, sb.y1, texels)
+    culled = ~sb.forced & (sb.offscreen | (sb.near > farthest + margin))
+    return ~culled
+
+
+def farthest_over(pyramid: list[np.ndarray], x0: np.ndarray, x1: np.ndarray, y0: np.ndarray, y1: np.ndarray,
+                  texels: int = 4) -> np.ndarray:
+    """The farthest depth (N,) float32 over level-0 pixel rectangles [x0, x1] x [y0, y1] (inclusive, inside
+    the buffer), read at the finest level where each touches at most `texels` texels per axis, every
+    touched texel read (the read `test_aabbs` makes)."""
     # The finest level where the rectangle touches at most `texels` texels per axis: start from the level
     # its span alone allows, then step up where the rectangle straddles one texel more.
-    span = np.maximum(sb.x1 - sb.x0, sb.y1 - sb.y0)
+    span = np.maximum(x1 - x0, y1 - y0)
     level = np.zeros(len(span), np.int64)
     wide = span >= texels
     level[wide] = np.floor(np.log2(span[wide] / (texels - 1))).astype(np.int64)
     for _ in range(3):
-        over = (((sb.x1 >> level) - (sb.x0 >> level)) >= texels) | (((sb.y1 >> level) - (sb.y0 >> level)) >= texels)
+        over = (((x1 >> level) - (x0 >> level)) >= texels) | (((y1 >> level) - (y0 >> level)) >= texels)
         level += over
     level = np.minimum(level, len(pyramid) - 1)
     # All levels in one flat array: one gather per texel of the footprint, for every box at once.
@@ -199,15 +209,14 @@ def test_aabbs(pyramid: list[np.ndarray], view: np.ndarray, proj: np.ndarray, aa
     offset = np.cumsum([0] + [p.size for p in pyramid])[level]
     shapes = np.array([p.shape for p in pyramid])
     th, tw = shapes[level, 0], shapes[level, 1]
-    tx0, ty0 = sb.x0 >> level, sb.y0 >> level
-    tx1, ty1 = np.minimum(sb.x1 >> level, tw - 1), np.minimum(sb.y1 >> level, th - 1)
+    tx0, ty0 = x0 >> level, y0 >> level
+    tx1, ty1 = np.minimum(x1 >> level, tw - 1), np.minimum(y1 >> level, th - 1)
     farthest = np.full(len(level), -np.inf, np.float32)
     for dy in range(texels):
         row = offset + np.minimum(ty0 + dy, ty1) * tw
         for dx in range(texels):
             np.maximum(farthest, flat[row + np.minimum(tx0 + dx, tx1)], out=farthest)
-    culled = ~sb.forced & (sb.offscreen | (sb.near > farthest + margin))
-    return ~culled
+    return farthest
 
 
 def pixel_rays(view: np.ndarray, proj: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
