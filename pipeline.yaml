@@ -131,4 +131,5 @@ stages:
     conservative_tolerance: 0.05   # metres an occluder may stand in front of the visual surface
     chunk_triangles: 128           # K
     drop_buried: true
+    proxies: true                  # closed detail costing more than a box occludes as a box inside it
     seed: 0

@@ -281,3 +281,60 @@ def test_occluders_are_byte_identical_whatever_the_thread_count(tmp_path):
         pipeline.run(pipeline.make_plan(load_level(level, cfg.tags), cfg, tmp_path / str(jobs)), jobs)
     for name in ("occluders.glb", "occluders.json"):
         assert (tmp_path / "1" / "occluders" / name).read_bytes() == (tmp_path / "2" / "occluders" / name).read_bytes()
+
+
+def test_inner_boxes_lie_inside_their_solids_and_cover_their_silhouettes():
+    """A 48-sided column (radius 0.3, 3 tall) gets a box inside it (every corner within the radius) covering
+    at least MIN_COVER of its bounds seen along each axis; an L-shaped solid's box stays in the L (no corner
+    in the notch); a block split by a slot 0.12 wide that no lattice point falls in grows a box across the
+    slot, which the proof refuses from a view through the slot (surface samples miss it); a bounds with no
+    solid in it gets none."""
+    from bake.occluders import proxies
+
+    column = trimesh.creation.cylinder(radius=0.3, height=3.0, sections=48)
+    column.apply_transform(trimesh.transformations.rotation_matrix(math.pi / 2, [1, 0, 0]))
+    column.apply_translation([2.0, 1.5, 0.0])
+    lv, lf = merge(box((-2, 0, -1), (0, 1, 1)), box((-2, 1, -1), (-1, 3, 1)))  # an L in x-y, notch at x > -1, y > 1
+    slotted = merge(box((-1, 0, 4), (0.1, 2, 6)), box((0.22, 0, 4), (1, 2, 6)))  # lattice x: ..., 0, 0.286, ...
+    v, f = merge((np.asarray(column.vertices), np.asarray(column.faces)), (lv, lf), slotted)
+    scene = rays.build_scene([(v, f, vertex_normals(v, f))])
+    bounds = np.array([[[1.7, 0.0, -0.3], [2.3, 3.0, 0.3]], [[-2, 0, -1], [0, 3, 1]], [[-1, 0, 4], [1, 2, 6]],
+                       [[5, 0, 5], [6, 1, 6]]])
+    through = [hzb.look_at(np.array([0.16, 1.0, 12.0]), np.array([0.16, 1.0, 0.0]))]
+    boxes, ok = proxies.inner_boxes(scene, bounds, 0.05)
+    assert ok[0] and ok[2] and not ok[3]  # the samples alone miss the slot
+    boxes, ok = proxies.inner_boxes(scene, bounds, 0.05, 1, through)
+    assert ok[0] and not ok[2] and not ok[3]
+    assert boxes[2, 0, 0] < 0.1 and boxes[2, 1, 0] > 0.22  # it did grow across the slot
+    corners = np.stack(np.meshgrid(*boxes[0].T, indexing="ij"), -1).reshape(-1, 3)
+    assert (np.hypot(corners[:, 0] - 2.0, corners[:, 2]) <= 0.3 + 1e-9).all()
+    size = boxes[0, 1] - boxes[0, 0]
+    assert size[0] * size[2] >= proxies.MIN_COVER * 0.36 and size[1] >= proxies.MIN_COVER * 3.0
+    lo, hi = boxes[1]
+    assert not (hi[0] > -1 + 1e-9 and hi[1] > 1 + 1e-9)  # not reaching into the notch
+
+
+def test_closed_detail_occludes_as_its_inner_box(tmp_path):
+    """A balustrade of 40 columns (48 sides each) before a ground: the columns are offered their inner boxes
+    (all but those a sample view refuses: one whose near plane cuts into a column sees the box from inside),
+    the occluders cost 12 triangles a column instead of 96+, and `bake validate` finds no false cull."""
+    from bake import validate as validate_mod
+
+    gv, gf, _ = grid(10, -20.0, 20.0, -20.0, 20.0)
+    objs = [{"name": "ground", "vertices": gv[:, [0, 2, 1]], "faces": gf[:, [0, 2, 1]], "tags": ["structural"]}]
+    parts = []
+    for k in range(40):
+        c = trimesh.creation.cylinder(radius=0.2, height=2.0, sections=48)
+        c.apply_transform(trimesh.transformations.rotation_matrix(math.pi / 2, [1, 0, 0]))
+        c.apply_translation([-10 + 0.5 * k, 1.0, 0.0])
+        parts.append((np.asarray(c.vertices), np.asarray(c.faces)))
+    cv, cf = merge(*parts)
+    objs.append({"name": "balustrade", "vertices": cv, "faces": cf, "tags": ["structural"]})
+    crates = [box((x, 0, -3), (x + 0.5, 0.5, -2.5)) for x in np.linspace(-9, 9, 10)]
+    objs += [{"name": f"crate_{k}", "vertices": bv, "faces": bf} for k, (bv, bf) in enumerate(crates)]
+    row, _ = _occluders(tmp_path, objs)
+    assert row["proxies_offered"] >= 36 and row["proxies"] > 0 and row["worst_violation"] <= row["tolerance"]
+    report = validate_mod.validate(tmp_path / "out", 16, 0)
+    assert report.errors == 0 and report.figures["false_culls"] == 0
+    plain, _ = _occluders(tmp_path / "plain", objs, proxies=False)
+    assert plain["proxies"] == 0 and 2 * row["triangles_after"] < plain["triangles_after"]

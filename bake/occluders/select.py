@@ -163,11 +163,12 @@ def fill_holes(visual: rays.RayScene, vertices: np.ndarray, faces: np.ndarray, p
 
 
 def choose(visual: rays.RayScene, vertices: np.ndarray, faces: np.ndarray, piece: np.ndarray, cams: list[np.ndarray],
-           tile: int, share: float, jobs: int = 1) -> np.ndarray:
+           tile: int, share: float, jobs: int = 1, cost: np.ndarray | None = None) -> np.ndarray:
     """Per piece (`piece` per face of the sources `faces` over `vertices`, world): whether it occludes
-    (module docstring): the most critical per triangle (after the exact merge) up to `share`, holes filled;
-    views on `jobs` threads (results do not depend on it)."""
+    (module docstring): the most critical per triangle (`cost` per piece, default its triangles after the
+    exact merge, `piece_triangles`) up to `share`, holes filled; views on `jobs` threads (results do not
+    depend on it)."""
     critical, seen = critical_pixels(visual, piece, cams, tile, jobs)
-    cost = piece_triangles(vertices, faces, piece)
+    cost = piece_triangles(vertices, faces, piece) if cost is None else cost
     keep = best_per_triangle(critical, cost, share)
     return fill_holes(visual, vertices, faces, piece, keep, cost, share, cams, seen, jobs)

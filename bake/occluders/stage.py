@@ -22,7 +22,7 @@ from ..files import canonical_json, npy_bundle, read_npy_bundle
 from ..scene import Level, SceneObject, add_mesh, vertex_normals
 from ..stage import Context, Cost, Outputs, Row, Stage
 from ..tasks import Task
-from . import chunks, select as select_mod, simplify as simplify_mod, weld as weld_mod
+from . import chunks, proxies as proxies_mod, select as select_mod, simplify as simplify_mod, weld as weld_mod
 
 NAME = "occluders"
 #: Where the occluder mesh is written, inside OUT.
@@ -58,6 +58,9 @@ class Settings:
     chunk_triangles: int = 128
     #: Drop triangles buried inside closed geometry.
     drop_buried: bool = True
+    #: Closed pieces costing more than a box occlude as the box found inside them (`proxies`), when it keeps
+    #: enough of their silhouette and passes the proof.
+    proxies: bool = True
     seed: int = 0
 
     def __post_init__(self):
@@ -120,13 +123,19 @@ def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = Non
     keep = np.ones(int(piece.max(initial=-1)) + 1, bool)
     sample_views = views_mod.cameras(visual, verts.min(axis=0), verts.max(axis=0), s.select_views, s.seed + 1)
     views_found = len(sample_views)
+    cost = simplify_mod.piece_triangles(verts, faces, piece)
+    boxes, boxed = _proxies(visual, verts, faces, piece, cost, s, sample_views, jobs) if s.proxies \
+        else (np.zeros((len(keep), 2, 3)), None)
     if s.select and views_found:
+        if boxed is not None:
+            cost = np.where(boxed, proxies_mod.BOX_TRIANGLES, cost)
         keep = select_mod.choose(visual, verts, faces, piece, sample_views, s.select_tile, s.select_share,
-                                   jobs)
-        faces = faces[keep[piece]]
+                                 jobs, cost)
     elif s.select:  # nothing to rank by: every piece stays (leaving them in is what the stage did without choosing)
         warnings.append("occluders: no sample view found over the level's ground: every piece kept")
-    selected = len(faces)
+    as_box = keep & boxed if boxed is not None else np.zeros(len(keep), bool)
+    faces = faces[(keep & ~as_box)[piece]]
+    selected = len(faces) + proxies_mod.BOX_TRIANGLES * int(as_box.sum())
     extent = float(np.ptp(verts, axis=0).max())
     tolerance = min(s.weld_tolerance, 1e-3 * extent)
     if tolerance != s.weld_tolerance:
@@ -145,7 +154,8 @@ def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = Non
     if progress:
         progress(cast)
     used, local = np.unique(simp.faces, return_inverse=True)
-    out_v, out_f = v[used], local.reshape(-1, 3)
+    box_v, box_f = proxies_mod.box_mesh(boxes[as_box])
+    out_v, out_f = np.concatenate([v[used], box_v]), np.concatenate([local.reshape(-1, 3), box_f + len(used)])
     padded, bounds, pad = chunks.chunk(out_v, out_f, s.chunk_triangles)
     empty = None if len(out_f) else ("no source piece hides anything in the sample views" if s.select and
                                      selected == 0 else "no occluder triangles left")
@@ -153,7 +163,8 @@ def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = Non
         warnings.append(f"occluders: {empty}: the occluder set is empty")
     stats = {"sources": [o.name for o in objs], "triangles_before": int(len(piece)),
              "pieces": int(piece.max(initial=-1) + 1), "views": views_found,
-             "pieces_selected": int(np.count_nonzero(keep)),
+             "pieces_selected": int(np.count_nonzero(keep)), "proxies": int(as_box.sum()),
+             "proxies_offered": int(boxed.sum()) if boxed is not None else 0,
              "triangles_selected": int(selected), "triangles_welded": int(welded),
              "buried_dropped": int(welded - len(f)), "parts": int(len(simp.before)),
              "triangles_after": int(len(out_f)), "reduction": float(len(out_f) / max(len(piece), 1)),
@@ -164,6 +175,30 @@ def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = Non
              "chunk_fill": float(len(out_f) / max(len(padded), 1)), "empty": empty}
     return Result(out_v, padded, bounds, stats, rays=cast, seconds=time.perf_counter() - start,
                   warnings=warnings)
+
+
+def _proxies(visual: rays.RayScene, verts: np.ndarray, faces: np.ndarray, piece: np.ndarray, cost: np.ndarray,
+             s: Settings, sample_views: list[np.ndarray], jobs: int) -> tuple[np.ndarray, np.ndarray]:
+    """(per piece: its inner box (pieces, 2, 3) world, whether it is offered): closed pieces (every face on
+    a closed surface of the visual scene, whose faces are `faces` in order) costing (`cost` triangles) more
+    than a box."""
+    count = int(piece.max(initial=-1)) + 1
+    closed = np.ones(count, bool)
+    np.logical_and.at(closed, piece, visual.piece >= 0)
+    lo = np.full((count, 3), np.inf)
+    hi = np.full((count, 3), -np.inf)
+    corner = verts[faces]
+    np.minimum.at(lo, piece, corner.min(axis=1))
+    np.maximum.at(hi, piece, corner.max(axis=1))
+    boxes = np.stack([lo, hi], axis=1)
+    boxed = np.zeros(count, bool)
+    candidates = np.flatnonzero(closed & (cost > proxies_mod.BOX_TRIANGLES))
+    if len(candidates):
+        inner, ok = proxies_mod.inner_boxes(visual, boxes[candidates], s.conservative_tolerance, jobs,
+                                            sample_views, select_mod.SIZE)
+        boxes[candidates] = inner
+        boxed[candidates[ok]] = True
+    return boxes, boxed
 
 
 def estimate_rays(task: Task) -> int:
