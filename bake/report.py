@@ -33,8 +33,10 @@ def _representation(rows: list[Row]) -> dict:
     weighted = {k: sum(r[k] * r["points"] for r in reps) / points if points else 0.0
                 for k in ("mean", "mean_se", "too_dark")}
     rms = math.sqrt(sum(r["rms"] ** 2 * r["points"] for r in reps) / points) if points else 0.0
-    raw = math.sqrt(sum(r["rms_raw"] ** 2 * r["points"] for r in reps) / points) if points else 0.0
-    return {"representation": {"points": points, "rms": rms, "rms_raw": raw, **weighted, "rms_max": max(r["rms"] for r in reps),
+    raw, bound = (math.sqrt(sum(r[k] ** 2 * r["points"] for r in reps) / points) if points else 0.0
+                  for k in ("rms_raw", "rms_bound"))
+    return {"representation": {"points": points, "rms": rms, "rms_raw": raw, "rms_bound": bound, **weighted,
+                               "rms_max": max(r["rms"] for r in reps),
                                "p95_max": max(r["p95"] for r in reps), "max": max(r["max"] for r in reps)}}
 
 
@@ -103,8 +105,8 @@ def summary_rows(report: dict) -> list[list[str]]:
         t = st["totals"]
         noise = [f"{t['mean_se']:.4f}", f"{t['p95_se']:.4f}"] if "mean_se" in t else ["-", "-"]
         # The figure with the trace's noise taken out, and as measured: it never reads 0 alone.
-        representation = f"{t['representation']['rms']:.4f} ({t['representation']['rms_raw']:.4f} raw)" \
-            if "representation" in t else "-"
+        representation = (f"{t['representation']['rms']:.4f} ({t['representation']['rms_raw']:.4f} raw, "
+                          f"<= {t['representation']['rms_bound']:.4f})") if "representation" in t else "-"
         rows.append([name, str(t["objects"]), str(t["baked"]), str(t["cached"]), f"{t['rays']:,}",
                      f"{t['seconds']:.2f}", f"{t['rays_per_second'] / 1e6:.2f}", *noise, representation])
     return rows
@@ -127,9 +129,19 @@ def _flatten(row: dict) -> dict:
     return out
 
 
-def html_bytes(report: dict, pictures: list[tuple[str, bytes]] = ()) -> str:
-    """A self-contained HTML page of the report: the summary, one table per stage, then `pictures`
-    (caption, PNG bytes) embedded as data URIs (`bake preview --report`: views, lightmap pages, fields)."""
+def _figures(pictures: list[tuple[str, bytes]]) -> str:
+    """(caption, PNG bytes) pictures as figures with data URIs."""
+    return "".join(f"<figure style='display:inline-block;margin:4px'><img src='data:image/png;base64,"
+                   f"{base64.b64encode(png).decode()}'><figcaption>{html.escape(caption)}</figcaption></figure>"
+                   for caption, png in pictures)
+
+
+def html_bytes(report: dict, pictures: list[tuple[str, bytes]] = (), lead: list[tuple[str, bytes]] = (),
+               block: str = "") -> str:
+    """A self-contained HTML page of the report: the flags and what this run baked or took from the cache,
+    `lead` pictures (views of the level), `block` (raw HTML: the 3D view), the summary, one table per stage
+    (an object's row is #row-<name>), then `pictures` (caption, PNG bytes; lightmap pages, plots, fields),
+    pictures embedded as data URIs."""
     esc = html.escape
     parts = [f"<!doctype html><meta charset=utf-8><title>bake report: {esc(report['level'])}</title>",
              "<style>body{font:14px sans-serif}table{border-collapse:collapse;margin:1em 0}"
@@ -138,10 +150,17 @@ def html_bytes(report: dict, pictures: list[tuple[str, bytes]] = ()) -> str:
     if report.get("flags"):
         parts.append(f"<h2 style='color:#b00'>{len(report['flags'])} flag(s)</h2><ul>"
                      + "".join(f"<li style='color:#b00'>{esc(f)}</li>" for f in report["flags"]) + "</ul>")
+    ran = [(n, st["totals"]) for n, st in report["stages"].items() if st["status"] == "ran"]
+    parts.append("<p>this run: " + "; ".join(f"{esc(n)} baked {t['baked']}, cached {t['cached']}" for n, t in ran)
+                 + "</p>")
+    if lead:
+        parts.append("<h2>the level</h2>" + _figures(lead))
+    parts.append(block)
 
-    def table(rows):
+    def table(rows, ids=None):
         head = "".join(f"<th>{esc(c)}</th>" for c in rows[0])
-        body = "".join("<tr>" + "".join(f"<td>{esc(str(c))}</td>" for c in r) + "</tr>" for r in rows[1:])
+        body = "".join((f"<tr id='row-{esc(ids[k])}'>" if ids else "<tr>")
+                       + "".join(f"<td>{esc(str(c))}</td>" for c in r) + "</tr>" for k, r in enumerate(rows[1:]))
         return f"<table><tr>{head}</tr>{body}</table>"
 
     parts.append(table(summary_rows(report)))
@@ -155,16 +174,12 @@ def html_bytes(report: dict, pictures: list[tuple[str, bytes]] = ()) -> str:
         cols = list(dict.fromkeys(c for o in flat for c, v in o.items() if isinstance(v, (int, float, str))))
         rows = [cols] + [[f"{o[c]:.4g}" if isinstance(o.get(c), float) else o.get(c, "") for c in cols]
                          for o in flat]
-        parts.append(f"<h2>{esc(name)}</h2>" + table(rows))
+        parts.append(f"<h2>{esc(name)}</h2>" + table(rows, [o["name"] for o in flat]))
         if st.get("pages"):
             keys = ["file", "width", "height", "covered_texels", "filled_texels"]
             parts.append("<h3>pages</h3>" + table([keys] + [[p[k] for k in keys] for p in st["pages"]]))
     if pictures:
-        parts.append("<h2>pictures</h2>")
-    for caption, png in pictures:
-        data = base64.b64encode(png).decode()
-        parts.append(f"<figure style='display:inline-block'><img src='data:image/png;base64,{data}'>"
-                     f"<figcaption>{esc(caption)}</figcaption></figure>")
+        parts.append("<h2>pictures</h2>" + _figures(pictures))
     return "\n".join(parts) + "\n"
 
 

@@ -17,14 +17,15 @@ points that touch one is printed. Both sides are read at the same surface points
 Time is our stage's wall seconds from the report (charts, raster, rays, fill, seams: everything) and
 Blender's `bpy.ops.object.bake` seconds. Curves are measured at --our-samples and --blender-samples.
 
-The ratio is read at Blender's rendered error at each of its sample counts: our time at that error,
-interpolated log-log along our curve, over Blender's time. Where even our cheapest bake is below
-Blender's error, the ratio is at least Blender's time over that bake's, marked '>='. Our own reported
-representation error is printed beside the measured one, so the report is seen not to claim less than a
-user sees. The plot is error against seconds per level and kind (--plot).
+The ratio is read at Blender's rendered error at each of its sample counts: Blender's time over that of
+our fastest bake at or below that error (any sample count, any density of --our-densities: the
+representation is ours to choose); '>=' where that is our cheapest bake. Our own reported representation
+error and its 95% bound are printed beside the measured one, so the report is seen not to claim less than
+a user sees. The plot is error against seconds per level and kind (--plot).
 
 Usage: PYTHONPATH=. python benchmarks/rendered_error.py [LEVEL ...] [--kinds lightmap vertex]
-       [--our-samples 16 32 64 128 256] [--blender-samples 16 64 256] [--points 8000] [--plot PNG]
+       [--our-samples 16 32 64 128 256] [--our-densities 2 3] [--blender-samples 16 64 256] [--points 8000]
+       [--plot PNG] [--reuse]
 """
 from __future__ import annotations
 
@@ -151,15 +152,12 @@ def figures(got: np.ndarray, truth: estimator.Estimate) -> dict:
 
 
 def ratio(ours: list[tuple[float, float]], error: float, seconds: float) -> str:
-    """Blender's `seconds` over our time at rendered `error`, from our (seconds, error) curve."""
-    ours = sorted(ours)
-    t, e = np.log([s for s, _ in ours]), np.log([x for _, x in ours])
-    if error >= max(np.exp(e)):
-        return f">= {seconds / min(s for s, _ in ours):.1f}"
-    if error < min(np.exp(e)):
+    """Blender's `seconds` over the time of our fastest bake (seconds, error) at or below rendered `error`;
+    '>=' when that is our cheapest bake of all (a cheaper one might reach it too)."""
+    good = [t for t, e in ours if e <= error]
+    if not good:
         return "(ours never that low)"
-    order = np.argsort(e)
-    return f"{seconds / math.exp(np.interp(math.log(error), e[order], t[order])):.1f}"
+    return f"{'>= ' if min(good) == min(t for t, _ in ours) else ''}{seconds / min(good):.1f}"
 
 
 def run(level: Path, kind: str, args, plot: dict) -> None:
@@ -170,25 +168,37 @@ def run(level: Path, kind: str, args, plot: dict) -> None:
     copy = vb.structural_copy(level, cfg, work / "structural.glb")
     method = "least_squares" if kind == "vertex" else None
     ours, first = [], None
-    for samples in args.our_samples:
-        out = work / f"ours_{kind}_s{samples}"
-        rep, _, _ = vb.bake_ours(copy, out, args.config, vb.stage_overrides(kind, method, samples, 1, args.distance),
-                                 args.jobs, args.reuse)
+    # Our curve: the sample counts at the default density, then (lightmaps) the cheapest count at each
+    # other density asked: the representation is ours to choose, Blender's side keeps the default layout.
+    runs = [(samples, None) for samples in args.our_samples]
+    if kind == "lightmap":
+        runs += [(min(args.our_samples), d) for d in args.our_densities]
+    for samples, density in runs:
+        out = work / (f"ours_{kind}_s{samples}" + (f"_d{density:g}" if density else ""))
+        sets = vb.stage_overrides(kind, method, samples, 1, args.distance) + \
+            ([f"lightmap_ao.texels_per_unit={density}"] if density else [])
+        rep, _, _ = vb.bake_ours(copy, out, args.config, sets, args.jobs, args.reuse)
         stage = rep["stages"]["lightmap_ao" if kind == "lightmap" else "vertex_ao"]
-        ours.append((out, samples, stage["totals"]["seconds"], stage["totals"]["representation"]["rms"]))
+        rep_fig = stage["totals"]["representation"]
+        label = f"{samples:4d}" + (f" at {density:g} texels/unit" if density else "")
+        ours.append((out, label, stage["totals"]["seconds"], (rep_fig["rms"], rep_fig.get("rms_bound", math.nan))))
         first = first or out
     pts = surface_points(first, kind, args.points, 3)
     truth = reference(copy, cfg, pts, args.distance, args.jobs)
     print(f"{level.stem} {kind}: {len(pts['points'])} points, {int((~truth.inside).sum())} outside geometry, "
           f"reference mean SE {truth.se[~truth.inside].mean():.4f}")
     curve = []
-    for out, samples, seconds, reported in ours:
-        got = read_lightmap(pts, {k: p for k, (p, _) in vb.read_pages(out).items()})[0] if kind == "lightmap" \
-            else read_vertices(pts, our_vertex_values(out))
-        f = figures(got, truth)
+    for k, (out, samples, seconds, reported) in enumerate(ours):
+        at, true = pts, truth
+        if k >= len(args.our_samples):  # another density, another layout: its own points, drawn alike
+            at = surface_points(out, kind, args.points, 3)
+            true = reference(copy, cfg, at, args.distance, args.jobs)
+        got = read_lightmap(at, {k: p for k, (p, _) in vb.read_pages(out).items()})[0] if kind == "lightmap" \
+            else read_vertices(at, our_vertex_values(out))
+        f = figures(got, true)
         curve.append((seconds, f["rms"]))
-        print(f"  ours    samples {samples:4d}: {seconds:7.2f} s, rendered error {f['rms']:.4f} (raw {f['rms_raw']:.4f}), "
-              f"reported representation {reported:.4f}")
+        print(f"  ours    samples {samples}: {seconds:7.2f} s, rendered error {f['rms']:.4f} (raw {f['rms_raw']:.4f}), "
+              f"reported representation {reported[0]:.4f} (95% bound {reported[1]:.4f})")
     pages = {k: p.shape for k, (p, _) in vb.read_pages(first).items()}
     runs, _ = vb.blender_runs(kind, first / "level.glb", work, args, {k: (s[1], s[0]) for k, s in pages.items()})
     blender, last = [], None
@@ -205,8 +215,9 @@ def run(level: Path, kind: str, args, plot: dict) -> None:
     # Where the two sides' largest bakes differ by more than vb.OUTLIER, they treat the geometry
     # differently (Cycles hits a coplanar neighbour or the surface a face stands on at t = 0: AO 0).
     # Apart, for the reader: the rendered error above counts them, as a viewer sees them.
-    ours_last = read_lightmap(pts, {k: p for k, (p, _) in vb.read_pages(ours[-1][0]).items()})[0] \
-        if kind == "lightmap" else read_vertices(pts, our_vertex_values(ours[-1][0]))
+    largest = ours[len(args.our_samples) - 1][0]  # the most samples at the default density
+    ours_last = read_lightmap(pts, {k: p for k, (p, _) in vb.read_pages(largest).items()})[0] \
+        if kind == "lightmap" else read_vertices(pts, our_vertex_values(largest))
     agree = np.abs(last - ours_last) <= vb.OUTLIER
     fo, fb = figures(np.where(agree, ours_last, np.nan), truth), figures(np.where(agree, last, np.nan), truth)
     print(f"  where the largest bakes agree within {vb.OUTLIER} ({agree[~truth.inside].mean():.1%} of the points): "
@@ -230,6 +241,8 @@ def main() -> None:
     ap.add_argument("--kinds", nargs="+", default=["lightmap", "vertex"], choices=("lightmap", "vertex"))
     ap.add_argument("--our-samples", type=int, nargs="+", default=[16, 32, 64, 128, 256])
     ap.add_argument("--blender-samples", type=int, nargs="+", default=[16, 64, 256])
+    ap.add_argument("--our-densities", type=float, nargs="*", default=[],
+                    help="lightmaps: also bake at these texels per unit (the cheapest sample count)")
     ap.add_argument("--points", type=int, default=8000)
     ap.add_argument("--plot", type=Path, default=None)
     ap.add_argument("--reuse", action="store_true", help="keep the timed runs already in --work")
@@ -247,6 +260,7 @@ def main() -> None:
         fig, axes = plt.subplots(1, len(plot), figsize=(4.5 * len(plot), 4), squeeze=False)
         for ax, (name, (ours, blender)) in zip(axes[0], plot.items()):
             for label, pts, style in (("ours", ours, "o-"), ("Blender Cycles", blender, "s--")):
+                pts = sorted(pts)
                 ax.plot([s for s, _ in pts], [e for _, e in pts], style, label=label)
             ax.set(title=name, xlabel="stage seconds (2 threads)", ylabel="rendered error (RMS)", xlim=(0, None),
                    ylim=(0, None))
