@@ -110,8 +110,11 @@ def main(debug: bool) -> None:
 @click.option("--scheduler", envvar="BAKE_SCHEDULER", default=None, metavar="tcp://HOST:PORT|local:N",
               help="Bake the tasks on a Dask cluster (env BAKE_SCHEDULER); local:N starts N worker processes "
                    "here. The same bytes as without it.")
-def level(level: Path, config_path, out, sets, only, jobs, as_json, scheduler) -> None:
-    """Bake LEVEL (.gltf, .glb or .obj) into a baked level directory."""
+@click.option("--no-report-pictures", "plain_report", is_flag=True,
+              help="report.html with tables only: no views, lightmap pages, plots or 3D view (CI bakes).")
+def level(level: Path, config_path, out, sets, only, jobs, as_json, scheduler, plain_report) -> None:
+    """Bake LEVEL (.gltf, .glb or .obj) into a baked level directory; report.html shows what was baked
+    (views, lightmap pages, plots, a 3D view) unless --no-report-pictures."""
     farm = None
     try:
         the_plan = _plan(level, config_path, out, sets, only)
@@ -127,6 +130,7 @@ def level(level: Path, config_path, out, sets, only, jobs, as_json, scheduler) -
             bars.close()
         for w in rep["warnings"][len(the_plan.level.warnings):]:  # the stages' own (a clamped lightmap)
             click.echo(f"warning: {w}", err=True)
+        page = None if plain_report else _report_page(the_plan)
     except BakeError as e:
         _fail(str(e))
     finally:
@@ -140,6 +144,20 @@ def level(level: Path, config_path, out, sets, only, jobs, as_json, scheduler) -
             click.echo(f"flag: {f}")
         click.echo(f"wrote {the_plan.out} in {rep['seconds']:.2f} s"
                    + (f", {len(rep['flags'])} flag(s) (bake validate --strict fails on them)" if rep["flags"] else ""))
+        if page is not None:
+            click.echo(f"report.html: {page['views']} views, {page['page_bytes'] / 1e6:.1f} MB"
+                       + (f" + {page['assets_bytes'] / 1e6:.1f} MB in report/" if "assets_bytes" in page else "")
+                       + f", {page['seconds']:.1f} s" + (f" (3D view left out: {page['viewer_missing']})"
+                                                        if "viewer_missing" in page else ""))
+
+
+def _report_page(the_plan, extra=()) -> dict:
+    """report.html with pictures and the 3D view (`bake.webreport.page.write`), the stages' max_error as the
+    plots' bounds."""
+    from bake.webreport import page as page_mod
+
+    bounds = {sp.name: sp.settings.max_error for sp in the_plan.stages if hasattr(sp.settings, "max_error")}
+    return page_mod.write(the_plan.out, bounds, extra=extra)
 
 
 @main.command()
@@ -238,7 +256,7 @@ def _camera(value: str) -> tuple:
 @click.option("--set", "sets", multiple=True, metavar="STAGE.KEY=VALUE", help="With --watch: an override.")
 @click.option("--reloads", type=int, default=None, help="With --watch: stop after this many round trips.")
 @click.option("--report", "with_report", is_flag=True,
-              help="Rewrite OUT/report.html with pictures: the views, each lightmap page, a few fields.")
+              help="Rewrite OUT/report.html with its pictures and 3D view, and a few fields' slices.")
 @click.option("--jobs", default=os.cpu_count() or 1, show_default=True, help="With --watch: bake threads.")
 @click.option("--light", default=None, metavar="X,Y,Z",
               help="A directional light's travel direction (world): cull its shadow casters each frame too.")
@@ -270,7 +288,10 @@ def preview(out: Path, headless: bool, window_backend, frames, given, count: int
         views_ = headless_mod.cameras(preview_.objects, count, seed, cams)
         stats = preview_.frames(views_, shots)
         if with_report:
-            headless_mod.write_report(out, headless_mod.pictures(preview_, views_))
+            from bake.webreport import page as page_mod
+
+            page_mod.write(out, extra=headless_mod.field_pictures(preview_),
+                           lead=headless_mod.view_pictures(preview_, views_))
         if watch_level is not None:
             _, cfg = _load(watch_level, config_path, sets)
 

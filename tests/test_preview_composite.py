@@ -122,9 +122,9 @@ def test_headless_cli_writes_screenshots_and_stats(baked_table, tmp_path):
     import re
     page = (baked_table / "report.html").read_text()
     captions = re.findall(r"<figcaption>(.*?)</figcaption>", page)
-    assert captions == ["view 0: composite AO", "view 1: composite AO",
-                        "field table_0: nodes at its base, upward normal"]
-    field_png = base64.b64decode(re.findall(r"base64,([^']+)'", page)[2])
+    assert captions[:2] == ["view 0: composite AO", "view 1: composite AO"]
+    field = captions.index("field table_0: nodes at its base, upward normal")
+    field_png = base64.b64decode(re.findall(r"base64,([^']+)'", page)[field])
     assert field_png.startswith(b"\x89PNG")
     import json
     from test_lightmaps import read_png16

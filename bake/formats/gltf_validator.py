@@ -4,29 +4,18 @@ source checkout's node_modules, the user cache) or installed into the user cache
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import subprocess
 from pathlib import Path
 
-from ..files import BakeError, memo_path
+from .. import npm
+from ..files import BakeError
 
 SCRIPT = Path(__file__).with_name("gltf_validator.mjs")
 #: The npm package and the version this tool is tested with (package.json pins the same).
 PACKAGE, VERSION = "gltf-validator", "2.0.0-dev.3.10"
 #: Environment variable naming the validator's package folder (or a folder with node_modules/gltf-validator).
 ENV = "BAKE_GLTF_VALIDATOR"
-
-
-def _package(folder: Path) -> Path | None:
-    """`folder` itself when it is the package, or its node_modules/gltf-validator; None if neither."""
-    for candidate in (folder, folder / "node_modules" / PACKAGE):
-        try:
-            if json.loads((candidate / "package.json").read_text()).get("name") == PACKAGE:
-                return candidate
-        except (OSError, ValueError):
-            continue
-    return None
 
 
 def _node() -> str:
@@ -40,38 +29,8 @@ def _node() -> str:
 def find(given: Path | None = None, install: bool = True) -> Path:
     """The validator's package folder: `given` (--validator), else $BAKE_GLTF_VALIDATOR, else the source
     checkout's node_modules (`npm ci`), else the user cache's (<cache>/conviction-bake/node), installed
-    there with npm when missing and `install`. One-line BakeError saying how to get it otherwise."""
-    if given is not None or os.environ.get(ENV):
-        folder = Path(given if given is not None else os.environ[ENV])
-        found = _package(folder)
-        if found is None:
-            raise BakeError(f"{folder}: no {PACKAGE} package there (a folder holding its package.json, or "
-                            f"node_modules/{PACKAGE})")
-        return found
-    cache = memo_path("node")
-    for folder in [Path(__file__).resolve().parents[2]] + ([cache] if cache else []):
-        found = _package(folder)
-        if found is not None:
-            return found
-    npm = shutil.which("npm")
-    if not install or cache is None or npm is None:
-        raise BakeError(f"the Khronos glTF-Validator is not installed: run 'npm install --prefix {cache or 'DIR'} "
-                        f"{PACKAGE}@{VERSION}' (Node.js and npm needed), or give --validator DIR")
-    _node()
-    cache.mkdir(parents=True, exist_ok=True)
-    # --prefer-offline: npm's own cache serves it when an earlier install fetched it (no network then).
-    try:
-        proc = subprocess.run([npm, "install", "--prefix", str(cache), "--no-save", "--no-audit", "--no-fund",
-                               "--prefer-offline", f"{PACKAGE}@{VERSION}"], capture_output=True, text=True, timeout=600)
-    except subprocess.TimeoutExpired:
-        raise BakeError(f"installing the Khronos glTF-Validator into {cache} with npm took over 10 minutes; run "
-                        f"'npm install --prefix {cache} {PACKAGE}@{VERSION}' or give --validator DIR") from None
-    found = _package(cache)
-    if proc.returncode != 0 or found is None:
-        last = (proc.stderr.strip().splitlines() or ["no output"])[-1]
-        raise BakeError(f"installing the Khronos glTF-Validator into {cache} with npm failed ({last}); run "
-                        f"'npm install --prefix {cache} {PACKAGE}@{VERSION}' or give --validator DIR")
-    return found
+    there with npm when missing and `install` (`bake.npm.find`)."""
+    return npm.find(PACKAGE, VERSION, ENV, "the Khronos glTF-Validator", "--validator DIR", given, install)
 
 
 def validate_many(paths: list[Path], validator: Path | None = None) -> list[dict]:

@@ -8,7 +8,6 @@ numpy test on the same depth). Cameras: given (eye, target) pairs or seeded eye-
 from __future__ import annotations
 
 import hashlib
-import json
 import time
 from pathlib import Path
 
@@ -18,7 +17,7 @@ from ..raytrace import rays
 from ..scene import vertex_normals
 from ..visibility import hzb, shadows, views
 from ..formats import images
-from .. import report, tasks, validate
+from .. import tasks, validate
 from ..files import BakeError, atomic_write, canonical_json
 from . import composite
 from ..gpu import gl
@@ -152,13 +151,16 @@ def _gray(values: np.ndarray, most: int = 512) -> bytes:
     return images.png_rgb_bytes(np.repeat((v * 255).round().astype(np.uint8)[..., None], 3, axis=2))
 
 
-def pictures(preview: "Previewer", views_: list[np.ndarray], fields: int = 4) -> list[tuple[str, bytes]]:
-    """What report.html shows (people look at AO, they do not read it): the composite AO of each view, each
-    lightmap page, and for up to `fields` fields the slice of nodes at their object's base (the floor it
-    stands on), evaluated for an upward normal (object frame), 0.25 m wide pixels at most 8 x enlarged."""
-    out = [(f"view {k}: composite AO", _gray(preview.comp.render(v, preview.proj)["ao"])) for k, v in enumerate(views_)]
-    for k, image in sorted(preview.pages.items()):
-        out.append((f"lightmap page {k} ({image.shape[1]}x{image.shape[0]})", _gray(image)))
+def view_pictures(preview: "Previewer", views_: list[np.ndarray]) -> list[tuple[str, bytes]]:
+    """The composite AO of each view, as report pictures."""
+    return [(f"view {k}: composite AO", _gray(preview.comp.render(v, preview.proj)["ao"])) for k, v in enumerate(views_)]
+
+
+def field_pictures(preview: "Previewer", fields: int = 4) -> list[tuple[str, bytes]]:
+    """For up to `fields` fields (one per distinct field) the slice of nodes at their object's base (the
+    floor it stands on), evaluated for an upward normal (object frame), 0.25 m wide pixels at most 8 x
+    enlarged: the report's pictures of what the fields hold (`bake preview --report`)."""
+    out = []
     distinct = {}
     for s in preview.splats:  # instances share their values: one picture per field
         distinct.setdefault(hashlib.sha256(s.field.values.tobytes()).hexdigest(), s.field)
@@ -171,13 +173,6 @@ def pictures(preview: "Previewer", views_: list[np.ndarray], fields: int = 4) ->
         zoom = max(1, min(8, 256 // max(ao.shape)))
         out.append((f"field {f.name}: nodes at its base, upward normal", _gray(np.kron(ao, np.ones((zoom, zoom))))))
     return out
-
-
-def write_report(out: Path, pics: list[tuple[str, bytes]]) -> None:
-    """OUT/report.html again from OUT/report.json, with the pictures (the reports are not in the manifest:
-    `bake validate` does not check them)."""
-    rep = json.loads((Path(out) / "report.json").read_text())
-    atomic_write(Path(out) / "report.html", report.html_bytes(rep, pics).encode())
 
 
 def write_stats(path: Path, stats: dict) -> None:

@@ -1,0 +1,1 @@
+"""The bake report as a web page (report.html): pictures, plots and a three.js 3D view."""
