@@ -28,7 +28,7 @@ from embreex.mesh_construction import TriangleMesh
 from scipy import sparse
 from scipy.sparse import csgraph
 
-from bake import config
+from bake import config, registry
 from bake.formats import gltf
 from bake.scene import load_level
 
@@ -142,7 +142,7 @@ def main() -> None:
     ap.add_argument("--parts", action="store_true", help="cull the connected parts of the level (one big OBJ), "
                     "every part structural, instead of its objects")
     args = ap.parse_args()
-    cfg = config.load(Path("pipeline.yaml"), {"vertex_ao", "lightmap_ao", "ao_fields", "character_ao", "occluders"})
+    cfg = config.load(Path("pipeline.yaml"), set(registry.STAGES))
     if args.parts:
         cfg = config.Config({"structural": ["*"]}, {})
     level = load_level(args.level, cfg.tags)

@@ -78,7 +78,7 @@ def test_a_library_version_invalidates_the_stages_that_import_it(monkeypatch):
 #: (docs/ARCHITECTURE.md, "Layout"). A node is a subpackage of `bake` or a module at its root.
 LAYERS = [
     {"files", "geometry", "compiled"},
-    {"extras", "tags"},
+    {"extras", "tags", "npm"},
     {"settings", "config", "versions"},
     {"formats"},
     {"scene"},
@@ -92,6 +92,7 @@ LAYERS = [
     {"farm"},
     {"pipeline", "study", "validate"},
     {"preview"},
+    {"webreport"},
     {"cli"},
 ]
 
