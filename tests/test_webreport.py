@@ -100,6 +100,7 @@ def test_the_market_report_in_a_real_browser(market_report, tmp_path):
             page.goto((market_report / "report.html").as_uri() + hash_)
             page.wait_for_function("window.__bakeReady === true", timeout=120_000)
             assert "WebGL" in page.inner_text("#view3d-status")
+            page.screenshot(path=str(tmp_path / "page_top.png"))  # the flags, the views, the 3D view
             canvas = page.locator("#view3d canvas")
             grab = "document.querySelector('#view3d canvas').toDataURL('image/png').split(',')[1]"
             shot_ao = base64.b64decode(page.evaluate(grab))  # the canvas's own pixels, unscaled

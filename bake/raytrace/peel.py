@@ -133,30 +133,27 @@ def _context():
         ctx = gl.context(what="peel backend")
         with ctx:
             _GL.update(ctx=ctx, program=ctx.program(vertex_shader=_VERTEX, fragment_shader=_FRAGMENT),
-                       max_side=int(ctx.info["GL_MAX_TEXTURE_SIZE"]), targets=None)
+                       max_side=int(ctx.info["GL_MAX_TEXTURE_SIZE"]), targets=None, renderer=gl.renderer(ctx))
     return _GL["ctx"]
 
 
 def _targets(width: int, height: int):
-    """Two ping-pong layers (depth R32F, triangle R32F, depth buffer) and the first layer's floor (-inf), at
-    least (width, height): grown to powers of two and kept, renders use their lower-left corner (a
-    viewport), so directions of other window sizes reuse them."""
+    """The layer's framebuffer (depth R32F, triangle R32F, depth buffer) and the last layer's depths (R32F,
+    written from the readback before each pass), at least (width, height): grown to powers of two and kept,
+    renders use their lower-left corner (a viewport), so directions of other window sizes reuse them."""
     ctx, made = _GL["ctx"], _GL["targets"]
     have = made[0].size if made else (0, 0)
     if width > have[0] or height > have[1]:
         for obj in made or ():
             obj.release()
         size = tuple(max(h, 1 << max(0, math.ceil(math.log2(n)))) for h, n in zip(have, (width, height)))
-        made = []
-        for _ in range(2):
-            d, p = ctx.texture(size, 1, dtype="f4"), ctx.texture(size, 1, dtype="f4")
-            rb = ctx.depth_renderbuffer(size)
-            made += [d, p, rb, ctx.framebuffer([d, p], rb)]
-        made.append(ctx.texture(size, 1, np.full(size[0] * size[1], -_EMPTY, np.float32).tobytes(), dtype="f4"))
-        for tex in made[0], made[1], made[4], made[5], made[8]:
+        d, p, last = (ctx.texture(size, 1, dtype="f4") for _ in range(3))
+        rb = ctx.depth_renderbuffer(size)
+        made = [d, p, last, rb, ctx.framebuffer([d, p], rb)]
+        for tex in d, p, last:
             tex.filter = (ctx.NEAREST, ctx.NEAREST)
         _GL["targets"] = made
-    return [(made[0], made[1], made[3]), (made[4], made[5], made[7])], made[8]
+    return made[4], made[2]
 
 
 class Engine:
@@ -264,7 +261,7 @@ class Engine:
         centres' depths are not the ray's), or once those pixels have no further layer."""
         ctx, prog = _GL["ctx"], _GL["program"]
         width, height = size
-        layers, floor = _targets(width, height)
+        fbo, previous = _targets(width, height)
         for name, value in zip(("axis_u", "axis_v", "axis_w"), axes):
             prog[name].value = tuple(float(x) for x in value)
         prog["lo"].value = (float(origin[0]), float(origin[1]))
@@ -281,21 +278,15 @@ class Engine:
         best_d = np.full(len(fx), np.inf)
         best_p = np.full(len(fx), -1, np.int64)
         open_ = np.arange(len(fx))
-        previous = floor
         ctx.enable(ctx.DEPTH_TEST)
         ctx.disable(ctx.CULL_FACE)
-        drawn = 0
         view = (0, 0, width, height)
+        # The discard reads the last layer from our own readback, not from the texture just rendered: the
+        # peel's one invariant (`_layer`) then rests on no render-to-texture ordering of the driver.
+        last = np.full((height, width), -np.inf, np.float32)
         while len(open_):
-            dtex, ptex, fbo = layers[drawn % 2]
-            fbo.use()
-            fbo.viewport = view
-            fbo.clear(float(_EMPTY), 0.0, 0.0, 0.0, depth=1.0, viewport=view)
-            previous.use(0)
-            self.vao.render()
-            drawn += 1
-            layer = np.frombuffer(fbo.read(view, 1, attachment=0, dtype="f4"), np.float32).reshape(height, width)
-            tri = np.frombuffer(fbo.read(view, 1, attachment=1, dtype="f4"), np.float32).reshape(height, width)
+            layer, tri = self._layer(ctx, fbo, previous, last, view)
+            last = layer
             bx, by = block_x[open_], block_y[open_]
             at = layer[by, bx]
             empty = at >= _EMPTY / 2
@@ -313,10 +304,32 @@ class Engine:
             best_d[open_[nearer]], best_p[open_[nearer]] = dist[nearer], hit[nearer]
             beyond = at.min(axis=1) - depth[open_] > best_d[open_] - h
             open_ = open_[~(beyond | empty.all(axis=1))]
-            previous = dtex
         within = best_d < cap
         return (np.where(within, best_d, cap).astype(np.float32),
                 np.where(within, best_p, -1).astype(np.int32))
+
+    def _layer(self, ctx, fbo, previous, last: np.ndarray, view: tuple) -> tuple[np.ndarray, np.ndarray]:
+        """The next layer behind `last` (H, W): its depths and triangles (H, W) float32 each. Each layer lies
+        strictly behind the last wherever it covers a pixel (the discard), so the peel ends. Where a pass
+        breaks that, the context was not current for it (another EGL context made current on this thread;
+        seen in long test processes): the pass runs once more with the context made current again."""
+        width, height = view[2], view[3]
+        for again in (False, True):
+            if again:
+                ctx.__enter__()
+            previous.write(last.tobytes(), viewport=view)
+            fbo.use()
+            fbo.viewport = view
+            fbo.clear(float(_EMPTY), 0.0, 0.0, 0.0, depth=1.0, viewport=view)
+            previous.use(0)
+            self.vao.render()
+            layer = np.frombuffer(fbo.read(view, 1, attachment=0, dtype="f4"), np.float32).reshape(height, width)
+            tri = np.frombuffer(fbo.read(view, 1, attachment=1, dtype="f4"), np.float32).reshape(height, width)
+            stuck = np.count_nonzero(~(layer >= _EMPTY / 2) & ~(layer > last))  # NaN counts as stuck
+            if not stuck:
+                return layer, tri
+        raise BakeError(f"peel backend: a layer of a {width} x {height} tile does not lie behind the last at {stuck} "
+                        f"pixels: this OpenGL driver ({_GL['renderer']}) does not peel; use backend: ray")
 
 
 @compiled
