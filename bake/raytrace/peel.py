@@ -34,6 +34,7 @@ the answers are those of one big render.
 """
 from __future__ import annotations
 
+import contextlib
 import math
 import threading
 import weakref
@@ -120,13 +121,16 @@ def frame(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 _GL: dict = {}
+#: GL objects of collected engines, released by the next peel call (`_free`).
+_GARBAGE: list = []
+_GARBAGE_LOCK = threading.Lock()
 #: One GL context per process (EGL contexts are current per thread): peel renders run one at a time.
 _LOCK = threading.RLock()
 
 
 def _context():
     """The process's peel context and its program (made on first use, under _LOCK; every GL call then runs
-    inside `with ctx`, so no thread keeps it current)."""
+    inside `_current`). Making it leaves it current on this thread, as EGL does for every new context."""
     if "ctx" not in _GL:
         from ..gpu import gl
 
@@ -178,10 +182,10 @@ class Engine:
         self.h = pixel_size(float(span), distance, resolution, self.eps0)
         self.vao = None
         with _LOCK:
-            ctx = _context()
+            _context()
             self.max_side = int(min(max_side, _GL["max_side"]))
             if len(faces):
-                with ctx:
+                with _current() as ctx:
                     vbo = ctx.buffer(self.vertices.tobytes())
                     ibo = ctx.buffer(self.faces.tobytes())
                     self.vao = ctx.vertex_array(_GL["program"], [(vbo, "3f", "in_pos")], index_buffer=ibo,
@@ -203,7 +207,7 @@ class Engine:
         if not n or self.vao is None:
             return t, prim
         eps0 = max(self.eps0, _offset_step(float(np.abs(points).max())))
-        with _LOCK, _GL["ctx"]:
+        with _current():
             for j, w in enumerate(np.asarray(dirs, np.float64)):
                 w = w / np.linalg.norm(w)
                 need = np.arange(n) if normals is None else np.flatnonzero(normals @ w > 0)
@@ -259,7 +263,7 @@ class Engine:
         neighbour may lie anywhere along the ray (a wall next to a floor), so a receiver is resolved only
         once the layer at its four pixels lies beyond its nearest hit so far (less a pixel: the pixel
         centres' depths are not the ray's), or once those pixels have no further layer."""
-        ctx, prog = _GL["ctx"], _GL["program"]
+        prog = _GL["program"]
         width, height = size
         fbo, previous = _targets(width, height)
         for name, value in zip(("axis_u", "axis_v", "axis_w"), axes):
@@ -278,14 +282,12 @@ class Engine:
         best_d = np.full(len(fx), np.inf)
         best_p = np.full(len(fx), -1, np.int64)
         open_ = np.arange(len(fx))
-        ctx.enable(ctx.DEPTH_TEST)
-        ctx.disable(ctx.CULL_FACE)
         view = (0, 0, width, height)
         # The discard reads the last layer from our own readback, not from the texture just rendered: the
         # peel's one invariant (`_layer`) then rests on no render-to-texture ordering of the driver.
         last = np.full((height, width), -np.inf, np.float32)
         while len(open_):
-            layer, tri = self._layer(ctx, fbo, previous, last, view)
+            layer, tri = self._layer(fbo, previous, last, view)
             last = layer
             bx, by = block_x[open_], block_y[open_]
             at = layer[by, bx]
@@ -308,28 +310,24 @@ class Engine:
         return (np.where(within, best_d, cap).astype(np.float32),
                 np.where(within, best_p, -1).astype(np.int32))
 
-    def _layer(self, ctx, fbo, previous, last: np.ndarray, view: tuple) -> tuple[np.ndarray, np.ndarray]:
+    def _layer(self, fbo, previous, last: np.ndarray, view: tuple) -> tuple[np.ndarray, np.ndarray]:
         """The next layer behind `last` (H, W): its depths and triangles (H, W) float32 each. Each layer lies
-        strictly behind the last wherever it covers a pixel (the discard), so the peel ends. Where a pass
-        breaks that, the context was not current for it (another EGL context made current on this thread;
-        seen in long test processes): the pass runs once more with the context made current again."""
+        strictly behind the last wherever it covers a pixel (the discard), so the peel ends; a pass that
+        breaks it (a driver's fault, a NaN depth) is an error, not a loop without end."""
         width, height = view[2], view[3]
-        for again in (False, True):
-            if again:
-                ctx.__enter__()
-            previous.write(last.tobytes(), viewport=view)
-            fbo.use()
-            fbo.viewport = view
-            fbo.clear(float(_EMPTY), 0.0, 0.0, 0.0, depth=1.0, viewport=view)
-            previous.use(0)
-            self.vao.render()
-            layer = np.frombuffer(fbo.read(view, 1, attachment=0, dtype="f4"), np.float32).reshape(height, width)
-            tri = np.frombuffer(fbo.read(view, 1, attachment=1, dtype="f4"), np.float32).reshape(height, width)
-            stuck = np.count_nonzero(~(layer >= _EMPTY / 2) & ~(layer > last))  # NaN counts as stuck
-            if not stuck:
-                return layer, tri
-        raise BakeError(f"peel backend: a layer of a {width} x {height} tile does not lie behind the last at {stuck} "
-                        f"pixels: this OpenGL driver ({_GL['renderer']}) does not peel; use backend: ray")
+        previous.write(last.tobytes(), viewport=view)
+        fbo.use()
+        fbo.viewport = view
+        fbo.clear(float(_EMPTY), 0.0, 0.0, 0.0, depth=1.0, viewport=view)
+        previous.use(0)
+        self.vao.render()
+        layer = np.frombuffer(fbo.read(view, 1, attachment=0, dtype="f4"), np.float32).reshape(height, width)
+        tri = np.frombuffer(fbo.read(view, 1, attachment=1, dtype="f4"), np.float32).reshape(height, width)
+        stuck = np.count_nonzero(~(layer >= _EMPTY / 2) & ~(layer > last))  # NaN counts as stuck
+        if stuck:
+            raise BakeError(f"peel backend: a layer of a {width} x {height} tile does not lie behind the last at "
+                            f"{stuck} pixels: this OpenGL driver ({_GL['renderer']}) does not peel; use backend: ray")
+        return layer, tri
 
 
 @compiled
@@ -420,11 +418,31 @@ def edge_neighbours(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
 
 
 def _free(*objects) -> None:
-    """Release an engine's GL buffers (its context is the process's)."""
-    if "ctx" in _GL:
-        with _LOCK, _GL["ctx"]:
-            for obj in objects:
-                obj.release()
+    """Queue a collected engine's GL buffers for release at the next peel call (`_current`): a finalizer
+    runs at any allocation, on any thread, and must not make the context current there (it would also
+    leave it current where another context was)."""
+    with _GARBAGE_LOCK:
+        _GARBAGE.extend(objects)
+
+
+@contextlib.contextmanager
+def _current():
+    """The peel context current on this thread, under _LOCK, with the queued garbage released and the state
+    every pass relies on set (depth test less-than, no blending, no face culling, filled polygons): code
+    that draws without making its own context current may have changed it."""
+    import moderngl
+
+    with _LOCK, _GL["ctx"] as ctx:
+        with _GARBAGE_LOCK:
+            garbage = _GARBAGE[:]
+            _GARBAGE.clear()
+        for obj in garbage:
+            obj.release()
+        ctx.enable_only(moderngl.DEPTH_TEST)
+        ctx.depth_func = "<"
+        ctx.wireframe = False
+        ctx.polygon_offset = 0.0, 0.0
+        yield ctx
 
 
 def _offset_step(magnitude: float) -> float:
