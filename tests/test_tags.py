@@ -172,7 +172,7 @@ def _case(tmp: Path, good: Path, objects, pipeline_file, only, command: str) -> 
     shutil.copytree(good, out)
     before = _tree(out)
     args = [command, str(level), "-c", str(tmp / "pipeline.yaml"), "-o", str(out)] + [
-        a for s in only for a in ("--only", s)]
+        a for s in only for a in ("--only", s)] + (["--no-report-pictures"] if command == "level" else [])
     res = CliRunner().invoke(main, args)
     assert res.exit_code in (0, 2), f"exit {res.exit_code}: {res.output}"
     if res.exit_code == 2:
