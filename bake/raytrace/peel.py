@@ -121,9 +121,9 @@ def frame(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 _GL: dict = {}
-#: GL objects of collected engines, released by the next peel call (`_free`).
+#: GL objects of collected engines, released by the next peel call (`_free`; list append and pop are atomic,
+#: so a finalizer never waits on a lock its own thread may hold).
 _GARBAGE: list = []
-_GARBAGE_LOCK = threading.Lock()
 #: One GL context per process (EGL contexts are current per thread): peel renders run one at a time.
 _LOCK = threading.RLock()
 
@@ -421,8 +421,8 @@ def _free(*objects) -> None:
     """Queue a collected engine's GL buffers for release at the next peel call (`_current`): a finalizer
     runs at any allocation, on any thread, and must not make the context current there (it would also
     leave it current where another context was)."""
-    with _GARBAGE_LOCK:
-        _GARBAGE.extend(objects)
+    for obj in objects:
+        _GARBAGE.append(obj)
 
 
 @contextlib.contextmanager
@@ -433,11 +433,8 @@ def _current():
     import moderngl
 
     with _LOCK, _GL["ctx"] as ctx:
-        with _GARBAGE_LOCK:
-            garbage = _GARBAGE[:]
-            _GARBAGE.clear()
-        for obj in garbage:
-            obj.release()
+        while _GARBAGE:
+            _GARBAGE.pop().release()
         ctx.enable_only(moderngl.DEPTH_TEST)
         ctx.depth_func = "<"
         ctx.wireframe = False
