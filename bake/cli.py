@@ -145,19 +145,19 @@ def level(level: Path, config_path, out, sets, only, jobs, as_json, scheduler, p
         click.echo(f"wrote {the_plan.out} in {rep['seconds']:.2f} s"
                    + (f", {len(rep['flags'])} flag(s) (bake validate --strict fails on them)" if rep["flags"] else ""))
         if page is not None:
-            click.echo(f"report.html: {page['views']} views, {page['page_bytes'] / 1e6:.1f} MB"
+            click.echo(f"report.html: {page['view_count']} views ({page['views']}), {page['page_bytes'] / 1e6:.1f} MB"
                        + (f" + {page['assets_bytes'] / 1e6:.1f} MB in report/" if "assets_bytes" in page else "")
                        + f", {page['seconds']:.1f} s" + (f" (3D view left out: {page['viewer_missing']})"
                                                         if "viewer_missing" in page else ""))
 
 
-def _report_page(the_plan, extra=()) -> dict:
+def _report_page(the_plan) -> dict:
     """report.html with pictures and the 3D view (`bake.webreport.page.write`), the stages' max_error as the
     plots' bounds."""
     from bake.webreport import page as page_mod
 
     bounds = {sp.name: sp.settings.max_error for sp in the_plan.stages if hasattr(sp.settings, "max_error")}
-    return page_mod.write(the_plan.out, bounds, extra=extra)
+    return page_mod.write(the_plan.out, bounds)
 
 
 @main.command()

@@ -123,7 +123,7 @@ def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = Non
     keep = np.ones(int(piece.max(initial=-1)) + 1, bool)
     sample_views = views_mod.cameras(visual, verts.min(axis=0), verts.max(axis=0), s.select_views, s.seed + 1)
     views_found = len(sample_views)
-    cost = simplify_mod.piece_triangles(verts, faces, piece)
+    cost = simplify_mod.piece_triangles(verts, faces, piece) if s.proxies or (s.select and views_found) else None
     boxes, boxed = _proxies(visual, verts, faces, piece, cost, s, sample_views, jobs) if s.proxies \
         else (np.zeros((len(keep), 2, 3)), None)
     if s.select and views_found:

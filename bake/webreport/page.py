@@ -28,8 +28,8 @@ def write(out: Path, bounds: dict[str, float] | None = None, views: int = 3, see
           lead: list[tuple[str, bytes]] | None = None) -> dict:
     """Rewrite OUT/report.html from OUT/report.json with pictures and the 3D view. bounds: max_error per
     stage (plots, colours); extra: more pictures (the previewer's field slices); lead: the views to show
-    (default: `views` seeded ones, `pictures.level_views`). Returns what it did: seconds, how the views were
-    made, the page's and OUT/report's bytes, and why the 3D view is missing (`viewer_missing`) when three.js
+    (default: `views` seeded ones, `pictures.level_views`). Returns what it did: seconds, how many views and how they
+    were made, the page's and OUT/report's bytes, and why the 3D view is missing (`viewer_missing`) when three.js
     could not be found or installed."""
     start = time.perf_counter()
     out = Path(out)
@@ -37,7 +37,7 @@ def write(out: Path, bounds: dict[str, float] | None = None, views: int = 3, see
     lead, method = (lead, "given") if lead is not None else pictures_mod.level_views(out, views, seed)
     pics = pictures_mod.page_pictures(out) + pictures_mod.stage_plots(rep, bounds) + list(extra) \
         + report_mod.study_pictures(out)
-    done = {"views": method}
+    done = {"views": method, "view_count": len(lead)}
     try:
         done["assets_bytes"] = viewer.write(out, rep, _fields(out), max((bounds or {}).values(), default=0.08), three)
         block = viewer.BLOCK + viewer.LOADER
