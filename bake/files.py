@@ -4,12 +4,13 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import math
 import os
 import re
 import socket
 import tempfile
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, BinaryIO, Callable
 
 import numpy as np
 
@@ -144,6 +145,32 @@ def write_memo(path: Path | None, data: bytes) -> None:
             pass
 
 
+#: The header np.save writes: dtype, order and shape as a Python dict literal.
+_NPY_HEADER = re.compile(r"\{'descr': '([^']+)', 'fortran_order': (True|False), 'shape': \(([0-9, ]*)\), \}")
+
+
+def load_npy(stream: BinaryIO) -> np.ndarray:
+    """The next .npy record of `stream`, as np.save writes it (no pickles), read without `ast`: np.load
+    parses the header with ast.literal_eval, and CPython 3.11's AST constructor is not thread-safe
+    (python/cpython#106905: "AST constructor recursion depth mismatch" in bake threads). ValueError where
+    the bytes are not a whole record."""
+    magic = stream.read(8)
+    if len(magic) != 8 or magic[:6] != b"\x93NUMPY" or magic[6] not in (1, 2, 3):
+        raise ValueError("not an .npy record")
+    length = int.from_bytes(stream.read(2 if magic[6] == 1 else 4), "little")
+    raw = stream.read(length)
+    header = _NPY_HEADER.match(raw.decode("latin1" if magic[6] < 3 else "utf8"))
+    if header is None or len(raw) != length:
+        raise ValueError("an .npy header this reader does not take")
+    dtype = np.dtype(header[1])
+    shape = tuple(int(n) for n in header[3].split(",") if n.strip())
+    size = math.prod(shape) * dtype.itemsize
+    data = stream.read(size)
+    if len(data) != size:
+        raise ValueError("an .npy record cut short")
+    return np.frombuffer(bytearray(data), dtype).reshape(shape, order="F" if header[2] == "True" else "C")
+
+
 def memo_array(parts: tuple[str, ...], compute: Callable[[], np.ndarray], shape: tuple[int, ...]) -> np.ndarray:
     """A float64 array of `shape` memoized on disk (`memo_path(*parts)`, the parts naming everything it
     depends on): read back when the file is there and whole, else computed and written. Read-only."""
@@ -151,8 +178,9 @@ def memo_array(parts: tuple[str, ...], compute: Callable[[], np.ndarray], shape:
     out = None
     if path is not None and path.is_file():
         try:
-            out = np.load(path)
-        except (OSError, ValueError, EOFError):  # unreadable or cut short: computed again
+            with open(path, "rb") as stream:
+                out = load_npy(stream)
+        except (OSError, ValueError):  # unreadable or cut short: computed again
             out = None
     if out is None or out.shape != tuple(shape) or out.dtype != np.float64:
         out = np.asarray(compute(), np.float64)
@@ -176,8 +204,8 @@ def read_npy_bundle(data: bytes, count: int, what: str) -> tuple[dict, list]:
     """(meta, `count` arrays) of `npy_bundle` bytes; unreadable bytes raise BakeError naming `what`."""
     buf = io.BytesIO(data)
     try:
-        meta = json.loads(str(np.load(buf, allow_pickle=False)))
-        return meta, [np.load(buf, allow_pickle=False) for _ in range(count)]
+        meta = json.loads(str(load_npy(buf)))
+        return meta, [load_npy(buf) for _ in range(count)]
     except ValueError:
         raise BakeError(f"{what} is unreadable; delete OUT/cache and re-bake") from None
 

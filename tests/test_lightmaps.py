@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import threading
 import shutil
 import struct
 import zlib
@@ -15,7 +16,7 @@ from bake.ao import analytic
 from bake.formats import gltf, images
 from bake import pipeline
 from bake.formats.gltf_validator import validate
-from bake.lightmaps import stage as lightmap_ao
+from bake.lightmaps import charts, stage as lightmap_ao
 from conftest import assert_within_error, bake_lightmaps, footprint_means, grid, quad, read_lightmapped
 
 #: Half-float rounding of an EXR value in [0, 1]: at most half a unit in the last place at 1, 2^-11 / 2.
@@ -612,3 +613,19 @@ def test_exr_bytes_leave_nothing_in_the_temp_folder(tmp_path, monkeypatch):
 def _write(path, data: bytes):
     path.write_bytes(data)
     return path
+
+
+@pytest.mark.skipif(not charts._TASKS.is_dir(), reason="thread states are read from Linux's /proc")
+def test_atlases_from_several_threads_destroy_their_workers():
+    """xatlas joins its worker threads when an atlas is destroyed; each atlas waits for its own workers to
+    sleep first (charts._settle), so 200 atlases made from 2 threads at once all end, leaving no thread."""
+    from concurrent.futures import ThreadPoolExecutor
+    from types import SimpleNamespace
+    box = trimesh.creation.box((1.0, 2.0, 0.5))
+    obj = SimpleNamespace(vertices=np.asarray(box.vertices, float), faces=np.asarray(box.faces, np.int64),
+                          normals=np.asarray(box.vertex_normals, float))
+    before = charts._threads()
+    with ThreadPoolExecutor(2) as pool:
+        sizes = list(pool.map(lambda _: charts._xatlas(obj, 8.0, 1, None)[4:], range(200)))
+    assert len(set(sizes)) == 1 and min(sizes[0]) > 0  # the same atlas every time
+    assert charts._threads() <= before | {str(t.native_id) for t in threading.enumerate()}

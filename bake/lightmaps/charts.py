@@ -12,7 +12,11 @@ whole texels on a page leaves every texel value exact.
 from __future__ import annotations
 
 import math
+import os
+import threading
+import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import xatlas
@@ -47,23 +51,71 @@ class Layout:
         return self.height // self.pieces
 
 
-def _xatlas(obj: SceneObject, density: float, padding: int, uvs: np.ndarray | None) -> xatlas.Atlas:
-    """Charts of `obj` packed at `density` texels per world unit into one xatlas atlas; with `uvs` (n, 2),
-    the charts are their islands (xatlas `use_input_mesh_uvs`), scaled to the density and repacked."""
+#: Linux's per-thread states: xatlas's worker threads are found and watched there.
+_TASKS = Path("/proc/self/task")
+#: Held while an atlas starts its worker threads, so the threads that appear are that atlas's own.
+_STARTING = threading.Lock()
+#: Longest wait for an atlas's workers to sleep before it is destroyed anyway (seconds).
+_SETTLE_S = 5.0
+
+
+def _threads() -> set[str]:
+    """Ids of this process's threads (empty where /proc is not there)."""
+    try:
+        return set(os.listdir(_TASKS))
+    except OSError:
+        return set()
+
+
+def _settle(workers: set[str]) -> None:
+    """Return once every thread in `workers` sleeps (state S) or is gone, or after _SETTLE_S.
+
+    xatlas's TaskScheduler destructor sets its workers' wake-up flag and notifies without taking their
+    mutex (jpcy/xatlas, source/xatlas/xatlas.cpp, ~TaskScheduler and workerThread): a worker between its
+    wait predicate and the wait misses it, and the join never returns, holding the GIL. A worker asleep in
+    its wait is woken by that notify, so an atlas is destroyed only when its workers sleep."""
+    deadline, pause = time.monotonic() + _SETTLE_S, 1e-5
+    for tid in workers:
+        while time.monotonic() < deadline:
+            try:
+                state = (_TASKS / tid / "stat").read_text().rsplit(")", 1)[1].split()[0]
+            except (OSError, IndexError):
+                break  # the thread is gone
+            if state == "S":
+                break
+            time.sleep(pause)
+            pause = min(2 * pause, 1e-3)
+
+
+def _xatlas(obj: SceneObject, density: float, padding: int, uvs: np.ndarray | None
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int, int]:
+    """Charts of `obj` packed at `density` texels per world unit by xatlas; with `uvs` (n, 2), the charts
+    are their islands (xatlas `use_input_mesh_uvs`), scaled to the density and repacked. Returns xatlas's
+    (vertex map, faces, uv in [0, 1], each vertex's chart, width, height); the atlas is destroyed here."""
     centre = (obj.vertices.min(axis=0) + obj.vertices.max(axis=0)) / 2
-    # Positions in texel units, relative to the object's centre: float32 keeps its precision far from the
-    # origin, and xatlas packs at 1 texel per unit.
-    atlas = xatlas.Atlas()
-    atlas.add_mesh(((obj.vertices - centre) * density).astype(np.float32), obj.faces.astype(np.uint32),
-                   obj.normals.astype(np.float32), None if uvs is None else uvs.astype(np.float32))
-    options = xatlas.ChartOptions()
-    options.use_input_mesh_uvs = uvs is not None
-    pack = xatlas.PackOptions()
-    pack.texels_per_unit = 1.0
-    pack.padding = padding
-    pack.bilinear = True  # a texel of space around every chart, for bilinear taps and dilation
-    atlas.generate(options, pack)
-    return atlas
+    with _STARTING:
+        before = _threads()
+        atlas = xatlas.Atlas()
+        workers = _threads() - before
+    try:
+        # Positions in texel units, relative to the object's centre: float32 keeps its precision far from
+        # the origin, and xatlas packs at 1 texel per unit.
+        atlas.add_mesh(((obj.vertices - centre) * density).astype(np.float32), obj.faces.astype(np.uint32),
+                       obj.normals.astype(np.float32), None if uvs is None else uvs.astype(np.float32))
+        options = xatlas.ChartOptions()
+        options.use_input_mesh_uvs = uvs is not None
+        pack = xatlas.PackOptions()
+        pack.texels_per_unit = 1.0
+        pack.padding = padding
+        pack.bilinear = True  # a texel of space around every chart, for bilinear taps and dilation
+        atlas.generate(options, pack)
+        vmap, faces, uv = atlas.get_mesh(0)
+        _, charts = atlas.get_mesh_vertex_assignment(0)
+        result = vmap, faces, uv, charts, int(atlas.width), int(atlas.height)
+    finally:
+        _settle(workers)
+        del atlas
+    return result
 
 
 def surface_area(obj: SceneObject) -> float:
@@ -93,13 +145,11 @@ def layout(obj: SceneObject, texels_per_unit: float, max_resolution: int, paddin
         warnings.append(f"{obj.name}: lightmap at {texels_per_unit:g} texels/unit would take "
                         f"{area * texels_per_unit ** 2:.4g} texels, over max_texels {max_texels}: density lowered "
                         f"to {density:.4g} texels/unit")
-    atlas = _xatlas(obj, density, padding, uvs)
-    vmap, faces, uv = atlas.get_mesh(0)
-    _, charts = atlas.get_mesh_vertex_assignment(0)
-    uv = uv.astype(np.float64) * [atlas.width, atlas.height]
+    vmap, faces, uv, charts, width, height = _xatlas(obj, density, padding, uvs)
+    uv = uv.astype(np.float64) * [width, height]
     chart = charts.astype(np.int64)[faces[:, 0]]
     chart[chart == np.iinfo(np.uint32).max] = -1  # xatlas's "no chart"
-    w, h, pieces = atlas.width + 2 * padding, atlas.height + 2 * padding, 1
+    w, h, pieces = width + 2 * padding, height + 2 * padding, 1
     if max(w, h) <= max_resolution:
         uv += padding
     else:
