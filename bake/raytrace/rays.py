@@ -293,9 +293,13 @@ def _intersect(scene: RayScene, origins: np.ndarray, dirs: np.ndarray,
                limit: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """`intersect` and whether each hit is a contact (`contacts`)."""
     near = _in_contact(scene, origins, dirs)
-    t, prim = scene.engine.intersect(origins, dirs, limit)
-    touching = np.zeros(len(t), bool)
-    idx = np.flatnonzero(near)
+    n = len(origins)
+    t, prim, touching = np.empty(n, np.float32), np.empty(n, np.int32), np.zeros(n, bool)
+    # A ray in contact is asked by `contacts` alone: a query of its own here would be thrown away (from
+    # points on a surface, nearly every ray is one).
+    far, idx = np.flatnonzero(~near), np.flatnonzero(near)
+    if far.size:
+        t[far], prim[far] = scene.engine.intersect(origins[far], dirs[far], limit)
     if idx.size:
         t[idx], prim[idx], touching[idx] = contacts(scene, origins[idx], dirs[idx], limit)
     return t, prim, touching
