@@ -77,8 +77,10 @@ def error_figures(diff: np.ndarray, reference_se: np.ndarray) -> dict:
     """A representation error's figures from diff = baked - reference at independent points (signed, (P,))
     and the reference's standard errors there: points; rms, with the reference's noise taken out
     (sqrt(max(mean diff^2 - mean se^2, 0)): the noise is independent of the baked value) and as measured
-    (rms_raw); rms_bound, its one-sided 95% upper bound over the points drawn (mean diff^2 plus 1.645 of its
-    standard error: a figure from a thousand points can read less than a user sees); mean, p95 and max of
+    (rms_raw); rms_bound, its one-sided 95% upper bound over the points drawn (the noise-free mean square,
+    floored at 0, plus 1.645 of mean diff^2's standard error: a figure from a thousand points can read less
+    than a user sees, and where the noise explains all of the error the bound is the least error these
+    points could have told from none, never 0); mean, p95 and max of
     |diff|; too_dark, the share of points more than TOO_DARK too dark; the reference's mean SE."""
     if not diff.size:
         return {"points": 0, "rms": 0.0, "rms_raw": 0.0, "rms_bound": 0.0, "mean": 0.0, "p95": 0.0, "max": 0.0,
@@ -89,7 +91,8 @@ def error_figures(diff: np.ndarray, reference_se: np.ndarray) -> dict:
     spread = float(np.std(sq) / math.sqrt(diff.size))
     ad = np.abs(diff)
     return {"points": int(diff.size), "rms": math.sqrt(max(mse - noise, 0.0)),
-            "rms_raw": math.sqrt(mse), "rms_bound": math.sqrt(max(mse + Z95 * spread - noise, 0.0)), "mean": float(ad.mean()), "p95": float(np.percentile(ad, 95)),
+            "rms_raw": math.sqrt(mse), "rms_bound": math.sqrt(max(mse - noise, 0.0) + Z95 * spread),
+            "mean": float(ad.mean()), "p95": float(np.percentile(ad, 95)),
             "max": float(ad.max()), "too_dark": float(np.mean(diff < -TOO_DARK)),
             "mean_se": float(reference_se.mean())}
 

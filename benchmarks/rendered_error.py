@@ -26,6 +26,11 @@ a user sees. The plot is error against seconds per level and kind (--plot).
 Usage: PYTHONPATH=. python benchmarks/rendered_error.py [LEVEL ...] [--kinds lightmap vertex]
        [--our-samples 16 32 64 128 256] [--our-densities 2 3] [--blender-samples 16 64 256] [--points 8000]
        [--plot PNG] [--reuse]
+       PYTHONPATH=. python benchmarks/rendered_error.py [LEVEL ...] --defaults [--points 8000]
+
+With --defaults, our bake at the configuration's defaults alone (every stage, no overrides), measured as a
+viewer sees it: a face shows its lightmap where it has one, else its vertex values; each against AO traced
+with its stage's quantity and occluders (structural objects: the structural ones; any other: itself).
 """
 from __future__ import annotations
 
@@ -51,15 +56,17 @@ from bake.stage import error_figures
 REFERENCE_RAYS = 4096
 
 
-def surface_points(out: Path, kind: str, count: int, seed: int) -> dict:
+def surface_points(out: Path, kind: str, count: int, seed: int, shown: bool = False) -> dict:
     """Random area-weighted points on the receivers of our baked OUT (lightmapped faces, or faces whose
-    vertices carry `_AO`): world points, unit shading normals, and what reads a value there: per point
-    its lightmap page and texel coordinates, or its 3 vertices (global ids) and barycentric weights."""
+    vertices carry `_AO`; with `shown`, only those a renderer shows the vertex values of: not lightmapped):
+    world points, unit shading normals, the index of each point's object in `level_scene`'s parts, and
+    what reads a value there: per point its lightmap page and texel coordinates, or its 3 vertices
+    (global ids) and barycentric weights."""
     parts, _, pages = level_scene(out)
     rng = np.random.default_rng(seed)
     tri = []
     offset = 0
-    for part in parts:
+    for k, part in enumerate(parts):
         obj = part.obj
         if kind == "lightmap":
             faces = [(np.arange(start, start + n), page) for start, n, page in part.maps]
@@ -67,12 +74,15 @@ def surface_points(out: Path, kind: str, count: int, seed: int) -> dict:
             has = np.zeros(len(obj.vertices), bool)
             for p in obj.primitives:
                 has[p.start:p.start + p.count] = True
-            faces = [(np.flatnonzero(has[obj.faces].all(axis=1)), -1)]
+            keep = has[obj.faces].all(axis=1)
+            for start, n, _ in part.maps if shown else ():
+                keep[start:start + n] = False
+            faces = [(np.flatnonzero(keep), -1)]
         for ids, page in faces:
             tri.append((obj.vertices[obj.faces[ids]], obj.normals[obj.faces[ids]], part.uv[obj.faces[ids]],
-                        obj.faces[ids] + offset, np.full(len(ids), page)))
+                        obj.faces[ids] + offset, np.full(len(ids), page), np.full(len(ids), k)))
         offset += len(obj.vertices)
-    v, n, uv, fv, page = (np.concatenate([t[i] for t in tri]) for i in range(5))
+    v, n, uv, fv, page, owner = (np.concatenate([t[i] for t in tri]) for i in range(6))
     area = 0.5 * np.linalg.norm(np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]), axis=1)
     pick = rng.choice(len(v), count, p=area / area.sum())
     r1, r2 = rng.random(count), rng.random(count)
@@ -81,7 +91,7 @@ def surface_points(out: Path, kind: str, count: int, seed: int) -> dict:
     pts = np.einsum("pk,pkx->px", w, v[pick])
     nrm = np.einsum("pk,pkx->px", w, n[pick])
     nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
-    out_ = {"points": pts, "normals": nrm, "weights": w, "vertices": fv[pick], "page": page[pick],
+    out_ = {"points": pts, "normals": nrm, "weights": w, "vertices": fv[pick], "page": page[pick], "part": owner[pick],
             "triangles": v[pick], "triangle_normals": n[pick],
             "all_vertices": np.concatenate([p.obj.vertices for p in parts]),
             "all_normals": np.concatenate([p.obj.normals for p in parts])}
@@ -112,14 +122,17 @@ def read_vertices(pts: dict, vertex_values: np.ndarray) -> np.ndarray:
     return np.einsum("pk,pk->p", pts["weights"], vertex_values[pts["vertices"]])
 
 
-def reference(level: Path, cfg: config.Config, pts: dict, distance: float, jobs: int) -> estimator.Estimate:
-    """Binary AO within `distance` at the points against the level's structural objects, REFERENCE_RAYS;
-    points on faces lying on another surface (`rays.covered_faces`: a wall's bottom on the floor, which
-    nobody sees) count as inside geometry, like points the trace finds inside."""
-    structural = [o for o in load_level(level, cfg.tags).objects if "structural" in o.tags]
-    scene = tasks_mod.occluder_scene(structural)
+def reference(level: Path, cfg: config.Config, pts: dict, distance: float, jobs: int, falloff: float = 0.0,
+              occluders: list | None = None) -> estimator.Estimate:
+    """AO within `distance` (w = (1 - t/D)^falloff; 0: binary) at the points against `occluders` (scene
+    objects; None: the level's structural objects), REFERENCE_RAYS; points on faces lying on another
+    surface (`rays.covered_faces`: a wall's bottom on the floor, which nobody sees) count as inside
+    geometry, like points the trace finds inside."""
+    if occluders is None:
+        occluders = [o for o in load_level(level, cfg.tags).objects if "structural" in o.tags]
+    scene = tasks_mod.occluder_scene(occluders)
     est = estimator.estimate(scene, pts["points"], pts["normals"], sampling.object_key(7, "rendered"),
-                             estimator.RaySettings(samples=REFERENCE_RAYS, distance=distance, falloff=0.0),
+                             estimator.RaySettings(samples=REFERENCE_RAYS, distance=distance, falloff=falloff),
                              jobs=jobs)
     k = len(pts["points"])
     covered = rays.covered_faces(scene, pts["triangles"].reshape(-1, 3), np.arange(3 * k).reshape(k, 3),
@@ -227,6 +240,51 @@ def run(level: Path, kind: str, args, plot: dict) -> None:
     plot[f"{level.stem} {kind}"] = (curve, blender)
 
 
+def at_defaults(level: Path, args) -> None:
+    """Our bake at the configuration's defaults (no overrides, every stage), as a viewer sees it: the
+    lightmap where a face is lightmapped, else the vertex values, each against AO traced with its stage's
+    quantity (distance, falloff) and occluders (a structural object: the structural objects; any other:
+    itself, self AO); characters left out (character_ao). Printed per level and kind, the worst objects
+    beside the stage's own figure."""
+    cfg = config.load(args.config, set(STAGES))
+    level, out = level.resolve(), args.work / level.stem / "defaults"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    rep, _, _ = vb.bake_ours(level, out, args.config, [], args.jobs, args.reuse)
+    objects = {o.name: o for o in load_level(level, cfg.tags).objects}
+    structural = [o for o in objects.values() if "structural" in o.tags]
+    parts, _, pages = level_scene(out)
+    for kind, stage in (("lightmap", "lightmap_ao"), ("vertex", "vertex_ao")):
+        pts = surface_points(out, kind, args.points, 3, shown=True)
+        settings = cfg.stages.get(stage, {})
+        got = read_lightmap(pts, pages)[0] if kind == "lightmap" else read_vertices(pts, our_vertex_values(out))
+        diff, se = np.full(len(got), np.nan), np.zeros(len(got))
+        for k in np.unique(pts["part"]):
+            at = pts["part"] == k
+            obj = objects[parts[k].obj.name]
+            if "character" in obj.tags:  # its _AO is character_ao's analytic term, measured by that stage
+                continue
+            sub = {key: val[at] for key, val in pts.items() if isinstance(val, np.ndarray) and len(val) == len(at)}
+            truth = reference(level, cfg, sub, float(settings.get("distance", 4.0)), args.jobs,
+                              float(settings.get("falloff", 1.0)), structural if "structural" in obj.tags else [obj])
+            ok = ~truth.inside
+            diff[np.flatnonzero(at)[ok]] = got[at][ok] - truth.ao[ok]
+            se[np.flatnonzero(at)[ok]] = truth.se[ok]
+        ok = np.isfinite(diff)
+        f = error_figures(diff[ok], se[ok])
+        print(f"{level.stem} at the defaults, {kind} ({stage}): {rep['stages'][stage]['totals']['seconds']:.2f} s, "
+              f"{int(ok.sum())} points outside geometry, rendered error {f['rms']:.4f} (raw {f['rms_raw']:.4f}, "
+              f"95% bound {f['rms_bound']:.4f}); the stage reports "
+              f"{rep['stages'][stage]['totals']['representation']['rms']:.4f}")
+        reported = {o["name"]: o.get("representation", {}).get("rms", math.nan) for o in rep["stages"][stage]["objects"]}
+        rows = []
+        for k in np.unique(pts["part"][ok]):
+            at = ok & (pts["part"] == k)
+            fo = error_figures(diff[at], se[at])
+            rows.append((fo["rms"], parts[k].obj.name, int(at.sum()), fo["rms_raw"]))
+        for rms, name, count, raw in sorted(rows, reverse=True)[:8]:
+            print(f"  {name:24s} {count:5d} points: {rms:.4f} (raw {raw:.4f}); the stage reports {reported.get(name, math.nan):.4f}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("levels", nargs="*", type=Path,
@@ -246,9 +304,15 @@ def main() -> None:
     ap.add_argument("--points", type=int, default=8000)
     ap.add_argument("--plot", type=Path, default=None)
     ap.add_argument("--reuse", action="store_true", help="keep the timed runs already in --work")
+    ap.add_argument("--defaults", action="store_true",
+                    help="measure our bake at the configuration's defaults only, as a viewer sees it (no Blender)")
     args = ap.parse_args()
     args.work.mkdir(parents=True, exist_ok=True)
     vb.warm_up(args.work, args)
+    if args.defaults:
+        for level in args.levels:
+            at_defaults(level, args)
+        return
     plot: dict = {}
     for level in args.levels:
         for kind in args.kinds:

@@ -115,3 +115,21 @@ def test_a_stage_without_inputs_is_skipped_and_says_why(tmp_path, toy):
     rep = _run(level, tmp_path / "out", receivers=["character"])
     assert rep["stages"]["toy"] == {"status": "skipped", "reason": "no objects tagged character"}
     assert not (tmp_path / "out" / "toy").exists()
+
+
+@pytest.mark.parametrize("true_rms", [0.0, 0.02, 0.05])
+def test_the_representation_bound_covers_the_true_error_and_is_never_0(true_rms):
+    """error_figures over 1,000 points whose difference is a representation error of RMS `true_rms` plus
+    the reference's own noise (SE 0.01 to 0.03 per point, as a 256-ray trace): over 400 draws the one-sided
+    95% bound lies at or above the true RMS in at least 92% (a binomial 95% draw falls below that with
+    probability 1e-3), never below the noise-free figure, and above 0 every time."""
+    from bake.stage import error_figures
+    rng = np.random.default_rng(5)
+    covered = 0
+    for _ in range(400):
+        se = rng.uniform(0.01, 0.03, 1000)
+        rep = true_rms * rng.choice([-1.0, 1.0], 1000) * rng.uniform(0.5, 1.5, 1000) / np.sqrt(13 / 12)
+        f = error_figures(rep + rng.normal(0.0, se), se)
+        assert f["rms_bound"] >= f["rms"] and f["rms_bound"] > 0
+        covered += f["rms_bound"] >= np.sqrt(np.mean(np.square(rep)))
+    assert covered >= 0.92 * 400
