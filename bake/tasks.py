@@ -7,6 +7,7 @@ nodes with the same shape (equal metric L^T L of the world linear part) is baked
 from __future__ import annotations
 
 import functools
+import weakref
 from dataclasses import dataclass
 from typing import Callable, TypeVar
 
@@ -178,9 +179,24 @@ def face_edges(faces: np.ndarray) -> np.ndarray:
     return faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
 
 
+#: Each live object's `rays.faces_info`, by id (an entry leaves with its object): tasks whose occluders
+#: overlap build scenes of the same objects, and the closed pieces of a big one cost as much as its BVH.
+_FACES_INFO: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _faces_info(obj: SceneObject) -> tuple[np.ndarray, np.ndarray]:
+    key = id(obj)
+    got = _FACES_INFO.get(key)
+    if got is None:
+        got = _FACES_INFO[key] = rays.faces_info(obj.vertices, obj.faces, obj.normals)
+        weakref.finalize(obj, _FACES_INFO.pop, key, None)
+    return got
+
+
 def occluder_scene(objects: list[SceneObject]) -> rays.RayScene:
     """One Embree scene of `objects`' world geometry, with their normals deciding front and back."""
-    return rays.build_scene((o.vertices, o.faces, o.normals) for o in objects)
+    return rays.build_scene([(o.vertices, o.faces, o.normals) for o in objects],
+                            info=[_faces_info(o) for o in objects])
 
 
 #: A task expected to cast at least this many rays is baked with all threads; smaller ones share them.

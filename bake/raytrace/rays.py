@@ -101,20 +101,27 @@ class RayScene:
         return (np.asarray(points, np.float64) - self.centre).astype(np.float32)
 
 
-def build_scene(parts: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]], backend: str = "embree") -> RayScene:
+def faces_info(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """What a scene keeps per face of one mesh (world vertices (n, 3), faces (m, 3), unit normals (n, 3)):
+    its front (`_front`, float32 (m, 3)) and its closed piece (`closed_pieces`), for `build_scene`'s `info`."""
+    return _front(vertices, faces, normals).astype(np.float32), closed_pieces(vertices, faces)
+
+
+def build_scene(parts: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]], backend: str = "embree",
+                info: list[tuple[np.ndarray, np.ndarray]] | None = None) -> RayScene:
     """One scene from (vertices (n, 3) world float64, faces (m, 3) int, unit normals (n, 3)), merged, queried
-    by the named backend (BACKENDS)."""
+    by the named backend (BACKENDS). info: each part's `faces_info` when the caller has it already."""
     parts = list(parts)
+    info = info or [faces_info(v, f, n) for v, f, n in parts]
     lo = np.min([v.min(axis=0) for v, _, _ in parts], axis=0)
     hi = np.max([v.max(axis=0) for v, _, _ in parts], axis=0)
     centre = (lo + hi) / 2.0
     offsets = np.cumsum([0] + [len(v) for v, _, _ in parts[:-1]])
     verts = np.concatenate([v for v, _, _ in parts]) - centre
     faces = np.concatenate([f + o for (_, f, _), o in zip(parts, offsets)])
-    front = np.concatenate([_front(v, f, n) for v, f, n in parts]).astype(np.float32)
+    front = np.concatenate([f for f, _ in info])
     pieces, count = [], 0
-    for v, f, _ in parts:  # numbered over the scene
-        p = closed_pieces(v, f)
+    for _, p in info:  # numbered over the scene
         pieces.append(np.where(p >= 0, p + count, -1))
         count += int(p.max(initial=-1)) + 1
     piece = np.concatenate(pieces)
