@@ -18,14 +18,15 @@ Time is our stage's wall seconds from the report (charts, raster, rays, fill, se
 Blender's `bpy.ops.object.bake` seconds. Curves are measured at --our-samples and --blender-samples.
 
 The ratio is read at Blender's rendered error at each of its sample counts: Blender's time over that of
-our fastest bake at or below that error (any sample count, any density of --our-densities: the
-representation is ours to choose); '>=' where that is our cheapest bake. Our own reported representation
-error and its 95% bound are printed beside the measured one, so the report is seen not to claim less than
-a user sees. The plot is error against seconds per level and kind (--plot).
+our fastest bake at or below that error (any sample count, any density of --our-densities, any
+points_per_vertex of --our-fit-points: the representation is ours to choose); '>=' where that is our
+cheapest bake. Our own reported representation error and its 95% bound are printed beside the measured
+one, so the report is seen not to claim less than a user sees. The plot is error against seconds per
+level and kind (--plot).
 
 Usage: PYTHONPATH=. python benchmarks/rendered_error.py [LEVEL ...] [--kinds lightmap vertex]
-       [--our-samples 16 32 64 128 256] [--our-densities 2 3] [--blender-samples 16 64 256] [--points 8000]
-       [--plot PNG] [--reuse]
+       [--our-samples 16 32 64 128 256] [--our-densities 2 3] [--our-fit-points 1 2]
+       [--blender-samples 16 64 256] [--points 8000] [--plot PNG] [--reuse]
        PYTHONPATH=. python benchmarks/rendered_error.py [LEVEL ...] --defaults [--points 8000]
 
 With --defaults, our bake at the configuration's defaults alone (every stage, no overrides), measured as a
@@ -183,17 +184,21 @@ def run(level: Path, kind: str, args, plot: dict) -> None:
     ours, first = [], None
     # Our curve: the sample counts at the default density, then (lightmaps) the cheapest count at each
     # other density asked: the representation is ours to choose, Blender's side keeps the default layout.
+    # Vertex AO: the cheapest count at each other points_per_vertex asked (the least-squares fit's points:
+    # the same vertices, fewer rays).
     runs = [(samples, None) for samples in args.our_samples]
-    if kind == "lightmap":
-        runs += [(min(args.our_samples), d) for d in args.our_densities]
+    runs += [(min(args.our_samples), d) for d in (args.our_densities if kind == "lightmap" else args.our_fit_points)]
     for samples, density in runs:
         out = work / (f"ours_{kind}_s{samples}" + (f"_d{density:g}" if density else ""))
-        sets = vb.stage_overrides(kind, method, samples, 1, args.distance) + \
-            ([f"lightmap_ao.texels_per_unit={density}"] if density else [])
+        sets = vb.stage_overrides(kind, method, samples, 1, args.distance)
+        if density:
+            sets.append(f"lightmap_ao.texels_per_unit={density}" if kind == "lightmap"
+                        else f"vertex_ao.points_per_vertex={density}")
         rep, _, _ = vb.bake_ours(copy, out, args.config, sets, args.jobs, args.reuse)
         stage = rep["stages"]["lightmap_ao" if kind == "lightmap" else "vertex_ao"]
         rep_fig = stage["totals"]["representation"]
-        label = f"{samples:4d}" + (f" at {density:g} texels/unit" if density else "")
+        label = f"{samples:4d}" + ((f" at {density:g} texels/unit" if kind == "lightmap" else
+                                    f" at {density:g} fit points per vertex") if density else "")
         ours.append((out, label, stage["totals"]["seconds"], (rep_fig["rms"], rep_fig.get("rms_bound", math.nan))))
         first = first or out
     pts = surface_points(first, kind, args.points, 3)
@@ -203,7 +208,7 @@ def run(level: Path, kind: str, args, plot: dict) -> None:
     curve = []
     for k, (out, samples, seconds, reported) in enumerate(ours):
         at, true = pts, truth
-        if k >= len(args.our_samples):  # another density, another layout: its own points, drawn alike
+        if k >= len(args.our_samples) and kind == "lightmap":  # another layout: its own points, drawn alike
             at = surface_points(out, kind, args.points, 3)
             true = reference(copy, cfg, at, args.distance, args.jobs)
         got = read_lightmap(at, {k: p for k, (p, _) in vb.read_pages(out).items()})[0] if kind == "lightmap" \
@@ -275,14 +280,16 @@ def at_defaults(level: Path, args) -> None:
               f"{int(ok.sum())} points outside geometry, rendered error {f['rms']:.4f} (raw {f['rms_raw']:.4f}, "
               f"95% bound {f['rms_bound']:.4f}); the stage reports "
               f"{rep['stages'][stage]['totals']['representation']['rms']:.4f}")
-        reported = {o["name"]: o.get("representation", {}).get("rms", math.nan) for o in rep["stages"][stage]["objects"]}
+        reported = {o["name"]: o.get("representation", {}).get("rms", math.nan)
+                    for o in rep["stages"][stage]["objects"]}
         rows = []
         for k in np.unique(pts["part"][ok]):
             at = ok & (pts["part"] == k)
             fo = error_figures(diff[at], se[at])
             rows.append((fo["rms"], parts[k].obj.name, int(at.sum()), fo["rms_raw"]))
         for rms, name, count, raw in sorted(rows, reverse=True)[:8]:
-            print(f"  {name:24s} {count:5d} points: {rms:.4f} (raw {raw:.4f}); the stage reports {reported.get(name, math.nan):.4f}")
+            print(f"  {name:24s} {count:5d} points: {rms:.4f} (raw {raw:.4f}); "
+                  f"the stage reports {reported.get(name, math.nan):.4f}")
 
 
 def main() -> None:
@@ -301,6 +308,8 @@ def main() -> None:
     ap.add_argument("--blender-samples", type=int, nargs="+", default=[16, 64, 256])
     ap.add_argument("--our-densities", type=float, nargs="*", default=[],
                     help="lightmaps: also bake at these texels per unit (the cheapest sample count)")
+    ap.add_argument("--our-fit-points", type=float, nargs="*", default=[],
+                    help="vertex AO: also bake at these points_per_vertex (the cheapest sample count)")
     ap.add_argument("--points", type=int, default=8000)
     ap.add_argument("--plot", type=Path, default=None)
     ap.add_argument("--reuse", action="store_true", help="keep the timed runs already in --work")
