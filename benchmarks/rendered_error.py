@@ -5,7 +5,8 @@ what a renderer shows there minus AO traced independently at that point. What a 
 lightmap read bilinearly at the point's lightmap UV on its page, or the vertex values interpolated. The
 trace uses REFERENCE_RAYS rays against the structural objects, and its noise is taken out in quadrature.
 Points the trace finds inside other geometry are left out, and so are points on faces lying flat on
-another surface (a wall's bottom on the floor: nobody sees them).
+another surface (a wall's bottom on the floor) and points under a piece standing on their surface (every
+probe ray meets a back face, open shells too: `bake.ao.estimator.under_pieces`): nobody sees them.
 
 Both sides bake the same structural-only copy of the level (`vs_blender.structural_copy`) with the same
 quantity: binary occlusion within --distance, cosine weighted (our falloff 0), 2 threads each. Blender
@@ -138,7 +139,8 @@ def reference(level: Path, cfg: config.Config, pts: dict, distance: float, jobs:
     k = len(pts["points"])
     covered = rays.covered_faces(scene, pts["triangles"].reshape(-1, 3), np.arange(3 * k).reshape(k, 3),
                                  pts["triangle_normals"].reshape(-1, 3))
-    est.inside = est.inside | covered
+    # Under a piece standing on the surface, by the stages' own rule: nobody sees it, open shells included.
+    est.inside = est.inside | covered | estimator.under_pieces(scene, pts["points"], pts["normals"])
     return est
 
 

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import json
-import threading
 import shutil
 import struct
 import zlib
@@ -12,7 +11,8 @@ import pytest
 import trimesh
 from scipy.spatial import cKDTree
 
-from bake.ao import analytic
+from bake.ao import analytic, estimator, sampling
+from bake.raytrace import rays
 from bake.formats import gltf, images
 from bake import pipeline
 from bake.formats.gltf_validator import validate
@@ -616,16 +616,96 @@ def _write(path, data: bytes):
 
 
 @pytest.mark.skipif(not charts._TASKS.is_dir(), reason="thread states are read from Linux's /proc")
-def test_atlases_from_several_threads_destroy_their_workers():
-    """xatlas joins its worker threads when an atlas is destroyed; each atlas waits for its own workers to
-    sleep first (charts._settle), so 200 atlases made from 2 threads at once all end, leaving no thread."""
+def test_an_atlas_is_destroyed_once_its_workers_sleep_and_they_end_with_it():
+    """xatlas joins its worker threads when an atlas is destroyed, and its notify can miss a worker not yet
+    asleep (charts._settle): the workers an atlas starts are found, are asleep (state S) once settled after
+    generate, and are gone after the atlas; 200 atlases made from 2 threads at once all end the same."""
+    import xatlas
     from concurrent.futures import ThreadPoolExecutor
     from types import SimpleNamespace
     box = trimesh.creation.box((1.0, 2.0, 0.5))
+    before = charts._threads()
+    atlas = xatlas.Atlas()
+    workers = charts._threads() - before
+    atlas.add_mesh(np.asarray(box.vertices, np.float32), np.asarray(box.faces, np.uint32))
+    atlas.generate()
+    charts._settle(workers)
+    states = {(charts._TASKS / t / "stat").read_text().rsplit(")", 1)[1].split()[0] for t in workers}
+    assert workers and states == {"S"}
+    del atlas
+    assert not workers & charts._threads()
     obj = SimpleNamespace(vertices=np.asarray(box.vertices, float), faces=np.asarray(box.faces, np.int64),
                           normals=np.asarray(box.vertex_normals, float))
-    before = charts._threads()
     with ThreadPoolExecutor(2) as pool:
         sizes = list(pool.map(lambda _: charts._xatlas(obj, 8.0, 1, None)[4:], range(200)))
     assert len(set(sizes)) == 1 and min(sizes[0]) > 0  # the same atlas every time
-    assert charts._threads() <= before | {str(t.native_id) for t in threading.enumerate()}
+
+
+def _open_shell(lo, hi, name="shell", **kw):
+    """A box's walls and top without its bottom: an open shell, as real levels store a wall piece."""
+    b = trimesh.creation.box(bounds=[lo, hi])
+    keep = np.asarray(b.face_normals)[:, 2] > -0.5
+    v = np.asarray(b.vertices)[np.asarray(b.faces)[keep]].reshape(-1, 3)
+    return {"name": name, "vertices": v, "faces": np.arange(len(v)).reshape(-1, 3),
+            "normals": np.repeat(np.asarray(b.face_normals)[keep], 3, axis=0), "tags": ["structural"], **kw}
+
+
+def _traced_outside(objects, lo, hi, reach, distance):
+    """fn(world points) for `footprint_means`: AO traced (256 rays, normal +z) at ground points outside the
+    box [lo, hi] in x, y and within `reach` of it; NaN under it; 0 farther (not read)."""
+    scene = rays.build_scene([(o["vertices"], o["faces"], o["normals"]) for o in objects])
+
+    def fn(p):
+        out = np.zeros(len(p))
+        under = np.all((p[:, :2] > lo[:2]) & (p[:, :2] < hi[:2]), axis=1)
+        ring = ~under & np.all((p[:, :2] > lo[:2] - reach) & (p[:, :2] < hi[:2] + reach), axis=1)
+        est = estimator.estimate(scene, p[ring], np.tile([0.0, 0.0, 1.0], (int(ring.sum()), 1)),
+                                 sampling.object_key(3, "traced"), estimator.RaySettings(samples=256, distance=distance))
+        out[ring], out[under] = est.ao, np.nan
+        return out
+    return fn
+
+
+def test_texels_partly_under_an_open_shell_read_their_open_part(tmp_path):
+    """An open shell (no bottom) stands on the ground, off the texel grid: the ground texels partly under
+    it read the mean AO of their open part (traced on a 12 x 12 grid of their footprint, the points under
+    the shell left out) within 4 of their SE plus GRID of the AO's range over the open part (the grid's
+    and the baker's 16 points' share of that range); before, they read the whole footprint's mean, the
+    part under the shell 0 (off by 0.24 RMS here). A candidate wholly under it is invalid and filled."""
+    lo, hi = np.array([-0.43, -0.38, 0.0]), np.array([0.52, 0.47, 1.0])
+    v, f, n = grid(8, -2.0, 2.0, -2.0, 2.0)
+    ground = {"name": "ground", "vertices": v, "faces": f, "normals": n, "tags": ["structural"]}
+    shell = _open_shell(lo, hi, settings=NO_LIGHTMAP)
+    plan, rep = bake_lightmaps(tmp_path, [ground, shell], samples=256, texels_per_unit=4, distance=1.0)
+    lm = read_lightmapped(tmp_path / "out", plan, "ground")
+    share = footprint_means(lm, lambda p: np.all((p[:, :2] > lo[:2]) & (p[:, :2] < hi[:2]), axis=1)
+                            .astype(float), k=12)[0]
+    straddling = (share > 0.05) & (share < 0.95)
+    mean, low, high = footprint_means(lm, _traced_outside([ground, shell], lo, hi, 0.4, 1.0), k=12)
+    diff = lm.value - mean
+    bound = 4 * lm.se + GRID * (high - low)
+    assert straddling.sum() >= 8
+    assert np.all(np.abs(diff[straddling]) <= bound[straddling]), f"off by {np.abs(diff[straddling]).max():.3f}"
+    whole = mean * (1 - share)  # what the whole footprint's mean reads
+    far = straddling & (share > 0.3)
+    assert far.any() and np.all(np.abs(whole - mean)[far] > bound[far]), "the test could not tell the two apart"
+    invalid = (lm.flags.ravel()[lm.result.texels] & lightmap_ao.INVALID).astype(bool)
+    assert invalid.any() and np.all(share[invalid] > 0.5), "a texel mostly in the open is invalid"
+    row = rep["stages"]["lightmap_ao"]["objects"][0]
+    assert row["straddling_texels"] >= straddling.sum()
+    print(f"straddling {straddling.sum()}: off by {np.sqrt(np.mean(diff[straddling] ** 2)):.4f} RMS, "
+          f"the whole footprint by {np.sqrt(np.mean((whole - mean)[straddling] ** 2)):.4f}")
+
+
+def test_a_one_sided_roof_is_not_taken_for_a_piece_on_the_ground(tmp_path):
+    """Under a one-sided roof (a quad facing up, 0.5 m above the ground), upward rays meet its back, but
+    a ground point there sees out sideways: no texel is taken as under a piece, none is invalid."""
+    v, f, n = grid(8, -2.0, 2.0, -2.0, 2.0)
+    rv, rf = quad((-0.6, -0.6, 0.5), (0.6, -0.6, 0.5), (0.6, 0.6, 0.5), (-0.6, 0.6, 0.5))
+    roof = {"name": "roof", "vertices": rv, "faces": rf, "normals": np.tile([0.0, 0.0, 1.0], (4, 1)),
+            "tags": ["structural"], "settings": NO_LIGHTMAP}
+    plan, rep = bake_lightmaps(tmp_path, [{"name": "ground", "vertices": v, "faces": f, "normals": n,
+                                           "tags": ["structural"]}, roof], samples=64, texels_per_unit=4,
+                               distance=1.0)
+    row = rep["stages"]["lightmap_ao"]["objects"][0]
+    assert row["straddling_texels"] == 0 and row["invalid_found"] == 0

@@ -424,6 +424,20 @@ def block_rays(origins: np.ndarray, normals: np.ndarray, net: np.ndarray | sampl
     return np.repeat(origins[chunk], len(dirs) // max(len(chunk), 1), axis=0), dirs
 
 
+#: Seed of the directions `under_pieces` casts (fixed: the test is of the geometry, not of the noise).
+UNDER_SEED = 0x5E7D
+
+
+def under_pieces(scene: rays.RayScene, points: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """`rays.under_piece` of surface points (world (n, 3), unit normals (n, 3)) on fixed cosine directions."""
+    if not len(points):
+        return np.zeros(0, bool)
+    origins = rays.offset_origins(scene.to_local(points), normals)
+    org, dirs = block_rays(origins, np.asarray(normals, np.float64), sampling.sobol_net(rays.UNDER_RAYS, UNDER_SEED),
+                           sampling.object_key(UNDER_SEED, "under"), np.arange(len(points)), np.zeros(1, np.int64))
+    return rays.under_piece(scene, org, dirs)
+
+
 def estimate(scene: rays.RayScene, points: np.ndarray, normals: np.ndarray, key: np.uint64,
              settings: RaySettings, jobs: int = 1, progress: Callable[[int], None] | None = None,
              toward: tuple[np.ndarray, np.ndarray] | None = None, replicates: bool = False) -> Estimate:

@@ -73,8 +73,9 @@ def held_out_error(scene: rays.RayScene, vertices: np.ndarray, faces: np.ndarray
                    jobs: int = 1, progress: Callable[[int], None] | None = None) -> tuple[dict, int]:
     """The representation error a user sees: the baked values `read` at `count` held-out points spread
     over object `name`'s surface (points and rays of their own, `seeds`, independent of anything fitted)
-    against the AO traced there with `settings`, at least REFERENCE_SAMPLES rays (buried points not moved: one inside geometry is not
-    visible surface and is left out), always by the ray backend: with `backend: peel` the error a user
+    against the AO traced there with `settings`, at least REFERENCE_SAMPLES rays (buried points not moved: one
+    inside geometry, or under a piece standing on the surface (`estimator.under_pieces`), is not visible
+    surface and is left out), always by the ray backend: with `backend: peel` the error a user
     sees includes the peel's discretisation. (`bake.stage.error_figures`, rays)."""
     seed, key = seeds(settings.seed, name, "held-out points")
     pts = spread(vertices, faces, normals, count, seed)
@@ -83,7 +84,7 @@ def held_out_error(scene: rays.RayScene, vertices: np.ndarray, faces: np.ndarray
     ref = dataclasses.replace(settings, backend="ray", samples=max(settings.samples, REFERENCE_SAMPLES),
                               max_samples=max(settings.max_samples, REFERENCE_SAMPLES))
     est = estimator.estimate(scene, pts.positions, pts.normals, key, ref, jobs, progress)
-    ok = ~est.inside
+    ok = ~est.inside & ~estimator.under_pieces(scene, pts.positions, pts.normals)
     keep = Points(pts.face[ok], pts.bary[ok], pts.positions[ok], pts.normals[ok], pts.weight[ok])
     return error_figures(read(keep) - est.ao[ok], est.se[ok]), est.rays
 

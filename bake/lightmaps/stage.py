@@ -30,7 +30,7 @@ from ..scene import Level, SceneObject
 from ..settings import as_dict
 from ..stage import Context, Cost, GlbPart, MeshEdit, Outputs, Row, Stage
 from ..tasks import Task
-from . import charts, fill, glb, pages, raster, seams
+from . import charts, fill, glb, pages, raster, seams, straddle
 
 NAME = "lightmap_ao"
 #: Where the pages are written, inside OUT.
@@ -139,7 +139,8 @@ class Result(Cost):
                 "invalid_unresolved": int(unresolved),
                 "padding_texels": int(np.count_nonzero(flags & PADDING)),
                 "zero_area_uv_faces": self.stats["zero_area_uv_faces"],
-                "covered_faces": self.stats["covered_faces"], "seams_before": self.stats["seams_before"], "seams_after": self.stats["seams_after"],
+                "covered_faces": self.stats["covered_faces"], "straddling_texels": self.stats["straddling_texels"],
+                "seams_before": self.stats["seams_before"], "seams_after": self.stats["seams_after"],
                 "phase_seconds": self.phases}, noise=self.se, representation=self.representation)
 
     @property
@@ -227,9 +228,17 @@ def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = Non
         cast = acc.rays
         # A texel with under two replicates outside geometry has no error estimate: it is inside, too.
         invalid |= acc.reps < 2
+        clock.lap("ao_rays")
+        chosen = straddle.candidates(fp.texels, fp.chart, raw, ~invalid, lay.width, lay.height)
+        under, mean, mean_se, covered_all, straddle_cast = straddle.visible_means(
+            scene, fp, pt, chosen, s, sampling.object_key(s.seed, f"{task.name}\0straddle"), jobs, progress)
+        raw[under], se[under] = mean, mean_se
+        invalid[under[covered_all]] = True
+        cast += straddle_cast
+        clock.lap("straddle")
     else:  # D = 0: nothing can occlude
-        raw, se, samples, cast = np.ones(n), np.zeros(n), np.zeros(n, np.int64), 0
-    clock.lap("ao_rays")
+        raw, se, samples, cast, under = np.ones(n), np.zeros(n), np.zeros(n, np.int64), 0, np.zeros(0, np.int64)
+        clock.lap("ao_rays")
     values, unresolved = fill.fill_invalid(np.stack([raw, se], 1), ~invalid, fp.texels, fp.chart, lay.width)
     h, w = lay.height, lay.width
     flags = np.zeros(h * w, np.uint8)
@@ -244,7 +253,7 @@ def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = Non
     before = seams.discontinuity(seam, image)
     image = np.clip(seams.reduce(seam, image, covered), 0.0, 1.0)
     stats = {"zero_area_uv_faces": fp.zero_area_faces, "covered_faces": int(hidden.sum()), "seams_before": before,
-             "seams_after": seams.discontinuity(seam, image)}
+             "seams_after": seams.discontinuity(seam, image), "straddling_texels": int(len(under))}
     clock.lap("seams")
     image = image.astype(np.float32)
     representation, check_rays = check_error(task, lay, image, scene, jobs, progress, ~hidden)

@@ -375,13 +375,33 @@ def occluded(scene: RayScene, origins: np.ndarray, dirs: np.ndarray, limit: floa
     return out
 
 
-def back_faces(scene: RayScene, dirs: np.ndarray, prim: np.ndarray) -> np.ndarray:
+def any_back_faces(scene: RayScene, dirs: np.ndarray, prim: np.ndarray) -> np.ndarray:
     """Whether each hit (triangle `prim`, -1 for none, along `dirs` of the same shape + (3,)) is the back
-    (dir . front > 0) of a closed triangle."""
+    (dir . front > 0) of a triangle, open or closed."""
     hit = prim >= 0
     back = np.zeros(prim.shape, bool)
-    back[hit] = (np.einsum("ij,ij->i", dirs[hit], scene.front[prim[hit]]) > 0) & (scene.piece[prim[hit]] >= 0)
+    back[hit] = np.einsum("ij,ij->i", dirs[hit], scene.front[prim[hit]]) > 0
     return back
+
+
+def back_faces(scene: RayScene, dirs: np.ndarray, prim: np.ndarray) -> np.ndarray:
+    """Whether each hit (as `any_back_faces`) is the back of a closed triangle."""
+    return any_back_faces(scene, dirs, prim) & (scene.piece[np.maximum(prim, 0)] >= 0)
+
+
+#: Hemisphere rays from a point that must all first meet back faces for it to lie under a piece (`under_piece`).
+UNDER_RAYS = 8
+
+
+def under_piece(scene: RayScene, origins: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+    """Per surface point, from UNDER_RAYS rays each (origins (n UNDER_RAYS, 3) float32, scene frame, just
+    off the surface; unit hemisphere directions; point-major): whether every one first meets a back face,
+    open or closed. A point under a wall or a block standing on (or through) its surface is, an open
+    shell's (a wall's faces with no bottom) too, which the closed-piece rule of `hits` cannot tell; one
+    under a one-sided roof sees a wall's front or the sky somewhere. Nobody sees such a point
+    (lightmapper.h and Unity's backface test judge texels by the back faces their rays meet likewise)."""
+    _, prim = _intersect(scene, origins, dirs, math.inf)[:2]
+    return any_back_faces(scene, dirs, prim).reshape(-1, UNDER_RAYS).all(axis=1)
 
 
 def hits(scene: RayScene, origins: np.ndarray, dirs: np.ndarray, limit: float) -> tuple[np.ndarray, np.ndarray]:
