@@ -59,6 +59,10 @@ def _load(level: Path, config_path: Path | None, sets):
     """(LEVEL imported with the pipeline file's tags, the pipeline file with the overrides). Raises BakeError."""
     if config_path is None and DEFAULT_CONFIG.is_file():
         config_path = DEFAULT_CONFIG
+    elif config_path is None:
+        # The built-in defaults are not the shipped pipeline.yaml's: a bake run elsewhere would differ.
+        click.echo(f"warning: no pipeline file (-c, or {DEFAULT_CONFIG} here): the built-in defaults (no tag "
+                   "rules; vertex AO and lightmaps within an unlimited distance, binary)", err=True)
     cfg = config_mod.load(config_path, set(STAGES))
     cfg = config_mod.with_overrides(cfg, list(sets), set(STAGES))
     return load_level(level, cfg.tags), cfg

@@ -34,6 +34,8 @@ def test_level_bakes_prints_a_summary_and_defaults_out_to_build(tmp_path, monkey
     assert res.exit_code == 0, res.output
     assert "vertex_ao" in res.output and "Mrays/s" in res.output
     assert (tmp_path / "build" / "cafe" / "level.glb").is_file()
+    # No pipeline file here: the built-in defaults, which are not the shipped pipeline.yaml's, are said.
+    assert "warning: no pipeline file" in res.stderr
 
 
 def test_json_output_is_the_report(tmp_path):
