@@ -65,7 +65,7 @@ def visible_means(scene: rays.RayScene, fp: raster.Footprint, pt: raster.Patches
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]:
     """For texels `chosen` (indices into fp.texels): (those with a footprint point under a piece, their AO
     over their other points, its SE, whether all their points are under one, rays cast). AO at each point
-    by `estimator.estimate` with `settings` at 1 / POINTS of its samples (at least two per replicate), so
+    by `estimator.estimate` with `settings` at 1 / POINTS of its samples (at least one per replicate), so
     a texel takes about the rays of any other."""
     empty = np.zeros(0, np.int64), np.zeros(0), np.zeros(0), np.zeros(0, bool), 0
     if not len(chosen):
@@ -83,7 +83,7 @@ def visible_means(scene: rays.RayScene, fp: raster.Footprint, pt: raster.Patches
     texels, under = chosen[some], under[some]
     org, nrm = raster.texel_rays(fp, pt, texels, points_net, zero[:len(texels)])
     free = ~under.ravel()
-    per_point = dataclasses.replace(settings, samples=max(2 * settings.replicates, settings.samples // POINTS),
+    per_point = dataclasses.replace(settings, samples=max(settings.replicates, settings.samples // POINTS),
                                     target_error=None, target_rms_error=None)
     est = estimator.estimate(scene, org[free].astype(np.float64) + scene.centre, nrm[free].astype(np.float64),
                              key, per_point, jobs, progress)

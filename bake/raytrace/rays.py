@@ -400,8 +400,15 @@ def under_piece(scene: RayScene, origins: np.ndarray, dirs: np.ndarray) -> np.nd
     shell's (a wall's faces with no bottom) too, which the closed-piece rule of `hits` cannot tell; one
     under a one-sided roof sees a wall's front or the sky somewhere. Nobody sees such a point
     (lightmapper.h and Unity's backface test judge texels by the back faces their rays meet likewise)."""
-    _, prim = _intersect(scene, origins, dirs, math.inf)[:2]
-    return any_back_faces(scene, dirs, prim).reshape(-1, UNDER_RAYS).all(axis=1)
+    org, way = origins.reshape(-1, UNDER_RAYS, 3), dirs.reshape(-1, UNDER_RAYS, 3)
+    under = np.ones(len(org), bool)
+    for k in range(UNDER_RAYS):  # ray k only from the points all of whose rays so far met back faces
+        idx = np.flatnonzero(under)
+        if not idx.size:
+            break
+        _, prim = _intersect(scene, org[idx, k], way[idx, k], math.inf)[:2]
+        under[idx] = any_back_faces(scene, way[idx, k], prim)
+    return under
 
 
 def hits(scene: RayScene, origins: np.ndarray, dirs: np.ndarray, limit: float) -> tuple[np.ndarray, np.ndarray]:
