@@ -140,7 +140,7 @@ def reference(level: Path, cfg: config.Config, pts: dict, distance: float, jobs:
     covered = rays.covered_faces(scene, pts["triangles"].reshape(-1, 3), np.arange(3 * k).reshape(k, 3),
                                  pts["triangle_normals"].reshape(-1, 3))
     # Under a piece standing on the surface, by the stages' own rule: nobody sees it, open shells included.
-    est.inside = est.inside | covered | estimator.under_pieces(scene, pts["points"], pts["normals"])
+    est.inside = est.inside | covered | estimator.under_pieces(scene, pts["points"], pts["normals"])[0]
     return est
 
 

@@ -428,10 +428,11 @@ def block_rays(origins: np.ndarray, normals: np.ndarray, net: np.ndarray | sampl
 UNDER_SEED = 0x5E7D
 
 
-def under_pieces(scene: rays.RayScene, points: np.ndarray, normals: np.ndarray) -> np.ndarray:
-    """`rays.under_piece` of surface points (world (n, 3), unit normals (n, 3)) on fixed cosine directions."""
+def under_pieces(scene: rays.RayScene, points: np.ndarray, normals: np.ndarray) -> tuple[np.ndarray, int]:
+    """`rays.under_piece` of surface points (world (n, 3), unit normals (n, 3)) on fixed cosine directions:
+    (per point, rays cast)."""
     if not len(points):
-        return np.zeros(0, bool)
+        return np.zeros(0, bool), 0
     origins = rays.offset_origins(scene.to_local(points), normals)
     org, dirs = block_rays(origins, np.asarray(normals, np.float64), sampling.sobol_net(rays.UNDER_RAYS, UNDER_SEED),
                            sampling.object_key(UNDER_SEED, "under"), np.arange(len(points)), np.zeros(1, np.int64))

@@ -84,9 +84,10 @@ def held_out_error(scene: rays.RayScene, vertices: np.ndarray, faces: np.ndarray
     ref = dataclasses.replace(settings, backend="ray", samples=max(settings.samples, REFERENCE_SAMPLES),
                               max_samples=max(settings.max_samples, REFERENCE_SAMPLES))
     est = estimator.estimate(scene, pts.positions, pts.normals, key, ref, jobs, progress)
-    ok = ~est.inside & ~estimator.under_pieces(scene, pts.positions, pts.normals)
+    under, under_rays = estimator.under_pieces(scene, pts.positions, pts.normals)
+    ok = ~est.inside & ~under
     keep = Points(pts.face[ok], pts.bary[ok], pts.positions[ok], pts.normals[ok], pts.weight[ok])
-    return error_figures(read(keep) - est.ao[ok], est.se[ok]), est.rays
+    return error_figures(read(keep) - est.ao[ok], est.se[ok]), est.rays + under_rays
 
 
 def interpolate(values: np.ndarray, faces: np.ndarray, points: Points) -> np.ndarray:

@@ -73,8 +73,8 @@ def visible_means(scene: rays.RayScene, fp: raster.Footprint, pt: raster.Patches
     points_net, probe_net = _nets()
     zero = np.zeros((len(chosen), 1, 4))
     org, dirs = raster.texel_rays(fp, pt, chosen, probe_net, zero)
-    under = rays.under_piece(scene, org, dirs).reshape(len(chosen), POINTS)
-    cast = len(org)
+    under, cast = rays.under_piece(scene, org, dirs)
+    under = under.reshape(len(chosen), POINTS)
     if progress:
         progress(cast)
     some = under.any(axis=1)

@@ -393,22 +393,24 @@ def back_faces(scene: RayScene, dirs: np.ndarray, prim: np.ndarray) -> np.ndarra
 UNDER_RAYS = 8
 
 
-def under_piece(scene: RayScene, origins: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+def under_piece(scene: RayScene, origins: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, int]:
     """Per surface point, from UNDER_RAYS rays each (origins (n UNDER_RAYS, 3) float32, scene frame, just
     off the surface; unit hemisphere directions; point-major): whether every one first meets a back face,
     open or closed. A point under a wall or a block standing on (or through) its surface is, an open
     shell's (a wall's faces with no bottom) too, which the closed-piece rule of `hits` cannot tell; one
     under a one-sided roof sees a wall's front or the sky somewhere. Nobody sees such a point
-    (lightmapper.h and Unity's backface test judge texels by the back faces their rays meet likewise)."""
+    (lightmapper.h and Unity's backface test judge texels by the back faces their rays meet likewise);
+    and the rays cast."""
     org, way = origins.reshape(-1, UNDER_RAYS, 3), dirs.reshape(-1, UNDER_RAYS, 3)
-    under = np.ones(len(org), bool)
+    under, cast = np.ones(len(org), bool), 0
     for k in range(UNDER_RAYS):  # ray k only from the points all of whose rays so far met back faces
         idx = np.flatnonzero(under)
         if not idx.size:
             break
         _, prim = _intersect(scene, org[idx, k], way[idx, k], math.inf)[:2]
         under[idx] = any_back_faces(scene, way[idx, k], prim)
-    return under
+        cast += idx.size
+    return under, cast
 
 
 def hits(scene: RayScene, origins: np.ndarray, dirs: np.ndarray, limit: float) -> tuple[np.ndarray, np.ndarray]:
