@@ -127,8 +127,9 @@ def inner_boxes(scene: rays.RayScene, bounds: np.ndarray, tolerance: float, jobs
         if len(views):
             w, h = pixels
             proj = hzb.perspective(views_mod.FOV, w / h, views_mod.NEAR)
-            depth = [hzb.render(scene, view, proj, w, h, views_mod.NEAR)[0] for view in views]
+            depth = [d for d, _ in rays.parallel_map(
+                lambda view: hzb.render(scene, view, proj, w, h, views_mod.NEAR), views, jobs)]
             owner = np.repeat(np.arange(int(ok.sum())), BOX_TRIANGLES)
-            worst = np.maximum(worst, seen_through(v, f, owner, int(ok.sum()), views, depth, proj, pixels))
+            worst = np.maximum(worst, seen_through(v, f, owner, int(ok.sum()), views, depth, proj, pixels, jobs))
         ok[np.flatnonzero(ok)[worst > tolerance]] = False
     return boxes, ok

@@ -120,19 +120,19 @@ def front_distance(scene: rays.RayScene, points: np.ndarray, normals: np.ndarray
 
 
 def seen_through(vertices: np.ndarray, faces: np.ndarray, owner: np.ndarray, count: int, views: list[np.ndarray],
-                 visual_depth: list[np.ndarray], proj: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+                 visual_depth: list[np.ndarray], proj: np.ndarray, size: tuple[int, int], jobs: int = 1) -> np.ndarray:
     """Per part (count,): the most its triangles (`owner` each) stand in front of the visual surface in
     the sample views (view depth of the visual scene per view, `visual_depth`; +inf where the visual
     scene shows nothing, so an occluder surface over a gap is infinitely far in front). It catches what
     surface samples can miss: a hole or slit thinner than the simplifier's error, closed, so a pixel that
-    saw through it now sees the occluder."""
+    saw through it now sees the occluder. Views render on `jobs` threads (results do not depend on it)."""
     worst = np.zeros(count)
     if not len(faces):
         return worst
     scene = rays.build_scene([(vertices, faces, np.tile([0.0, 0.0, 1.0], (len(vertices), 1)))])
     w, h = size
-    for view, seen in zip(views, visual_depth):
-        depth, prim = hzb.render(scene, view, proj, w, h, views_mod.NEAR)
+    rendered = rays.parallel_map(lambda view: hzb.render(scene, view, proj, w, h, views_mod.NEAR), views, jobs)
+    for (depth, prim), seen in zip(rendered, visual_depth):
         hit = prim >= 0
         np.maximum.at(worst, owner[prim[hit]], seen[hit] - depth[hit])
     return worst
@@ -159,7 +159,8 @@ def simplify(vertices: np.ndarray, faces: np.ndarray, part: np.ndarray, scene: r
     pending = np.ones(count, bool)
     w, h = size
     proj = hzb.perspective(views_mod.FOV, w / h, views_mod.NEAR)
-    visual_depth = [hzb.render(scene, view, proj, w, h, views_mod.NEAR)[0] for view in views]
+    visual_depth = [d for d, _ in rays.parallel_map(lambda view: hzb.render(scene, view, proj, w, h, views_mod.NEAR),
+                                                     views, jobs)]
     errors = {"none": (), "exact": (EXACT_SHARE * extent,),
               "bounded": tuple(min(share * tolerance, MAX_ERROR_SHARE * extent) for share in ERRORS)}[mode]
     for attempt, error in enumerate(errors, start=1):
@@ -169,7 +170,7 @@ def simplify(vertices: np.ndarray, faces: np.ndarray, part: np.ndarray, scene: r
         far = front_distance(scene, pts, nrm, 4.0 * tolerance + 1e-9, jobs=jobs)
         worst = np.zeros(count)
         np.maximum.at(worst, np.repeat(owner, len(far) // max(len(simple), 1)), far)
-        worst = np.maximum(worst, seen_through(vertices, simple, owner, count, views, visual_depth, proj, size))
+        worst = np.maximum(worst, seen_through(vertices, simple, owner, count, views, visual_depth, proj, size, jobs))
         ok = pending & (worst <= tolerance)
         violation[pending] = worst[pending]
         tries[ok] = attempt
