@@ -45,7 +45,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 import vs_blender as vb
-from bake import config, tasks as tasks_mod
+from bake import config, pipeline, tasks as tasks_mod
 from bake.ao import estimator, sampling
 from bake.formats import images
 from bake.raytrace import rays
@@ -262,7 +262,7 @@ def at_defaults(level: Path, args) -> None:
     parts, _, pages = level_scene(out)
     for kind, stage in (("lightmap", "lightmap_ao"), ("vertex", "vertex_ao")):
         pts = surface_points(out, kind, args.points, 3, shown=True)
-        settings = cfg.stages.get(stage, {})
+        settings_for = pipeline.stage_settings(STAGES[stage], cfg)[1]
         got = read_lightmap(pts, pages)[0] if kind == "lightmap" else read_vertices(pts, our_vertex_values(out))
         diff, se = np.full(len(got), np.nan), np.zeros(len(got))
         for k in np.unique(pts["part"]):
@@ -270,9 +270,10 @@ def at_defaults(level: Path, args) -> None:
             obj = objects[parts[k].obj.name]
             if "character" in obj.tags:  # its _AO is character_ao's analytic term, measured by that stage
                 continue
-            sub = {key: val[at] for key, val in pts.items() if isinstance(val, np.ndarray) and len(val) == len(at)}
-            truth = reference(level, cfg, sub, float(settings.get("distance", 4.0)), args.jobs,
-                              float(settings.get("falloff", 1.0)), structural if "structural" in obj.tags else [obj])
+            sub = {key: pts[key][at] for key in ("points", "normals", "triangles", "triangle_normals")}
+            quantity = settings_for(obj)  # the object's own settings: the pipeline file's, its extras'
+            truth = reference(level, cfg, sub, quantity.distance, args.jobs, quantity.falloff,
+                              structural if "structural" in obj.tags else [obj])
             ok = ~truth.inside
             diff[np.flatnonzero(at)[ok]] = got[at][ok] - truth.ao[ok]
             se[np.flatnonzero(at)[ok]] = truth.se[ok]

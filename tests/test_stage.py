@@ -122,7 +122,8 @@ def test_the_representation_bound_covers_the_true_error_and_is_never_0(true_rms)
     """error_figures over 1,000 points whose difference is a representation error of RMS `true_rms` plus
     the reference's own noise (SE 0.01 to 0.03 per point, as a 256-ray trace): over 400 draws the one-sided
     95% bound lies at or above the true RMS in at least 92% (a binomial 95% draw falls below that with
-    probability 1e-3), never below the noise-free figure, and above 0 every time."""
+    probability 0.004), never below the noise-free figure, and above 0 every time (the old bound read 0
+    in 28 of these 400 draws at true RMS 0: the check that can catch it)."""
     from bake.stage import error_figures
     rng = np.random.default_rng(5)
     covered = 0

@@ -84,8 +84,9 @@ def held_out_error(scene: rays.RayScene, vertices: np.ndarray, faces: np.ndarray
     ref = dataclasses.replace(settings, backend="ray", samples=max(settings.samples, REFERENCE_SAMPLES),
                               max_samples=max(settings.max_samples, REFERENCE_SAMPLES))
     est = estimator.estimate(scene, pts.positions, pts.normals, key, ref, jobs, progress)
-    under, under_rays = estimator.under_pieces(scene, pts.positions, pts.normals)
-    ok = ~est.inside & ~under
+    ok = ~est.inside
+    under, under_rays = estimator.under_pieces(scene, pts.positions[ok], pts.normals[ok])
+    ok[ok] = ~under
     keep = Points(pts.face[ok], pts.bary[ok], pts.positions[ok], pts.normals[ok], pts.weight[ok])
     return error_figures(read(keep) - est.ao[ok], est.se[ok]), est.rays + under_rays
 

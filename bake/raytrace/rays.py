@@ -407,7 +407,7 @@ def under_piece(scene: RayScene, origins: np.ndarray, dirs: np.ndarray) -> tuple
         idx = np.flatnonzero(under)
         if not idx.size:
             break
-        _, prim = _intersect(scene, org[idx, k], way[idx, k], math.inf)[:2]
+        _, prim = intersect(scene, org[idx, k], way[idx, k], math.inf)
         under[idx] = any_back_faces(scene, way[idx, k], prim)
         cast += idx.size
     return under, cast
