@@ -36,23 +36,24 @@ stages:
     points_per_vertex: 4   # least_squares: surface points per receiver, samples / 4 rays each
     regularization: 0.001  # least_squares: smoothness weight (relative to the mean vertex mass)
     check_points: 1024     # held-out points for the representation error (at most; at least 256)
-    max_error: 0.08        # representation RMS above which an object is too coarse for vertex AO
+    max_error: 0.05        # representation RMS whose 95% bound above it makes an object too coarse for vertex AO
     coarse: lightmap       # lightmap: bake a too coarse object's AO into the lightmap pages instead; warn
 
   # Lightmap AO for structural meshes: xatlas charts, conservative texels, footprint sampling, shared pages
   # (OUT/lightmaps/page_<k>.exr, half Y; level.glb gets TEXCOORD_1 and an occlusionTexture PNG).
   lightmap_ao:
     receivers: [structural]
-    texels_per_unit: 4.0  # texels per world unit (metres): 25 cm texels
+    texels_per_unit: 6.0  # texels per world unit (metres): 17 cm texels
     max_resolution: 1024  # largest side of one object's rectangle; bigger objects are split over pieces of it
     max_texels: null      # most texels per object at texels_per_unit: more lowers its density (warned, flagged)
     max_error: 0.08       # representation RMS above which an object is flagged (bake validate --strict fails)
     page_size: 1024       # side of the shared pages
     padding: 2            # texels around each chart, dilated for bilinear filtering and mips
     use_existing_uvs: false  # true: keep the input TEXCOORD_1 islands as charts (rescaled, repacked)
-    props_texels_per_unit: 32.0  # density of the props vertex_ao hands over (vertex_ao.coarse: lightmap)
+    props_texels_per_unit: 16.0  # density of the props vertex_ao hands over (vertex_ao.coarse: lightmap)
     check_points: 1024    # held-out points for the representation error (bilinear reads against traced AO)
-    samples: 256
+    samples: 64         # rays per texel: its footprint mean's noise (~0.02) stays below what 17 cm texels
+                        # represent; texels, not rays, set the error a viewer sees (docs/measurements.md)
     distance: 4.0
     falloff: 1.0
     target_error: null

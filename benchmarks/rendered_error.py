@@ -278,6 +278,9 @@ def at_defaults(level: Path, args) -> None:
             diff[np.flatnonzero(at)[ok]] = got[at][ok] - truth.ao[ok]
             se[np.flatnonzero(at)[ok]] = truth.se[ok]
         ok = np.isfinite(diff)
+        if not ok.any():
+            print(f"{level.stem} at the defaults, {kind} ({stage}): no surface a renderer shows this way")
+            continue
         f = error_figures(diff[ok], se[ok])
         print(f"{level.stem} at the defaults, {kind} ({stage}): {rep['stages'][stage]['totals']['seconds']:.2f} s, "
               f"{int(ok.sum())} points outside geometry, rendered error {f['rms']:.4f} (raw {f['rms_raw']:.4f}, "

@@ -435,6 +435,27 @@ def test_max_error_and_coarse_are_judged_after_the_bake(tmp_path):
     assert "prop" in read_ao(tmp_path / "out" / "level.glb") and not any("prop: per-vertex" in w for w in rep["warnings"])
 
 
+def test_an_object_is_too_coarse_when_its_error_bound_exceeds_max_error(tmp_path):
+    """Too coarse is judged on the representation error's 95% upper bound, not its held-out RMS alone: with
+    max_error between the two the prop still goes to the lightmaps (warned, no `_AO`); just above the bound
+    it keeps its vertex AO. Judged after the bake: neither re-bakes it."""
+    from bake import pipeline
+    from bake.scene import load_level
+    from conftest import read_ao
+
+    plan, rep = _bake_prop(tmp_path)
+    fig = next(o for o in rep["stages"]["vertex_ao"]["objects"] if o["name"] == "prop")["representation"]
+    assert fig["rms"] < fig["rms_bound"] < 1
+    cfg = plan.config
+    for max_error, handed in (((fig["rms"] + fig["rms_bound"]) / 2, True), (min(1.0, fig["rms_bound"] + 1e-6), False)):
+        cfg.stages["vertex_ao"]["max_error"] = max_error
+        again = pipeline.make_plan(load_level(tmp_path / "level.glb", cfg.tags), cfg, tmp_path / "out")
+        rep = pipeline.run(again)
+        assert rep["stages"]["vertex_ao"]["totals"]["cached"] == 1
+        assert ("prop" not in read_ao(tmp_path / "out" / "level.glb")) == handed
+        assert any("prop: per-vertex" in w and "95% bound" in w for w in rep["warnings"]) == handed
+
+
 def test_contact_vertices_read_half_with_the_point_method(tmp_path):
     """A one-sided wall (facing +y) standing on a floor (a grid, facing +z), both structural. A floor
     vertex on the wall's foot lies on the wall's plane inside its extent: under the contact rule every ray

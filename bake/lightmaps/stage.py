@@ -57,7 +57,10 @@ class Settings(estimator.RaySettings):
     #: Tags whose objects get lightmaps.
     receivers: tuple[str, ...] = ("structural",)
     #: Texel density, texels per world unit (per side).
-    texels_per_unit: float = 4.0
+    texels_per_unit: float = 6.0
+    #: Rays per texel per pass: a texel's value is its footprint's mean AO, whose noise at 64 rays is well
+    #: below what 6 texels per unit can represent (docs/measurements.md, "the lightmap defaults").
+    samples: int = 64
     #: Largest side of one object's texel rectangle; a bigger object is split over pieces of this side.
     max_resolution: int = 1024
     #: Most texels one object's surface may take at `texels_per_unit`; more lowers its density, with a
@@ -70,7 +73,7 @@ class Settings(estimator.RaySettings):
     #: Keep the input's TEXCOORD_1 islands as the charts (scaled to the density and repacked).
     use_existing_uvs: bool = False
     #: Texel density of the props vertex_ao hands over (too coarse for vertex AO: `vertex_ao.coarse`).
-    props_texels_per_unit: float = 32.0
+    props_texels_per_unit: float = 16.0
     #: Held-out surface points where the representation error (bilinear texel reads against traced AO) is
     #: measured, traced with `samples` rays each.
     check_points: int = 1024

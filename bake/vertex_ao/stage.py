@@ -68,9 +68,9 @@ class Settings(estimator.RaySettings):
     #: Held-out surface points where the representation error is measured (their own points and rays): as
     #: many as the object has receivers, at least 256 (the RMS to about 5%), at most this.
     check_points: int = 1024
-    #: An object whose representation error (RMS, reference noise removed) exceeds this is too coarse for
-    #: vertex AO (None: never).
-    max_error: float | None = 0.08
+    #: An object whose representation error's 95% upper bound (RMS, reference noise removed) exceeds this
+    #: is too coarse for vertex AO (None: never).
+    max_error: float | None = 0.05
     #: What a too coarse object gets: "lightmap" (its AO baked into the lightmap pages instead, with a
     #: warning) or "warn" (only the warning; it keeps its vertex AO).
     coarse: str = "lightmap"
@@ -185,20 +185,27 @@ def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = Non
                                 rays=cast + check_rays, seconds=time.perf_counter() - start, **counts))
 
 
+def _too_coarse(s: Settings, rep: dict) -> bool:
+    """Whether a representation error (`bake.stage.error_figures`) is too coarse for max_error: its 95%
+    upper bound exceeds it (the held-out points' RMS alone kept objects a viewer sees above it)."""
+    return s.max_error is not None and rep.get("rms_bound", rep.get("rms", 0.0)) > s.max_error
+
+
 def _judged(task: Task, result: Result) -> Result:
     """The result with its coarseness (`coarse`) and warning set from the task's max_error and coarse,
-    which are judged after the bake (baked or loaded), so changing them re-bakes nothing."""
-    s = task.settings
-    rms = result.representation.get("rms", 0.0)
-    too_coarse = s.max_error is not None and rms > s.max_error
+    which are judged after the bake (baked or loaded), so changing them re-bakes nothing (`_too_coarse`)."""
+    s, rep = task.settings, result.representation
+    rms = rep.get("rms", 0.0)
+    bound = rep.get("rms_bound", rms)
+    too_coarse = _too_coarse(s, rep)
     result.coarse = too_coarse and s.coarse == "lightmap"
     result.warnings = []
     if too_coarse:
         then = "its AO goes into the lightmap pages instead" if s.coarse == "lightmap" else "it keeps it (coarse: warn)"
         result.warnings.append(
-            f"{task.name}: per-vertex AO differs from the traced surface AO by {rms:.3f} RMS (max_error "
-            f"{s.max_error:g}; {result.representation['too_dark']:.1%} of the surface more than {TOO_DARK:g} too "
-            f"dark): the mesh is too coarse for vertex AO; {then}")
+            f"{task.name}: per-vertex AO differs from the traced surface AO by {rms:.3f} RMS (95% bound {bound:.3f}, "
+            f"max_error {s.max_error:g}; {rep['too_dark']:.1%} of the surface more than {TOO_DARK:g} too dark): "
+            f"the mesh is too coarse for vertex AO; {then}")
     return result
 
 
@@ -294,13 +301,14 @@ def hands_over(rows: list[tuple[Task, Result]]) -> list[Task]:
 
 
 def flags(task: Task, result: Result) -> list[str]:
-    """What a user must see of an object's vertex AO: a representation error above `max_error` that it
-    keeps (`coarse: warn`; one handed to the lightmaps is judged there). Unresolved (buried) vertices are
-    counted in the row, not flagged."""
+    """What a user must see of an object's vertex AO: a representation error too coarse for `max_error`
+    (`_too_coarse`) that it keeps (`coarse: warn`; one handed to the lightmaps is judged there). Unresolved
+    (buried) vertices are counted in the row, not flagged."""
     s, rep, out = task.settings, result.representation, []
-    if s.max_error is not None and rep.get("rms", 0.0) > s.max_error and not result.coarse:
+    if _too_coarse(s, rep) and not result.coarse:
         out.append(f"{task.name}: vertex AO representation error {rep['rms']:.3f} RMS ({rep['rms_raw']:.3f} as "
-                   f"measured, max {rep['max']:.2f}) exceeds max_error {s.max_error:g}")
+                   f"measured, 95% bound {rep.get('rms_bound', rep['rms']):.3f}, max {rep['max']:.2f}) exceeds "
+                   f"max_error {s.max_error:g}")
     return out
 
 
