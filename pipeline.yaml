@@ -49,6 +49,8 @@ stages:
     max_error: 0.08       # representation RMS above which an object is flagged (bake validate --strict fails)
     page_size: 1024       # side of the shared pages
     padding: 2            # texels around each chart, dilated for bilinear filtering and mips
+    denoise: true         # an edge-avoiding filter within each chart, guided by the texels' SE (the noise of
+                          # 64 rays reads as mottling on flat floors); the held-out check measures its output
     use_existing_uvs: false  # true: keep the input TEXCOORD_1 islands as charts (rescaled, repacked)
     props_texels_per_unit: 16.0  # density of the props vertex_ao hands over (vertex_ao.coarse: lightmap)
     check_points: 1024    # held-out points for the representation error (bilinear reads against traced AO)

@@ -164,14 +164,20 @@ def fill_from_neighbours(values: np.ndarray, valid: np.ndarray, edges: np.ndarra
     i, j = np.concatenate([edges[:, 0], edges[:, 1]]), np.concatenate([edges[:, 1], edges[:, 0]])
     adjacency = sparse.csr_matrix((np.ones(len(i)), (i, j)), shape=(n, n))
     adjacency.data[:] = 1.0
+    # Only the invalid rows and their neighbours take part: the rings read nothing else, and a small
+    # graph makes each ring cheap (a lightmap's invalid texels are a few percent of its texels).
+    near = np.flatnonzero(~valid | (adjacency @ (~valid).astype(np.float64) > 0))
+    adjacency = adjacency[near][:, near]
     values, valid = values.astype(np.float64), valid.copy()
+    part, known = values[near], valid[near]
     while True:
-        counts = adjacency @ valid.astype(np.float64)
-        grow = ~valid & (counts > 0)
+        counts = adjacency @ known.astype(np.float64)
+        grow = ~known & (counts > 0)
         if not grow.any():
+            values[near], valid[near] = part, known
             return values, valid
-        values[grow] = (adjacency @ np.where(valid[:, None], values, 0.0))[grow] / counts[grow, None]
-        valid |= grow
+        part[grow] = (adjacency @ np.where(known[:, None], part, 0.0))[grow] / counts[grow, None]
+        known |= grow
 
 
 def face_edges(faces: np.ndarray) -> np.ndarray:

@@ -30,7 +30,7 @@ from ..scene import Level, SceneObject
 from ..settings import as_dict
 from ..stage import Context, Cost, GlbPart, MeshEdit, Outputs, Row, Stage
 from ..tasks import Task
-from . import charts, fill, glb, pages, raster, seams, straddle
+from . import charts, denoise, fill, glb, pages, raster, seams, straddle
 
 NAME = "lightmap_ao"
 #: Where the pages are written, inside OUT.
@@ -70,6 +70,8 @@ class Settings(estimator.RaySettings):
     page_size: int = 1024
     #: Texels of space around every chart, dilated so bilinear taps and mips never read unbaked texels.
     padding: int = 2
+    #: Smooth the texels' noise within each chart, guided by their SE (`bake.lightmaps.denoise`).
+    denoise: bool = True
     #: Keep the input's TEXCOORD_1 islands as the charts (scaled to the density and repacked).
     use_existing_uvs: bool = False
     #: Texel density of the props vertex_ao hands over (too coarse for vertex AO: `vertex_ao.coarse`).
@@ -242,8 +244,11 @@ def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = Non
     else:  # D = 0: nothing can occlude
         raw, se, samples, cast, under = np.ones(n), np.zeros(n), np.zeros(n, np.int64), 0, np.zeros(0, np.int64)
         clock.lap("ao_rays")
-    values, unresolved = fill.fill_invalid(np.stack([raw, se], 1), ~invalid, fp.texels, fp.chart, lay.width)
     h, w = lay.height, lay.width
+    if s.denoise and s.distance > 0:
+        raw = _denoised(raw, se, ~invalid, fp, h, w, jobs)
+        clock.lap("denoise")
+    values, unresolved = fill.fill_invalid(np.stack([raw, se], 1), ~invalid, fp.texels, fp.chart, lay.width)
     flags = np.zeros(h * w, np.uint8)
     flags[fp.texels] = COVERED | np.where(invalid, INVALID, 0) | np.where(unresolved, UNRESOLVED, 0)
     image = np.zeros(h * w)
@@ -264,6 +269,18 @@ def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = Non
     return Result(lay, image, flags.reshape(h, w), fp.texels, values[:, 1].astype(np.float32),
                   samples.astype(np.int32), stats, clock.seconds, representation, warnings=warnings,
                   rays=cast + probe_cast + check_rays, seconds=time.perf_counter() - start)
+
+
+def _denoised(raw: np.ndarray, se: np.ndarray, valid: np.ndarray, fp: raster.Footprint, h: int, w: int,
+              jobs: int) -> np.ndarray:
+    """The texels' AO (fp.texels order) with the valid ones denoised in the layout's (h, w) grid
+    (`bake.lightmaps.denoise`, within their charts); the others as they were (filled next)."""
+    grid = np.zeros((2, h * w))
+    chart = np.full(h * w, -1, np.int64)
+    grid[:, fp.texels[valid]] = np.stack([raw, se])[:, valid]
+    chart[fp.texels[valid]] = fp.chart[valid]
+    filtered = denoise.denoise(grid[0].reshape(h, w), grid[1].reshape(h, w), chart.reshape(h, w), jobs)
+    return np.where(valid, filtered.ravel()[fp.texels], raw)
 
 
 def check_error(task: Task, lay: charts.Layout, image: np.ndarray, scene: rays.RayScene, jobs: int = 1,
