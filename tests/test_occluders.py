@@ -27,11 +27,16 @@ def door_wall():
 
 def test_weld_merges_within_tolerance_and_drops_degenerate_duplicate_and_buried_faces():
     """Copies 1e-4 apart merge (1e-3 tolerance), 1e-2 apart do not; a triangle collapsed by the weld and a
-    repeated triangle (other winding) go; a box buried inside another box goes, the outer box stays."""
+    repeated triangle (other winding) go, and the weld says how far a vertex moved (1e-4; a chain of
+    copies 8e-4 apart moves its last one 2.4e-3, beyond the tolerance); a box buried inside another box
+    goes, the outer box stays."""
     v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1e-4, 0, 0], [0.01, 0, 0]], float)
     f = np.array([[0, 1, 2], [3, 1, 2], [0, 2, 1], [0, 3, 2], [4, 1, 2]])
-    wv, wf = weld.weld(v, f, 1e-3)
+    wv, wf, moved = weld.weld(v, f, 1e-3)
     assert len(wv) == 4 and len(wf) == 2  # [0,1,2] once, [4,1,2] kept; [0,3,2] collapsed
+    assert moved == 1e-4
+    chain = np.array([[0, 0, 0], [8e-4, 0, 0], [1.6e-3, 0, 0], [2.4e-3, 0, 0], [0, 1, 0], [1, 1, 0]])
+    assert weld.weld(chain, np.array([[0, 5, 4], [3, 5, 4]]), 1e-3)[2] == 2.4e-3
     outer, inner = box((-1, -1, -1), (1, 1, 1)), box((-0.3, -0.3, -0.3), (0.3, 0.3, 0.3))
     mv, mf = merge(outer, inner)
     scene = rays.build_scene([(mv, mf, vertex_normals(mv, mf))])
@@ -83,6 +88,25 @@ def test_conservativeness_check_finds_the_doorway_and_the_fix_removes_it(tmp_pat
         occ = rays.build_scene([(ov, of, vertex_normals(ov, of))])
         depth, _ = hzb.render(occ, view, proj, w, h, 0.05)
         assert hzb.test_aabbs(hzb.build_pyramid(depth), view, proj, crate_box, 0.05, margin=0.05)[0]
+
+
+def test_triangles_the_simplifier_left_as_they_were_skip_the_surface_samples():
+    """A triangle of the input, in any turn of its corners, is recognised as left as it was (reversed
+    winding or other corners are not): after a weld that moved nothing, its samples would measure the
+    visual surface itself. The door wall simplified after a weld that moved 1e-4 is within the tolerance
+    and no larger than with every triangle checked; a weld move of a quarter of the tolerance or more
+    checks every triangle (the same faces as an unbounded move)."""
+    faces = np.array([[0, 1, 2], [2, 3, 0], [4, 5, 6]])
+    simple = np.array([[1, 2, 0], [0, 3, 2], [4, 5, 6], [0, 2, 3]])
+    np.testing.assert_array_equal(simplify._kept_as_they_were(simple, faces), [True, False, True, True])
+    v, f = door_wall()
+    scene = rays.build_scene([(v, f, vertex_normals(v, f))])
+    part = weld.parts(f, len(v))
+    runs = {moved: simplify.simplify(v, f, part, scene, 0.05, welded=moved) for moved in (1e-4, 0.0125, np.inf)}
+    for moved, run in runs.items():
+        assert run.violation.max() <= 0.05, moved
+    np.testing.assert_array_equal(runs[0.0125].faces, runs[np.inf].faces)
+    assert len(runs[1e-4].faces) <= len(runs[np.inf].faces)
 
 
 def test_chunks_are_k_triangles_compact_and_padded():

@@ -138,14 +138,29 @@ def seen_through(vertices: np.ndarray, faces: np.ndarray, owner: np.ndarray, cou
     return worst
 
 
+def _kept_as_they_were(simple: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Per triangle of `simple`: whether it is one of `faces` (the same corners in the same turn)."""
+    def turned(tri: np.ndarray) -> np.ndarray:  # each triangle started at its smallest corner
+        first = tri.argmin(axis=1)[:, None]
+        return np.take_along_axis(tri, (first + np.arange(3)) % 3, axis=1)
+
+    rows, inverse = np.unique(np.concatenate([turned(simple), turned(faces)]), axis=0, return_inverse=True)
+    inverse = inverse.ravel()
+    among = np.zeros(len(rows), bool)
+    among[inverse[len(simple):]] = True
+    return among[inverse[:len(simple)]]
+
+
 def simplify(vertices: np.ndarray, faces: np.ndarray, part: np.ndarray, scene: rays.RayScene,
              tolerance: float, views: list[np.ndarray] = (), size: tuple[int, int] = (160, 90),
-             mode: str = "exact", jobs: int = 1) -> Simplified:
+             mode: str = "exact", jobs: int = 1, welded: float = np.inf) -> Simplified:
     """Simplify `faces` (a part per face, by shared vertices, `part`) checked against the visual `scene` with
     `tolerance` (world units), at surface samples and, from the sample `views` (view matrices; `size`
     pixels), in image space (`seen_through`): all parts at once, then the parts that fail again with a
     smaller error, then the still failing ones kept as welded (`MODES`; "none" keeps every triangle).
-    Vertices are shared with the input (meshoptimizer keeps them)."""
+    Vertices are shared with the input (meshoptimizer keeps them). welded: how far the input's vertices
+    may stand from the visual surface (the weld's tolerance); when under a quarter of `tolerance`, a
+    triangle the simplifier left as it was is the visual surface and skips the surface samples."""
     count = int(part.max(initial=-1)) + 1
     # A level much smaller than the tolerance would lose every part to pruning: the error stays a small
     # share of the level's size too.
@@ -166,10 +181,11 @@ def simplify(vertices: np.ndarray, faces: np.ndarray, part: np.ndarray, scene: r
     for attempt, error in enumerate(errors, start=1):
         simple = _decimate(vertices, faces[pending[part]], error)
         owner = vertex_part[simple[:, 0]]
-        pts, nrm = _samples(vertices, simple)
+        check = ~_kept_as_they_were(simple, faces) if welded < tolerance / 4 else np.ones(len(simple), bool)
+        pts, nrm = _samples(vertices, simple[check])
         far = front_distance(scene, pts, nrm, 4.0 * tolerance + 1e-9, jobs=jobs)
         worst = np.zeros(count)
-        np.maximum.at(worst, np.repeat(owner, len(far) // max(len(simple), 1)), far)
+        np.maximum.at(worst, np.repeat(owner[check], len(far) // max(int(check.sum()), 1)), far)
         worst = np.maximum(worst, seen_through(vertices, simple, owner, count, views, visual_depth, proj, size, jobs))
         ok = pending & (worst <= tolerance)
         violation[pending] = worst[pending]

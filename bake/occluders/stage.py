@@ -141,7 +141,7 @@ def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = Non
     if tolerance != s.weld_tolerance:
         warnings.append(f"occluders: weld_tolerance {s.weld_tolerance:g} is large for a level {extent:.3g} units "
                         f"across; welded within {tolerance:.3g} instead")
-    v, f = weld_mod.weld(verts, faces, tolerance) if len(faces) else (verts[:0], faces)
+    v, f, moved = weld_mod.weld(verts, faces, tolerance) if len(faces) else (verts[:0], faces, 0.0)
     welded = len(f)
     cast = 0
     if s.drop_buried and len(f):
@@ -150,7 +150,7 @@ def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = Non
         f = f[~hidden]
     part = weld_mod.parts(f, len(v))
     simp = simplify_mod.simplify(v, f, part, visual, s.conservative_tolerance, sample_views, select_mod.SIZE,
-                                 s.simplify, jobs)
+                                 s.simplify, jobs, moved)
     if progress:
         progress(cast)
     used, local = np.unique(simp.faces, return_inverse=True)

@@ -12,10 +12,11 @@ from ..raytrace import rays
 from ..geometry import face_areas, face_normals
 
 
-def weld(vertices: np.ndarray, faces: np.ndarray, tolerance: float) -> tuple[np.ndarray, np.ndarray]:
+def weld(vertices: np.ndarray, faces: np.ndarray, tolerance: float) -> tuple[np.ndarray, np.ndarray, float]:
     """Merge vertices closer than `tolerance` (world units; chains merge transitively) into the first of
     their cluster, then drop triangles with a repeated corner and repeated triangles (any corner order or
-    winding). Returns (vertices (k, 3), faces (m', 3))."""
+    winding). Returns (vertices (k, 3), faces (m', 3), the farthest a used vertex moved: a chain can take
+    one farther than `tolerance`)."""
     from scipy.spatial import cKDTree  # scipy.spatial: 0.25 s to import, only the occluders need it
 
     n = len(vertices)
@@ -31,7 +32,9 @@ def weld(vertices: np.ndarray, faces: np.ndarray, tolerance: float) -> tuple[np.
     _, keep = np.unique(np.sort(f, axis=1), axis=0, return_index=True)
     f = f[np.sort(keep)]
     v = vertices[used]
-    return v, f[face_areas(v, f) > 0]
+    at = np.unique(faces.ravel())
+    moved = float(np.linalg.norm(vertices[at] - vertices[first[cluster[at]]], axis=1).max(initial=0.0))
+    return v, f[face_areas(v, f) > 0], moved
 
 
 def buried(vertices: np.ndarray, faces: np.ndarray, scene: rays.RayScene, seed: int = 0,
