@@ -50,17 +50,25 @@ def test_denoising_brings_noisy_texels_nearer_the_exact_ao_within_their_noise(tm
 
 
 def test_charts_never_read_each_other_and_a_step_many_errors_tall_stays():
-    """Two charts side by side, one at 1.0 and one at 0.2, both with SE 0.05: neither reads the other (each
-    stays exactly its value; exact texels, SE 0, stay exact too). A noisy field with a step 20 SE tall
-    (a contact's edge) in one chart: the filter lowers the noise away from the step (RMS against the
-    truth at most half the raw's, the kernel averaging tens of texels) and keeps the step (texels two or
-    more from it within 2 SE of the truth)."""
+    """Two charts side by side, at 0.50 and 0.53 with SE 0.05 (apart by less than their noise, so only the
+    chart ids keep them apart): each stays its value; read as one chart they would mix. Exact texels (SE
+    0) stay exact. A noisy field with a step 20 SE tall (a contact's edge) in one chart: the filter lowers
+    the noise away from the step (RMS against the truth at most half the raw's, the kernel averaging tens
+    of texels) and keeps the step (texels 2-4 from it within 4 SE of the truth, where a blurred step
+    would be 10 SE off). A tap does not jump a gap of invalid texels inside its chart (a wall on a floor):
+    a strip beyond a 2-texel gap at another value leaves the texels before the gap as they were."""
     chart = np.full((32, 64), -1)
     chart[4:28, 4:30] = 0
     chart[4:28, 30:60] = 1
-    value = np.where(chart == 0, 1.0, np.where(chart == 1, 0.2, 0.0))
-    np.testing.assert_allclose(denoise.denoise(value, np.full(value.shape, 0.05), chart), value, rtol=0, atol=1e-12)
+    value = np.where(chart == 0, 0.50, np.where(chart == 1, 0.53, 0.0))
+    se = np.full(value.shape, 0.05)
+    np.testing.assert_allclose(denoise.denoise(value, se, chart), value, rtol=0, atol=1e-12)
+    mixed = denoise.denoise(value, se, np.where(chart >= 0, 0, -1))
+    assert np.abs(mixed - value)[chart >= 0].max() > 1e-3  # the test can see a chart read across
     np.testing.assert_array_equal(denoise.denoise(value, np.zeros(value.shape), chart), value)
+    gap = np.where(chart >= 0, 0, -1)
+    gap[:, 30:32] = -1  # invalid texels of the same chart between the two strips
+    np.testing.assert_allclose(denoise.denoise(value, se, gap)[4:28, 4:30], 0.50, rtol=0, atol=1e-12)
     rng = np.random.default_rng(4)
     h, w, sd = 48, 96, 0.02
     truth = np.where(np.arange(w)[None, :] < 48, 0.3, 0.7) + 0.001 * np.arange(h)[:, None]
@@ -69,4 +77,4 @@ def test_charts_never_read_each_other_and_a_step_many_errors_tall_stays():
     out = denoise.denoise(noisy, np.full((h, w), sd), one)
     far = np.abs(np.arange(w) - 47.5)[None, :].repeat(h, 0) > 2
     assert np.sqrt(np.mean((out - truth)[far] ** 2)) <= 0.5 * np.sqrt(np.mean((noisy - truth)[far] ** 2))
-    assert np.all(np.abs(out - truth)[far & (np.abs(np.arange(w) - 47.5) < 4)[None, :]] <= 2 * sd * 2)
+    assert np.all(np.abs(out - truth)[far & (np.abs(np.arange(w) - 47.5) < 4)[None, :]] <= 4 * sd)

@@ -93,9 +93,10 @@ def test_conservativeness_check_finds_the_doorway_and_the_fix_removes_it(tmp_pat
 def test_triangles_the_simplifier_left_as_they_were_skip_the_surface_samples():
     """A triangle of the input, in any turn of its corners, is recognised as left as it was (reversed
     winding or other corners are not): after a weld that moved nothing, its samples would measure the
-    visual surface itself. The door wall simplified after a weld that moved 1e-4 is within the tolerance
-    and no larger than with every triangle checked; a weld move of a quarter of the tolerance or more
-    checks every triangle (the same faces as an unbounded move)."""
+    visual surface itself. On the door wall the exact simplification leaves every triangle as it was:
+    checked at every sample (a weld move of a quarter of the tolerance or more), the check's false alarm
+    on some of them keeps their parts whole (tries 0); after a weld that moved 1e-4 none is sampled, every
+    part passes at its first try, and the triangles are the same ones."""
     faces = np.array([[0, 1, 2], [2, 3, 0], [4, 5, 6]])
     simple = np.array([[1, 2, 0], [0, 3, 2], [4, 5, 6], [0, 2, 3]])
     np.testing.assert_array_equal(simplify._kept_as_they_were(simple, faces), [True, False, True, True])
@@ -103,10 +104,10 @@ def test_triangles_the_simplifier_left_as_they_were_skip_the_surface_samples():
     scene = rays.build_scene([(v, f, vertex_normals(v, f))])
     part = weld.parts(f, len(v))
     runs = {moved: simplify.simplify(v, f, part, scene, 0.05, welded=moved) for moved in (1e-4, 0.0125, np.inf)}
-    for moved, run in runs.items():
-        assert run.violation.max() <= 0.05, moved
-    np.testing.assert_array_equal(runs[0.0125].faces, runs[np.inf].faces)
-    assert len(runs[1e-4].faces) <= len(runs[np.inf].faces)
+    assert (runs[np.inf].tries == 0).any() and np.array_equal(runs[0.0125].tries, runs[np.inf].tries)
+    assert (runs[1e-4].tries == 1).all() and runs[1e-4].violation.max() == 0.0
+    same = [np.sort(np.sort(r.faces, axis=1), axis=0) for r in (runs[1e-4], runs[np.inf])]
+    np.testing.assert_array_equal(*[np.unique(x, axis=0) for x in same])
 
 
 def test_chunks_are_k_triangles_compact_and_padded():

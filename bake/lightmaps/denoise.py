@@ -9,9 +9,10 @@ weight scaled by the variance of the two values as SVGF does (Schied et al., "Sp
 Variance-Guided Filtering", HPG 2017): per pass, a 5 x 5 B3-spline kernel with holes of 2^pass texels,
 each tap weighted by exp(-(v_p - v_q)^2 / (2 SIGMA^2 (se_p^2 + se_q^2))), so values apart by their noise
 mix and a contact's step, many SEs tall, does not; the variances are carried through each pass. Taps
-only read valid texels of the texel's own chart: no chart bleeds into another and no padding is read.
-Each texel is then held within BAND SE of its baked value, which leaves exact texels (SE 0) exact. The
-texels inside geometry are filled again from the result and the padding dilated (the stage). A compiled
+only read valid texels of the texel's own chart reached along a straight run of them: no chart bleeds
+into another, no padding is read, and no tap jumps the texels under a wall. Each texel is then
+held within BAND SE of its baked value, which leaves exact texels (SE 0) exact. The texels inside
+geometry are filled from the result and the padding dilated afterwards (the stage). A compiled
 loop per band of rows; each texel is computed alone, so the bytes do not depend on the thread count.
 """
 from __future__ import annotations
@@ -21,7 +22,7 @@ import numpy as np
 from ..compiled import compiled
 from ..raytrace import rays
 
-#: Passes of the a-trous filter (holes of 1, 2, 4 texels: a reach of 2 + 4 + 8 texels).
+#: Passes of the a-trous filter (taps 1, 2, 4 texels apart: a reach of 2 + 4 + 8 texels).
 PASSES = 3
 #: Range of the edge-stopping weight, in standard errors of the difference of two texels.
 SIGMA = 1.0
@@ -34,7 +35,7 @@ _KERNEL = np.array([1.0, 4.0, 6.0, 4.0, 1.0]) / 16.0
 @compiled
 def _pass(value, var, chart, step, kernel, sigma2, out_value, out_var, y0, y1):  # pragma: no cover
     """One a-trous pass over rows y0:y1 of (h, w) arrays: texels with chart >= 0 are filtered from the taps
-    of their own chart, the others copied."""
+    of their own chart reached along a straight run of its texels, the others copied."""
     h, w = value.shape
     for y in range(y0, y1):
         for x in range(w):
@@ -54,6 +55,17 @@ def _pass(value, var, chart, step, kernel, sigma2, out_value, out_var, y0, y1): 
                 for i in range(5):
                     xx = x + (i - 2) * step
                     if xx < 0 or xx >= w or chart[yy, xx] != c:
+                        continue
+                    # Only along a straight run of the chart's valid texels: never across the texels
+                    # under a wall standing on the floor.
+                    dy, dx = (j - 2) * step, (i - 2) * step
+                    n = max(abs(dx), abs(dy))
+                    blocked = False
+                    for t in range(1, n):
+                        if chart[y + (2 * dy * t + n) // (2 * n), x + (2 * dx * t + n) // (2 * n)] != c:
+                            blocked = True
+                            break
+                    if blocked:
                         continue
                     d = value[yy, xx] - vp
                     spread = sp + var[yy, xx]

@@ -7,8 +7,9 @@ ray's origin spread over its texel's footprint on the surface, the normal there,
 replicate. A texel value is thus the AO averaged over its footprint. Texels whose probe rays mostly hit
 closed back faces are inside geometry: they cast no AO rays and are filled from their chart (`fill`); in
 the others some of whose probe rays started inside (a texel under a wall's base), AO rays that start
-inside are left out; the rest (nearly all) take bounded occlusion queries. Then
-dilation into the padding, and least-squares seam reduction (`seams`). Rectangles go onto shared pages
+inside are left out; the rest (nearly all) take bounded occlusion queries. Texels partly under an open
+piece take their open part's AO (`straddle`); the valid texels are denoised within their charts
+(`denoise`); then dilation into the padding, and least-squares seam reduction (`seams`). Rectangles go onto shared pages
 at write time (`pages`).
 """
 from __future__ import annotations
@@ -192,7 +193,7 @@ def _rays_for(fp: raster.Footprint, pt: raster.Patches, net: np.ndarray | sampli
 
 def bake(task: Task, jobs: int = 1, progress: Callable[[int], None] | None = None,
          scene: rays.RayScene | None = None) -> Result:
-    """Chart, rasterize, bake, fill, dilate and de-seam one object's lightmap rectangle."""
+    """Chart, rasterize, bake, denoise, fill, dilate and de-seam one object's lightmap rectangle."""
     start = time.perf_counter()
     clock = _Phases()
     obj, s = task.subject, task.settings

@@ -3,9 +3,10 @@ bound, pruning components smaller than it) and prove it conservative: no occlude
 front of the visual surface it replaces by more than the tolerance, or the HZB would cull what is visible.
 
 The simplifier's error is the distance the surface may move, either way: with half the tolerance the
-result is within it by construction, and the proof judges every part anyway. It samples each simplified
-triangle (its corners and the centroids of its 3 x 3 subdivision) and measures, per sample, how far it
-stands from the visual surface:
+result is within it by construction, and the proof judges every part anyway. It samples each triangle
+the simplifier changed (its corners and the centroids of its 3 x 3 subdivision; one it left as it was is
+the welded visual surface, within the weld's largest move) and measures, per sample, how far it stands
+from the visual surface:
 - inside: when most of 32 directions (a Sobol sphere net) first meet closed back faces, the sample is
   inside a solid, behind the surface: safe;
 - otherwise the larger of the nearest front-face hit over those directions (a bulge in front of a wall;
@@ -158,9 +159,10 @@ def simplify(vertices: np.ndarray, faces: np.ndarray, part: np.ndarray, scene: r
     `tolerance` (world units), at surface samples and, from the sample `views` (view matrices; `size`
     pixels), in image space (`seen_through`): all parts at once, then the parts that fail again with a
     smaller error, then the still failing ones kept as welded (`MODES`; "none" keeps every triangle).
-    Vertices are shared with the input (meshoptimizer keeps them). welded: how far the input's vertices
-    may stand from the visual surface (the weld's tolerance); when under a quarter of `tolerance`, a
-    triangle the simplifier left as it was is the visual surface and skips the surface samples."""
+    Vertices are shared with the input (meshoptimizer keeps them). welded: the farthest the weld moved
+    a vertex of the input (`weld.weld`; a chain can take one beyond its tolerance); when under a quarter
+    of `tolerance`, a triangle the simplifier left as it was is the visual surface and skips the surface
+    samples (the image-space proof still sees it)."""
     count = int(part.max(initial=-1)) + 1
     # A level much smaller than the tolerance would lose every part to pruning: the error stays a small
     # share of the level's size too.

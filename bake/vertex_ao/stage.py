@@ -36,7 +36,7 @@ NAME = "vertex_ao"
 METHODS = ("least_squares", "point")
 #: Held-out points an object's representation error is measured at, at least (when check_points allows).
 MIN_CHECK_POINTS = 256
-#: What happens to an object whose representation error exceeds max_error.
+#: What happens to an object too coarse for max_error (its representation error's 95% bound above it).
 COARSE = ("lightmap", "warn")
 
 
@@ -112,8 +112,9 @@ class Result(Cost):
     point method, buried receivers: `moved` were baked at a spot moved along their face; `filled` took the
     mean of their unburied neighbours (value and SE both borrowed, samples 0); `unresolved` had neither
     and read 0. least_squares: `points` fitted, `points_inside` of them inside geometry (not counted).
-    representation: the error at held-out surface points (`bake.stage.error_figures`); coarse: above
-    max_error with `coarse: lightmap`, handed to the lightmap stage (`hands_over`).
+    representation: the error at held-out surface points (`bake.stage.error_figures`); coarse: too coarse
+    for max_error (`_too_coarse`: its 95% bound above it) with `coarse: lightmap`, handed to the lightmap
+    stage (`hands_over`).
     """
 
     ao: np.ndarray
@@ -307,8 +308,8 @@ def flags(task: Task, result: Result) -> list[str]:
     s, rep, out = task.settings, result.representation, []
     if _too_coarse(s, rep) and not result.coarse:
         out.append(f"{task.name}: vertex AO representation error {rep['rms']:.3f} RMS ({rep['rms_raw']:.3f} as "
-                   f"measured, 95% bound {rep.get('rms_bound', rep['rms']):.3f}, max {rep['max']:.2f}) exceeds "
-                   f"max_error {s.max_error:g}")
+                   f"measured, max {rep['max']:.2f}): its 95% bound {rep.get('rms_bound', rep['rms']):.3f} "
+                   f"exceeds max_error {s.max_error:g}")
     return out
 
 
