@@ -54,8 +54,7 @@ def test_charts_never_read_each_other_and_a_step_many_errors_tall_stays():
     chart ids keep them apart): each stays its value; read as one chart they would mix. Exact texels (SE
     0) stay exact. A noisy field with a step 20 SE tall (a contact's edge) in one chart: the filter lowers
     the noise away from the step (RMS against the truth at most half the raw's, the kernel averaging tens
-    of texels) and keeps the step (texels 2-4 from it within 4 SE of the truth, where a blurred step
-    would be 10 SE off). A tap does not jump a gap of invalid texels inside its chart (a wall on a floor):
+    of texels) and keeps the step (the columns beside it unbiased; a blurred step is 2-3 SE off there). A tap does not jump a gap of invalid texels inside its chart (a wall on a floor):
     a strip beyond a 2-texel gap at another value leaves the texels before the gap as they were."""
     chart = np.full((32, 64), -1)
     chart[4:28, 4:30] = 0
@@ -77,4 +76,8 @@ def test_charts_never_read_each_other_and_a_step_many_errors_tall_stays():
     out = denoise.denoise(noisy, np.full((h, w), sd), one)
     far = np.abs(np.arange(w) - 47.5)[None, :].repeat(h, 0) > 2
     assert np.sqrt(np.mean((out - truth)[far] ** 2)) <= 0.5 * np.sqrt(np.mean((noisy - truth)[far] ** 2))
-    assert np.all(np.abs(out - truth)[far & (np.abs(np.arange(w) - 47.5) < 4)[None, :]] <= 4 * sd)
+    # Kept, not blurred: each column within 4 texels of the step is unbiased, its mean over the h rows
+    # within 4 of the raw noise's SE of a column mean (sd / sqrt(h); filtered noise is smaller). Blurring
+    # biases those columns by up to the 3 SE the band allows (a box blur, clamped alike: 0.04-0.06).
+    near = np.abs(np.arange(w) - 47.5) < 4
+    assert np.all(np.abs((out - truth).mean(axis=0)[near]) <= 4 * sd / np.sqrt(h))
